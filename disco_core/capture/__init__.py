@@ -1,0 +1,1 @@
+"""Capture: the dataset format (manifest, EXR frames, journal) and HDR frame I/O."""

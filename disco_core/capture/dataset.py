@@ -1,0 +1,253 @@
+"""The capture dataset: a folder read as a stream, view by view (DESIGN.md, "Formats"; paper §4, §5).
+
+Layout (``docs/formats.md`` has the full schema)::
+
+    capture/
+      manifest.json          schema, units, mesh, cameras, projector, lasers, views, frame layout
+      mesh.ply               the object in mm, turntable frame
+      laser_grid.npy         (L, 2) float64 deflections in radians (no pickles)
+      lit/v000.exr ...       one fully lit RGB image per view
+      frames/v000/r_00017.exr ...   one monochrome frame per (view, laser colour, laser position)
+      journal.jsonl          append-only: one line per committed frame, in acquisition order
+
+Acquisition order (paper Figure 3): for each camera position, for each turntable angle (a *view*):
+the lit image, then for each laser colour, for each laser position, one frame.
+"""
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..constants import CHANNELS
+from ..errors import FrameError, SchemaError
+from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json, safe_join
+from ..geometry.frames import Camera, Projector
+from ..geometry.mesh import Mesh, load_mesh
+from .exr import read_frame, read_rgb, write_frame, write_rgb
+
+FORMAT = "disco-capture"
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class View:
+    """One view = (camera position, turntable angle). Poses are in the world (turntable) frame."""
+
+    index: int
+    camera_index: int
+    turntable_deg: float
+    camera: Camera
+    projector: Projector
+    lasers: np.ndarray  # (k,) int64 laser-grid indices captured in this view (sorted)
+    lit_image: str  # relative path
+
+    def to_dict(self) -> dict:
+        return {"index": self.index, "camera_index": self.camera_index, "turntable_deg": self.turntable_deg,
+                "camera": self.camera.to_dict(), "projector": self.projector.to_dict(),
+                "lasers": self.lasers.tolist(), "lit_image": self.lit_image}
+
+    @staticmethod
+    def from_dict(d: dict) -> "View":
+        return View(int(d["index"]), int(d["camera_index"]), float(d["turntable_deg"]),
+                    Camera.from_dict(d["camera"]), Projector.from_dict(d["projector"]),
+                    np.asarray(d["lasers"], dtype=np.int64), str(d["lit_image"]))
+
+
+def frame_relpath(view: int, color: str, laser: int) -> str:
+    return f"frames/v{view:03d}/{color}_{laser:05d}.exr"
+
+
+def frame_crc(path: str | Path) -> int:
+    return zlib.crc32(Path(path).read_bytes())
+
+
+@dataclass
+class Manifest:
+    """The parsed, validated ``manifest.json``."""
+
+    root: Path
+    raw: dict
+    views: list[View]
+    laser_grid: np.ndarray  # (L, 2)
+    lasers: list[dict]  # [{"name", "wavelength_nm", "power_mw"}] in channel order
+    eta: float
+    value_per_radiance: float  # frame value = radiance (mW mm^-2 sr^-1) * this
+    white_balance: np.ndarray  # (3,) multiply channel values by this after dividing by power
+    beam_radius_mm: float
+
+    @property
+    def colors(self) -> list[str]:
+        return [l["name"] for l in self.lasers]
+
+
+def _require(d: dict, keys, where: str):
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise SchemaError(f"missing fields {missing}", where, "re-create the dataset with `disco simulate` or `disco acquire`")
+
+
+def read_manifest(root: str | Path) -> Manifest:
+    """Parse and validate ``root/manifest.json`` (version, fields, paths inside ``root``)."""
+    root = Path(root)
+    mpath = root / "manifest.json"
+    raw = read_json(mpath)
+    where = str(mpath)
+    if raw.get("format") != FORMAT:
+        raise SchemaError(f"format is {raw.get('format')!r}, expected {FORMAT!r}", where)
+    ver = raw.get("schema_version")
+    if ver != SCHEMA_VERSION:
+        raise SchemaError(f"unknown schema_version {ver!r} (this disco reads {SCHEMA_VERSION})", where,
+                          "upgrade disco or re-export the dataset")
+    _require(raw, ["units", "mesh", "laser_grid", "lasers", "views", "eta", "value_per_radiance",
+                   "white_balance", "frame_storage"], where)
+    if raw["units"] != "mm":
+        raise SchemaError(f"units {raw['units']!r}; datasets are stored in 'mm'", where)
+    safe_join(root, raw["mesh"], where)
+    grid = load_npy(safe_join(root, raw["laser_grid"], where))
+    if grid.ndim != 2 or grid.shape[1] != 2 or not np.all(np.isfinite(grid)):
+        raise SchemaError(f"laser grid has shape {grid.shape}, expected finite (L, 2)", where)
+    lasers = raw["lasers"]
+    if [l.get("name") for l in lasers] != list(CHANNELS):
+        raise SchemaError(f"lasers must be {list(CHANNELS)} in that order", where)
+    views = []
+    for i, vd in enumerate(raw["views"]):
+        try:
+            v = View.from_dict(vd)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SchemaError(f"view {i} is malformed: {exc}", where) from exc
+        safe_join(root, v.lit_image, f"{where} view {i}")
+        if v.index != i:
+            raise SchemaError(f"view {i} has index {v.index}", where)
+        if v.lasers.size and (v.lasers.min() < 0 or v.lasers.max() >= len(grid)):
+            raise SchemaError(f"view {i} names laser positions outside the grid of {len(grid)}", where)
+        views.append(v)
+    wb = np.asarray(raw["white_balance"], float)
+    if wb.shape != (3,) or not np.all(wb > 0):
+        raise SchemaError("white_balance must be three positive numbers", where)
+    return Manifest(root, raw, views, grid.astype(np.float64), lasers, float(raw["eta"]),
+                    float(raw["value_per_radiance"]), wb, float(raw.get("beam_radius_mm", 0.0)))
+
+
+class CaptureDataset:
+    """Read access to a capture folder; frames are streamed in batches, never all loaded."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise SchemaError("capture folder not found", str(self.root))
+        self.manifest = read_manifest(self.root)
+        self._mesh: Mesh | None = None
+
+    @property
+    def views(self) -> list[View]:
+        return self.manifest.views
+
+    @property
+    def mesh(self) -> Mesh:
+        if self._mesh is None:
+            self._mesh = load_mesh(safe_join(self.root, self.manifest.raw["mesh"]), unit="mm")
+        return self._mesh
+
+    def frame_path(self, view: int, color: str, laser: int) -> Path:
+        return self.root / frame_relpath(view, color, laser)
+
+    def read_frames(self, view: int, color: str, lasers) -> np.ndarray:
+        """``(len(lasers), H, W) float32`` frames of one view and colour."""
+        cam = self.views[view].camera
+        out = np.empty((len(lasers), cam.height, cam.width), np.float32)
+        for j, l in enumerate(lasers):
+            out[j] = read_frame(self.frame_path(view, color, int(l)), (cam.height, cam.width))
+        return out
+
+    def iter_frames(self, view: int, color: str, batch: int = 256) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Yield ``(laser indices (b,), frames (b, H, W) float32)`` in acquisition order."""
+        lasers = self.views[view].lasers
+        for s in range(0, len(lasers), batch):
+            idx = lasers[s:s + batch]
+            yield idx, self.read_frames(view, color, idx)
+
+    def lit_image(self, view: int) -> np.ndarray:
+        v = self.views[view]
+        return read_rgb(safe_join(self.root, v.lit_image), (v.camera.height, v.camera.width))
+
+    def journal(self) -> list[dict]:
+        """Parsed journal lines; a truncated last line (crash while appending) is ignored."""
+        p = self.root / "journal.jsonl"
+        if not p.is_file():
+            raise SchemaError("journal.jsonl is missing", str(self.root))
+        out = []
+        lines = p.read_text().splitlines()
+        for i, line in enumerate(lines):
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                if i == len(lines) - 1:
+                    break
+                raise SchemaError(f"journal line {i + 1} is not JSON", str(p))
+        return out
+
+    def verify(self) -> None:
+        """Check every journaled frame exists with its CRC (``disco validate``)."""
+        for e in self.journal():
+            if "file" in e:
+                p = safe_join(self.root, e["file"])
+                if not p.is_file():
+                    raise FrameError("journaled frame is missing", str(p))
+                if frame_crc(p) != e["crc32"]:
+                    raise FrameError("frame checksum differs from the journal (corrupt)", str(p))
+
+
+@dataclass
+class CaptureWriter:
+    """Writes a dataset in acquisition order: manifest, mesh, grid, lit images, frames, journal."""
+
+    root: Path
+    storage: str = "half"
+    compression: str = "rle"
+    _journal: object = field(default=None, repr=False)
+    _seq: int = 0
+
+    def __post_init__(self):
+        self.root = Path(self.root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._journal = open(self.root / "journal.jsonl", "a", encoding="utf-8")
+
+    def write_static(self, mesh: Mesh, laser_grid: np.ndarray) -> None:
+        mesh.trimesh.export(self.root / "mesh.ply")
+        atomic_save_npy(self.root / "laser_grid.npy", np.asarray(laser_grid, np.float64))
+
+    def write_lit(self, view: int, rgb: np.ndarray) -> str:
+        rel = f"lit/v{view:03d}.exr"
+        write_rgb(self.root / rel, rgb, "half", "zips")
+        self._log({"event": "lit", "view": view, "file": rel, "crc32": frame_crc(self.root / rel)})
+        return rel
+
+    def write_frame(self, view: int, color: str, laser: int, image: np.ndarray, t_s: float) -> None:
+        rel = frame_relpath(view, color, laser)
+        write_frame(self.root / rel, image, self.storage, self.compression)
+        self._log({"seq": self._seq, "view": view, "color": color, "laser": int(laser), "t_s": round(t_s, 4),
+                   "file": rel, "crc32": frame_crc(self.root / rel)})
+        self._seq += 1
+
+    def _log(self, entry: dict) -> None:
+        self._journal.write(json.dumps(entry) + "\n")
+
+    def sync(self) -> None:
+        self._journal.flush()
+        os.fsync(self._journal.fileno())
+
+    def write_manifest(self, manifest: dict) -> None:
+        manifest = {"format": FORMAT, "schema_version": SCHEMA_VERSION, **manifest}
+        atomic_write_json(self.root / "manifest.json", manifest)
+
+    def close(self) -> None:
+        if self._journal is not None:
+            self.sync()
+            self._journal.close()
+            self._journal = None

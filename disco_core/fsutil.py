@@ -1,0 +1,88 @@
+"""Atomic writes and safe paths (DESIGN.md, "Files")."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str | Path, obj) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+def atomic_save_npy(path: str | Path, arr: np.ndarray) -> None:
+    """``np.save`` through a temp file + rename (never pickles: object arrays are refused)."""
+    arr = np.asarray(arr)
+    if arr.dtype == object:
+        raise InputError("refusing to save an object array", str(path))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.save(f, arr, allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_npy(path: str | Path, mmap: bool = False) -> np.ndarray:
+    """Load a ``.npy`` without pickles; optionally memory-mapped read-only."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("array file not found", str(path))
+    try:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except ValueError as exc:
+        raise InputError(f"cannot read array: {exc}", str(path)) from exc
+
+
+def read_json(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", str(path))
+    try:
+        obj = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not valid JSON: {exc}", str(path)) from exc
+    if not isinstance(obj, dict):
+        raise InputError("expected a JSON object at the top level", str(path))
+    return obj
+
+
+def safe_join(root: str | Path, rel: str, where: str = "") -> Path:
+    """``root / rel`` that refuses absolute paths and ``..`` escapes (manifests cannot leave their folder)."""
+    root = Path(root).resolve()
+    if not isinstance(rel, str) or not rel or os.path.isabs(rel):
+        raise InputError(f"path {rel!r} must be relative to its folder", where or str(root))
+    p = (root / rel).resolve()
+    if p != root and root not in p.parents:
+        raise InputError(f"path {rel!r} escapes its folder {root}", where or str(root),
+                         "keep every file inside the dataset or bundle folder")
+    return p

@@ -1,0 +1,1 @@
+"""Geometry: meshes, adjacency and edge lengths, ray casting, coordinate frames."""

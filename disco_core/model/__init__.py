@@ -1,0 +1,1 @@
+"""The model bundle ``NAME.disco/`` (DESIGN.md, "Formats")."""

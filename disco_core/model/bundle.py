@@ -1,0 +1,128 @@
+"""The model bundle ``NAME.disco/`` — what processing produces and relighting consumes.
+
+Layout (schema in ``docs/formats.md``)::
+
+    NAME.disco/
+      model.json        schema version, units, eta, provenance, statistics, file table
+      mesh.ply          the object in mm (turntable frame)
+      F.npy             (N, N, 3) float32 or float16, memory-mappable. F[r, k, c] = R_d from vertex k
+                        (light in) to vertex r (light out), channel c, mm^-2 (paper §6: the global term)
+      observed.npy      (N, N) bool — entry measured (before hole filling)
+      lit.npy           (N,) bool — column k had laser light on its triangle fan
+      confidence.npy    (N,) float32 — summed confidence of the measurements per vertex (row)
+      diagnostics/columns_before.npy, columns_index.npy — a few columns before filling (Figure 4)
+
+``F`` is written last-but-one and ``model.json`` last, both atomically: a bundle with a
+``model.json`` is complete.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import SchemaError
+from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json, safe_join
+from ..geometry.mesh import Mesh, load_mesh
+
+FORMAT = "disco-model"
+SCHEMA_VERSION = 1
+F_DTYPES = {"float32": np.float32, "float16": np.float16}
+#: float16 cannot hold values below this (subnormal limit) or above 65504; F is stored scaled
+F16_MAX = 65504.0
+
+
+@dataclass
+class Model:
+    """In-memory (or memory-mapped) model. ``F (N, N, 3)``; ``F_scale`` multiplies stored F."""
+
+    mesh: Mesh
+    F: np.ndarray
+    observed: np.ndarray
+    lit: np.ndarray
+    confidence: np.ndarray
+    eta: float
+    F_scale: float = 1.0
+    meta: dict = field(default_factory=dict)
+    diagnostics: dict = field(default_factory=dict)
+
+    def F_column(self, k: int) -> np.ndarray:
+        """(N, 3) float32 column k in mm^-2."""
+        return np.asarray(self.F[:, k, :], dtype=np.float32) * np.float32(self.F_scale)
+
+
+def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Path:
+    """Write ``model`` as a bundle folder; returns the path. ``f_dtype``: ``float32`` or ``float16``.
+
+    float16 storage rescales F so its peak maps to a quarter of the half range (the scale is in
+    ``model.json``) and flushes values under the half subnormal limit to zero — the loss is the price
+    of half the size, measured in ``disco bench``.
+    """
+    path = Path(path)
+    if f_dtype not in F_DTYPES:
+        raise SchemaError(f"unknown F dtype {f_dtype!r}", str(path), f"use one of {sorted(F_DTYPES)}")
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "diagnostics").mkdir(exist_ok=True)
+    model.mesh.trimesh.export(path / "mesh.ply")
+    F = np.asarray(model.F, dtype=np.float64) * model.F_scale
+    scale = 1.0
+    if f_dtype == "float16":
+        peak = float(F.max(initial=0.0))
+        scale = peak / (F16_MAX / 4) if peak > 0 else 1.0
+    atomic_save_npy(path / "observed.npy", np.asarray(model.observed, bool))
+    atomic_save_npy(path / "lit.npy", np.asarray(model.lit, bool))
+    atomic_save_npy(path / "confidence.npy", np.asarray(model.confidence, np.float32))
+    for k, v in model.diagnostics.items():
+        atomic_save_npy(path / "diagnostics" / f"{k}.npy", np.asarray(v))
+    atomic_save_npy(path / "F.npy", (F / scale).astype(F_DTYPES[f_dtype]))
+    meta = dict(model.meta)
+    meta.update({
+        "format": FORMAT, "schema_version": SCHEMA_VERSION, "units": "mm", "eta": model.eta,
+        "n_vertices": model.mesh.n_vertices,
+        "F": {"file": "F.npy", "dtype": f_dtype, "scale": scale, "shape": list(np.shape(model.F)),
+              "layout": "F[r, k, c]: vertex k (in) -> vertex r (out), channel RGB, mm^-2"},
+        "files": {"mesh": "mesh.ply", "observed": "observed.npy", "lit": "lit.npy",
+                  "confidence": "confidence.npy",
+                  "diagnostics": sorted(f"diagnostics/{k}.npy" for k in model.diagnostics)},
+        "disco_version": __version__,
+        "created": meta.get("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")),
+    })
+    atomic_write_json(path / "model.json", meta)
+    return path
+
+
+def load_bundle(path: str | Path, mmap: bool = True) -> Model:
+    """Load and validate a bundle; ``F`` is memory-mapped read-only unless ``mmap=False``."""
+    path = Path(path)
+    where = str(path / "model.json")
+    meta = read_json(path / "model.json")
+    if meta.get("format") != FORMAT:
+        raise SchemaError(f"format is {meta.get('format')!r}, expected {FORMAT!r}", where)
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise SchemaError(f"unknown schema_version {meta.get('schema_version')!r} (this disco reads "
+                          f"{SCHEMA_VERSION})", where, "upgrade disco or re-run `disco process`")
+    try:
+        files, fmeta = meta["files"], meta["F"]
+    except KeyError as exc:
+        raise SchemaError(f"missing field {exc}", where) from exc
+    mesh = load_mesh(safe_join(path, files["mesh"], where), unit="mm")
+    n = mesh.n_vertices
+    F = load_npy(safe_join(path, fmeta["file"], where), mmap=mmap)
+    if F.shape != (n, n, 3):
+        raise SchemaError(f"F has shape {F.shape}, expected ({n}, {n}, 3) for a mesh of {n} vertices", where)
+    if F.dtype not in (np.float32, np.float16):
+        raise SchemaError(f"F has dtype {F.dtype}, expected float32 or float16", where)
+    observed = load_npy(safe_join(path, files["observed"], where))
+    lit = load_npy(safe_join(path, files["lit"], where))
+    conf = load_npy(safe_join(path, files["confidence"], where))
+    if observed.shape != (n, n) or lit.shape != (n,) or conf.shape != (n,):
+        raise SchemaError("mask shapes do not match the mesh", where)
+    diags = {}
+    for rel in files.get("diagnostics", []):
+        p = safe_join(path, rel, where)
+        if p.is_file():
+            diags[p.stem] = load_npy(p)
+    return Model(mesh, F, observed, lit, conf, float(meta["eta"]), float(fmeta.get("scale", 1.0)), meta, diags)

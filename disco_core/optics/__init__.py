@@ -1,0 +1,1 @@
+"""Optics: Fresnel transmittance, the dipole diffusion model with published materials, colour spaces."""

@@ -1,0 +1,318 @@
+"""The scene file (TOML) of the virtual rig: mesh, material field, rig, effects, evaluation set.
+
+Schema (``docs/scene.md`` documents every key; :func:`load_scene` validates and raises
+``SchemaError`` naming the file and the key)::
+
+    schema_version = 1
+    name = "cow"
+    notes = "..."                       # e.g. why the demo grid is coarser than a real rig's
+
+    [mesh]       path (relative to the scene file, or "package:spot.ply"), unit, up, target_size_mm, center
+    [material]   base = "marble" | {sigma_s_prime=[..], sigma_a=[..]}, eta
+    [[material.veins]]   material, direction, period_mm, width_mm, warp_mm, warp_direction, warp_period_mm
+    [[material.patches]] center, radius_mm, transmission=[r,g,b], edge_mm
+    [[material.cracks]]  point, normal, radius_mm, transmission
+    [rig]        turntable_deg = [...], frame_storage = "half", frame_compression = "rle"
+    [rig.camera] width, height, fov_x_deg
+    [[rig.cameras]]  position (lab frame, mm), target
+    [rig.projector]  position, target, grid_step_mm (spot spacing on the object), beam_radius_mm
+    [rig.lasers]     power_mw = [10, 10, 10], wavelength_nm = [635, 532, 476]
+    [rig.camera_model] full_scale (radiance at clipping), dynamic_range_db = 120, read_noise (fraction of
+                       the 120 dB floor), photons_at_full_scale
+    [rig.drift]      amplitude (relative), period_s
+    effects = ["fresnel", "beam_footprint", ...]   # only these are simulated
+    [[evaluate.lights]]  name, type = point|spot|directional, position/direction, target, power/irradiance,
+                         color, cone_deg, blend
+    [evaluate.camera]    position, target, width, height, fov_x_deg
+
+All positions are millimetres. The lab frame coincides with the world (turntable) frame at
+turntable angle 0.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ..constants import ETA_DEFAULT, LASER_WAVELENGTHS_NM
+from ..errors import SchemaError
+from ..geometry.mesh import Mesh, load_mesh
+from ..optics.dipole import JENSEN_2001, Material
+from .material_field import Crack, MaterialField, Patch, Veins
+
+SCHEMA_VERSION = 1
+#: every effect the virtual rig knows; a scene lists the ones to simulate
+KNOWN_EFFECTS = ("fresnel", "beam_footprint", "specular", "shot_noise", "read_noise", "dynamic_range",
+                 "laser_drift", "interreflection")
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    position: np.ndarray  # (3,) lab mm
+    target: np.ndarray  # (3,)
+    width: int
+    height: int
+    fov_x_deg: float
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """The HDR camera: radiance ``full_scale`` clips; ``dynamic_range_db`` below it is the floor."""
+
+    full_scale: float = 20.0
+    dynamic_range_db: float = 120.0
+    read_noise: float = 1.0  # standard deviation in units of the floor
+    photons_at_full_scale: float = 1e7
+    value_at_full_scale: float = 1000.0  # stored frame value of a clipped pixel
+
+    @property
+    def floor(self) -> float:
+        """Radiance of the smallest resolved step."""
+        return self.full_scale * 10.0 ** (-self.dynamic_range_db / 20.0)
+
+    @property
+    def value_per_radiance(self) -> float:
+        return self.value_at_full_scale / self.full_scale
+
+
+@dataclass(frozen=True)
+class LightSpec:
+    """A light for relighting. ``type`` is ``point``, ``spot`` or ``directional``.
+
+    point/spot: ``position`` (mm), ``intensity`` (mW/sr per channel); spot adds ``target``,
+    ``cone_deg`` (half angle) and ``blend`` (fraction of the cone that is soft). directional:
+    ``direction`` (unit, pointing *from* the light), ``irradiance`` (mW/mm^2 per channel).
+    """
+
+    name: str
+    type: str
+    color: np.ndarray  # (3,) intensity or irradiance per channel
+    position: np.ndarray | None = None
+    target: np.ndarray | None = None
+    direction: np.ndarray | None = None
+    cone_deg: float = 30.0
+    blend: float = 0.1
+
+
+@dataclass
+class Scene:
+    path: Path
+    name: str
+    notes: str
+    mesh: Mesh
+    material: MaterialField
+    turntable_deg: list[float]
+    camera: CameraSpec  # intrinsics template (width, height, fov) — positions are in `cameras`
+    cameras: list[CameraSpec]
+    projector_position: np.ndarray
+    projector_target: np.ndarray
+    grid_step_mm: float
+    beam_radius_mm: float
+    laser_power_mw: np.ndarray  # (3,)
+    laser_wavelength_nm: np.ndarray  # (3,)
+    camera_model: CameraModel
+    drift_amplitude: float
+    drift_period_s: float
+    effects: tuple[str, ...]
+    eval_lights: list[LightSpec]
+    eval_camera: CameraSpec | None
+    frame_storage: str = "half"
+    frame_compression: str = "rle"
+    seed: int = 0
+    raw: dict = field(default_factory=dict)
+
+    def has(self, effect: str) -> bool:
+        return effect in self.effects
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+
+class _Reader:
+    """Typed access to a TOML table with errors that name the file and the key."""
+
+    def __init__(self, d: dict, where: str, prefix: str = ""):
+        self.d, self.where, self.prefix = d, where, prefix
+
+    def _key(self, k):
+        return f"{self.prefix}{k}"
+
+    def get(self, k, default=...):
+        if k not in self.d:
+            if default is ...:
+                raise SchemaError(f"missing key {self._key(k)!r}", self.where)
+            return default
+        return self.d[k]
+
+    def num(self, k, default=..., lo=None, hi=None) -> float:
+        v = self.get(k, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise SchemaError(f"{self._key(k)} must be a number, got {v!r}", self.where)
+        v = float(v)
+        if (lo is not None and v < lo) or (hi is not None and v > hi) or not np.isfinite(v):
+            raise SchemaError(f"{self._key(k)} = {v} outside [{lo}, {hi}]", self.where)
+        return v
+
+    def vec(self, k, n=3, default=...) -> np.ndarray:
+        v = self.get(k, default)
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.shape != (n,) or not np.all(np.isfinite(a)):
+            raise SchemaError(f"{self._key(k)} must be a list of {n} numbers, got {v!r}", self.where)
+        return a
+
+    def table(self, k, default=...) -> "_Reader":
+        v = self.get(k, {} if default is ... else default)
+        if not isinstance(v, dict):
+            raise SchemaError(f"{self._key(k)} must be a table", self.where)
+        return _Reader(v, self.where, f"{self._key(k)}.")
+
+    def tables(self, k) -> list["_Reader"]:
+        v = self.get(k, [])
+        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+            raise SchemaError(f"{self._key(k)} must be an array of tables ([[{self._key(k)}]])", self.where)
+        return [_Reader(x, self.where, f"{self._key(k)}[{i}].") for i, x in enumerate(v)]
+
+
+def _material(spec, where: str, key: str, eta: float) -> Material:
+    if isinstance(spec, str):
+        if spec.lower() not in JENSEN_2001:
+            raise SchemaError(f"{key}: unknown material {spec!r}", where, f"use one of {sorted(JENSEN_2001)}")
+        return Material.named(spec, eta)
+    if isinstance(spec, dict):
+        r = _Reader(spec, where, f"{key}.")
+        ss, sa = r.vec("sigma_s_prime"), r.vec("sigma_a")
+        if np.any(ss <= 0) or np.any(sa <= 0):
+            raise SchemaError(f"{key}: coefficients must be positive (mm^-1)", where)
+        return Material(ss, sa, eta, str(spec.get("name", "custom")))
+    raise SchemaError(f"{key} must be a material name or a table of coefficients", where)
+
+
+def _unit(v: np.ndarray, where: str, key: str) -> np.ndarray:
+    n = np.linalg.norm(v)
+    if n < 1e-12:
+        raise SchemaError(f"{key} must not be the zero vector", where)
+    return v / n
+
+
+def _camera_spec(r: _Reader, template: CameraSpec | None = None) -> CameraSpec:
+    w = int(r.num("width", template.width if template else ..., lo=8, hi=16384))
+    h = int(r.num("height", template.height if template else ..., lo=8, hi=16384))
+    fov = r.num("fov_x_deg", template.fov_x_deg if template else ..., lo=1, hi=170)
+    pos = r.vec("position", default=np.zeros(3) if template is None else ...) if "position" in r.d else np.zeros(3)
+    tgt = r.vec("target") if "target" in r.d else np.zeros(3)
+    return CameraSpec(pos, tgt, w, h, fov)
+
+
+def _light(r: _Reader) -> LightSpec:
+    name = str(r.get("name"))
+    typ = str(r.get("type"))
+    if typ not in ("point", "spot", "directional"):
+        raise SchemaError(f"{r.prefix}type {typ!r} unknown", r.where, "use point, spot or directional")
+    if typ == "directional":
+        return LightSpec(name, typ, r.vec("irradiance", default=[1.0, 1.0, 1.0]),
+                         direction=_unit(r.vec("direction"), r.where, r.prefix + "direction"))
+    pos = r.vec("position")
+    tgt = r.vec("target") if typ == "spot" else None
+    return LightSpec(name, typ, r.vec("intensity", default=[1.0, 1.0, 1.0]), position=pos, target=tgt,
+                     cone_deg=r.num("cone_deg", 30.0, lo=0.1, hi=89.9), blend=r.num("blend", 0.1, lo=0, hi=1))
+
+
+def parse_light_table(d: dict, where: str) -> LightSpec:
+    """One light from a TOML table (also used by light files for ``disco render``)."""
+    return _light(_Reader(d, where))
+
+
+def _resolve_mesh_path(p: str, scene_dir: Path, where: str) -> Path:
+    if p.startswith("package:"):
+        return Path(str(resources.files("disco_core.data").joinpath(p.split(":", 1)[1])))
+    q = Path(p)
+    return q if q.is_absolute() else (scene_dir / q)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Parse and validate a scene TOML file."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise SchemaError("scene file not found", where)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SchemaError(f"not valid TOML: {exc}", where) from exc
+    top = _Reader(raw, where)
+    if top.get("schema_version") != SCHEMA_VERSION:
+        raise SchemaError(f"unknown schema_version {raw.get('schema_version')!r} (this disco reads "
+                          f"{SCHEMA_VERSION})", where)
+    m = top.table("mesh")
+    mesh = load_mesh(_resolve_mesh_path(str(m.get("path")), path.parent, where), unit=str(m.get("unit", "mm")),
+                     scale=m.num("scale", 1.0, lo=1e-9), up=str(m.get("up", "z")),
+                     center=bool(m.get("center", False)),
+                     target_size_mm=m.num("target_size_mm") if "target_size_mm" in m.d else None)
+    mat = top.table("material")
+    eta = mat.num("eta", ETA_DEFAULT, lo=1.0, hi=3.0)
+    base = _material(mat.get("base"), where, "material.base", eta)
+    veins = tuple(Veins(_material(v.get("material"), where, v.prefix + "material", eta),
+                        _unit(v.vec("direction"), where, v.prefix + "direction"),
+                        v.num("period_mm", 18.0, lo=0.1), v.num("width_mm", 2.5, lo=0.01),
+                        v.num("warp_mm", 0.0, lo=0), _unit(v.vec("warp_direction", default=[0, 0, 1.0]), where, "warp"),
+                        v.num("warp_period_mm", 25.0, lo=0.1), v.num("strength", 1.0, lo=0, hi=1))
+                  for v in mat.tables("veins"))
+    patches = tuple(Patch(p.vec("center"), p.num("radius_mm", lo=0), np.clip(p.vec("transmission"), 1e-4, 1.0),
+                          p.num("edge_mm", 1.0, lo=0)) for p in mat.tables("patches"))
+    cracks = tuple(Crack(c.vec("point"), _unit(c.vec("normal"), where, c.prefix + "normal"), c.num("radius_mm", lo=0),
+                         c.num("transmission", 0.03, lo=0, hi=1)) for c in mat.tables("cracks"))
+    field_ = MaterialField(base, veins, patches, cracks, eta)
+
+    rig = top.table("rig")
+    cam_t = _camera_spec(rig.table("camera"))
+    cams = [_camera_spec(c, cam_t) for c in rig.tables("cameras")]
+    if not cams:
+        raise SchemaError("rig.cameras is empty", where, "add at least one [[rig.cameras]] with position and target")
+    tt = rig.get("turntable_deg", [0.0])
+    if not isinstance(tt, list) or not tt or not all(isinstance(a, (int, float)) for a in tt):
+        raise SchemaError("rig.turntable_deg must be a non-empty list of angles", where)
+    pr = rig.table("projector")
+    lz = rig.table("lasers")
+    cm = rig.table("camera_model")
+    camera_model = CameraModel(cm.num("full_scale", 20.0, lo=1e-12), cm.num("dynamic_range_db", 120.0, lo=20, hi=200),
+                               cm.num("read_noise", 1.0, lo=0), cm.num("photons_at_full_scale", 1e7, lo=1))
+    dr = rig.table("drift")
+    effects = top.get("effects", [])
+    if not isinstance(effects, list):
+        raise SchemaError("effects must be a list of names", where)
+    unknown = [e for e in effects if e not in KNOWN_EFFECTS]
+    if unknown:
+        raise SchemaError(f"unknown effects {unknown}", where, f"known effects: {list(KNOWN_EFFECTS)}")
+    storage = str(rig.get("frame_storage", "half"))
+    comp = str(rig.get("frame_compression", "rle"))
+    if storage not in ("half", "float"):
+        raise SchemaError(f"rig.frame_storage {storage!r}", where, "use 'half' or 'float'")
+    if comp not in ("none", "rle", "zips", "zip", "piz"):
+        raise SchemaError(f"rig.frame_compression {comp!r}", where, "use none, rle, zips, zip or piz")
+    ev = top.table("evaluate")
+    lights = [_light(l) for l in ev.tables("lights")]
+    names = [l.name for l in lights]
+    if len(set(names)) != len(names):
+        raise SchemaError(f"evaluate.lights names repeat: {names}", where)
+    eval_cam = _camera_spec(ev.table("camera")) if "camera" in ev.d else None
+    return Scene(
+        path=path, name=str(top.get("name", path.stem)), notes=str(top.get("notes", "")), mesh=mesh,
+        material=field_, turntable_deg=[float(a) for a in tt], camera=cam_t, cameras=cams,
+        projector_position=pr.vec("position"), projector_target=pr.vec("target", default=[0, 0, 0.0]),
+        grid_step_mm=pr.num("grid_step_mm", 1.0, lo=0.05), beam_radius_mm=pr.num("beam_radius_mm", 1.0, lo=0),
+        laser_power_mw=lz.vec("power_mw", default=[10.0, 10.0, 10.0]),
+        laser_wavelength_nm=lz.vec("wavelength_nm", default=list(LASER_WAVELENGTHS_NM)),
+        camera_model=camera_model, drift_amplitude=dr.num("amplitude", 0.0, lo=0, hi=0.9),
+        drift_period_s=dr.num("period_s", 600.0, lo=1e-3), effects=tuple(effects), eval_lights=lights,
+        eval_camera=eval_cam, frame_storage=storage, frame_compression=comp,
+        seed=int(top.num("seed", 0)), raw=raw)
+
+
+def default_scene_path() -> Path:
+    """The demo scene shipped in the package (the "spot" cow)."""
+    return Path(str(resources.files("disco_core.data").joinpath("demo_scene.toml")))
