@@ -1,0 +1,181 @@
+"""The ``disco`` command line: one subcommand per pipeline arrow (DESIGN.md).
+
+    disco simulate scene.toml --out capture/
+    disco process capture/ --out cow.disco
+    disco render cow.disco --light spot.toml --camera view.toml --out relit.exr
+    disco evaluate cow.disco --scene scene.toml --out eval/
+    disco demo --out DIR
+    disco validate PATH
+    disco bench {resampling,holefill,exr}
+
+Errors from ``disco_core`` (``DiscoError``) print one line naming what, where and the fix, and exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import DiscoError
+
+
+class _Progress:
+    """tqdm progress bars keyed by stage name; silent when stderr is not a terminal and quiet is set."""
+
+    def __init__(self, quiet: bool = False):
+        self.quiet = quiet
+        self.bars = {}
+
+    def __call__(self, stage: str, i: int, n: int) -> None:
+        if self.quiet:
+            return
+        from tqdm import tqdm
+
+        bar = self.bars.get(stage)
+        if bar is None:
+            bar = self.bars[stage] = tqdm(total=n, desc=stage, unit="it", leave=False, file=sys.stderr)
+        bar.total = n
+        bar.n = i
+        bar.refresh()
+        if i >= n:
+            bar.close()
+            self.bars.pop(stage, None)
+
+
+def _cmd_simulate(a) -> int:
+    from .simulate.rig import simulate_capture
+    from .simulate.scene import load_scene
+
+    scene = load_scene(a.scene)
+    prog = _Progress(a.quiet)
+    stats = simulate_capture(scene, Path(a.out), Path(a.truth) if a.truth else None,
+                             progress=lambda i, n: prog("simulate", i, n))
+    print(json.dumps(stats, indent=2, default=str))
+    return 0
+
+
+def _cmd_process(a) -> int:
+    from .process.pipeline import ProcessOptions, process_capture
+
+    opts = ProcessOptions(f_dtype=a.f_dtype, resume=not a.no_resume)
+    opts.fill.solver = a.solver
+    opts.fill.psi = a.psi
+    if a.iterations is not None:
+        opts.fill.iterations = a.iterations
+    opts.resample.hit_source = a.hit_source
+    stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
+    print(json.dumps(stats["stages"], indent=2))
+    return 0
+
+
+def _cmd_render(a) -> int:
+    from .render.render_cli import render_bundle
+
+    render_bundle(a.bundle, [Path(p) for p in a.light], Path(a.camera), Path(a.out), terms=a.terms)
+    return 0
+
+
+def _cmd_evaluate(a) -> int:
+    from .render.evaluate import evaluate
+    from .simulate.scene import load_scene
+
+    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out))
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def _cmd_demo(a) -> int:
+    from .report.demo import run_demo
+
+    report = run_demo(Path(a.out), scene_path=Path(a.scene) if a.scene else None, progress=_Progress(a.quiet))
+    keys = [k for k in report if k.startswith(("F.", "relight.")) and k.endswith(("fraction", "rel_rmse", "filled"))]
+    for k in sorted(keys):
+        print(f"{k:40s} {report[k]:.4g}")
+    print(f"{'stages.total':40s} {report['stages']['total']:.1f} s")
+    print(f"report: {Path(a.out) / 'report.md'}")
+    return 0
+
+
+def _cmd_validate(a) -> int:
+    from .validate import validate_path
+
+    print(validate_path(Path(a.path)))
+    return 0
+
+
+def _cmd_bench(a) -> int:
+    from .report.bench import run_bench
+
+    print(run_bench(a.what, Path(a.out)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="disco", description="DISCO: acquire, process and relight translucent objects")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("simulate", help="virtual rig acquisition: scene.toml -> capture dataset")
+    s.add_argument("scene")
+    s.add_argument("--out", required=True)
+    s.add_argument("--truth", help="ground-truth folder (default: OUT.truth, never read by `disco process`)")
+    s.set_defaults(func=_cmd_simulate)
+
+    s = sub.add_parser("process", help="capture dataset -> model bundle (global term)")
+    s.add_argument("capture")
+    s.add_argument("--out", required=True)
+    s.add_argument("--solver", choices=["direct", "explicit"], default="direct",
+                   help="hole filling: sparse solve of the steady state (default) or the paper's iteration")
+    s.add_argument("--psi", choices=["least_squares", "median"], default="least_squares")
+    s.add_argument("--iterations", type=int, help="iterations of the explicit solver")
+    s.add_argument("--hit-source", choices=["peak", "projector"], default="peak",
+                   help="hit point from the camera's sub-pixel peak (paper) or from the projector ray")
+    s.add_argument("--f-dtype", choices=["float32", "float16"], default="float32")
+    s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
+    s.set_defaults(func=_cmd_process)
+
+    s = sub.add_parser("render", help="relight a model bundle from a camera")
+    s.add_argument("bundle")
+    s.add_argument("--light", action="append", required=True, help="light TOML file (repeatable)")
+    s.add_argument("--camera", required=True, help="camera TOML file")
+    s.add_argument("--out", required=True, help="output EXR (a PNG preview is written beside it)")
+    s.add_argument("--terms", default="global", help="terms to render (this version: global)")
+    s.set_defaults(func=_cmd_render)
+
+    s = sub.add_parser("evaluate", help="relight model and ground truth under held-out lights and camera")
+    s.add_argument("bundle")
+    s.add_argument("--scene", required=True)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=_cmd_evaluate)
+
+    s = sub.add_parser("demo", help="simulate -> process -> evaluate on the shipped scene; writes a report")
+    s.add_argument("--out", default="demo_out")
+    s.add_argument("--scene", help="another scene file (default: the shipped cow)")
+    s.set_defaults(func=_cmd_demo)
+
+    s = sub.add_parser("validate", help="validate a scene, capture folder or model bundle")
+    s.add_argument("path")
+    s.set_defaults(func=_cmd_validate)
+
+    s = sub.add_parser("bench", help="benchmarks that print tables")
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "all"])
+    s.add_argument("--out", default="bench_out")
+    s.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except DiscoError as exc:
+        print(f"disco {args.cmd}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"disco {args.cmd}: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

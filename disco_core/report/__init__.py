@@ -1,0 +1,1 @@
+"""Reports: the demo report, benchmark tables and figures."""

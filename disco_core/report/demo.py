@@ -1,0 +1,75 @@
+"""``disco demo``: simulate -> process -> evaluate on the shipped scene, then a report.
+
+Writes ``DIR/capture/`` (+ ``DIR/capture.truth/``), ``DIR/<name>.disco/``, ``DIR/eval/`` and
+``DIR/report.json`` / ``DIR/report.md``. ``report.json`` holds ``stages`` (seconds per stage), the
+``F.*`` scores against ground truth and ``relight.<light>.*`` for every held-out light.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+from ..fsutil import atomic_write_bytes, atomic_write_json
+
+
+def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str, int, int], None] | None = None,
+             keep_capture: bool = True) -> dict:
+    from ..process.pipeline import process_capture
+    from ..render.evaluate import evaluate
+    from ..simulate.rig import simulate_capture
+    from ..simulate.scene import default_scene_path, load_scene
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene_path = Path(scene_path) if scene_path else default_scene_path()
+    scene = load_scene(scene_path)
+    capture = out / "capture"
+    bundle = out / f"{scene.name}.disco"
+    for p in (capture, Path(str(capture) + ".truth"), bundle):
+        shutil.rmtree(p, ignore_errors=True)
+
+    stages: dict[str, float] = {}
+    t0 = time.perf_counter()
+    t = time.perf_counter()
+    sim = simulate_capture(scene, capture, progress=(lambda i, n: progress("simulate", i, n)) if progress else None)
+    stages["simulate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    proc = process_capture(capture, bundle, progress=progress)
+    stages["process"] = time.perf_counter() - t
+    t = time.perf_counter()
+    metrics = evaluate(bundle, scene, out / "eval")
+    stages["evaluate"] = time.perf_counter() - t
+    stages["total"] = time.perf_counter() - t0
+
+    report = {
+        "scene": scene.name,
+        "stages": stages,
+        "process_stages": proc.get("stages", {}),
+        "simulate": sim,
+        **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))},
+    }
+    atomic_write_json(out / "report.json", report)
+    atomic_write_bytes(out / "report.md", _markdown(report, scene, metrics).encode())
+    return report
+
+
+def _markdown(report: dict, scene, metrics: dict) -> str:
+    lines = [f"# disco demo — scene `{report['scene']}`", "", scene.notes.strip(), "",
+             "## Stages (seconds)", "", "| stage | s |", "|---|---|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in report["stages"].items()]
+    lines += ["", "## Global term against ground truth", "", "| metric | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.4g} |" for k, v in sorted(report.items()) if k.startswith("F.") and isinstance(v, float)]
+    lines += ["", "## Relighting under held-out lights and camera", "",
+              "| light | rel. RMSE | PSNR (dB) |", "|---|---|---|"]
+    for l in scene.eval_lights:
+        r = report.get(f"relight.{l.name}.rel_rmse")
+        p = report.get(f"relight.{l.name}.psnr_db")
+        if r is not None:
+            lines.append(f"| {l.name} | {r:.4f} | {p:.1f} |")
+    figs = sorted((Path(metrics.get("figures_dir", "eval"))).glob("*.png")) if "figures_dir" in metrics else []
+    if figs:
+        lines += ["", "## Figures", ""]
+        lines += [f"![{f.stem}](eval/{f.name})" for f in figs]
+    return "\n".join(lines) + "\n"

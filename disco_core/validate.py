@@ -1,0 +1,37 @@
+"""``disco validate PATH``: check a scene file, a capture folder or a model bundle and say what it is."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .errors import InputError
+
+
+def validate_path(path: Path) -> str:
+    """Validate and return a one-paragraph summary; raises a ``DiscoError`` on the first problem."""
+    path = Path(path)
+    if path.is_file() and path.suffix == ".toml":
+        from .simulate.scene import load_scene
+
+        s = load_scene(path)
+        return (f"scene {s.name!r}: mesh {s.mesh.n_vertices} vertices, {len(s.cameras)} cameras x "
+                f"{len(s.turntable_deg)} turntable angles, effects {list(s.effects)}, "
+                f"{len(s.eval_lights)} evaluation lights")
+    if (path / "manifest.json").is_file():
+        from .capture.dataset import CaptureDataset
+
+        ds = CaptureDataset(path)
+        ds.verify()
+        n = sum(len(v.lasers) for v in ds.views) * len(ds.manifest.colors)
+        return f"capture {path}: {len(ds.views)} views, {n} frames, all present with matching checksums"
+    if (path / "model.json").is_file():
+        import numpy as np
+
+        from .model.bundle import load_bundle
+
+        m = load_bundle(path)
+        F = np.asarray(m.F[:: max(1, m.mesh.n_vertices // 64)])
+        if not np.all(np.isfinite(F)):
+            raise InputError("F holds NaN or Inf", str(path))
+        return (f"model {path}: {m.mesh.n_vertices} vertices, F {m.meta['F']['dtype']}, "
+                f"observed {float(np.mean(m.observed)):.1%}, lit {float(np.mean(m.lit)):.1%}")
+    raise InputError("not a scene (.toml), capture folder (manifest.json) or model bundle (model.json)", str(path))
