@@ -59,7 +59,7 @@ def read_exr(path: str | Path, expect_shape: tuple[int, int] | None = None,
     if not path.is_file():
         raise FrameError("frame file is missing", str(path), "re-capture it or resume the acquisition")
     try:
-        with OpenEXR.File(str(path)) as f:
+        with OpenEXR.File(str(path), separate_channels=True) as f:  # never group R,G,B into "RGB"
             chans = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
     except Exception as exc:  # OpenEXR raises RuntimeError/OSError variants on truncation
         raise FrameError(f"cannot decode EXR (truncated or not an EXR): {exc}", str(path),

@@ -199,12 +199,15 @@ def _unit(v: np.ndarray, where: str, key: str) -> np.ndarray:
     return v / n
 
 
-def _camera_spec(r: _Reader, template: CameraSpec | None = None) -> CameraSpec:
+def _camera_spec(r: _Reader, template: CameraSpec | None = None, posed: bool = True) -> CameraSpec:
+    """A camera table; ``posed`` cameras need a ``position`` (the ``[rig.camera]`` template has none)."""
     w = int(r.num("width", template.width if template else ..., lo=8, hi=16384))
     h = int(r.num("height", template.height if template else ..., lo=8, hi=16384))
     fov = r.num("fov_x_deg", template.fov_x_deg if template else ..., lo=1, hi=170)
-    pos = r.vec("position", default=np.zeros(3) if template is None else ...) if "position" in r.d else np.zeros(3)
+    pos = r.vec("position") if posed else np.zeros(3)
     tgt = r.vec("target") if "target" in r.d else np.zeros(3)
+    if posed and np.linalg.norm(pos - tgt) < 1e-9:
+        raise SchemaError(f"{r.prefix}position and target coincide", r.where, "the camera must look somewhere")
     return CameraSpec(pos, tgt, w, h, fov)
 
 
@@ -269,14 +272,17 @@ def load_scene(path: str | Path) -> Scene:
     field_ = MaterialField(base, veins, patches, cracks, eta)
 
     rig = top.table("rig")
-    cam_t = _camera_spec(rig.table("camera"))
+    cam_t = _camera_spec(rig.table("camera"), posed=False)
     cams = [_camera_spec(c, cam_t) for c in rig.tables("cameras")]
     if not cams:
         raise SchemaError("rig.cameras is empty", where, "add at least one [[rig.cameras]] with position and target")
     tt = rig.get("turntable_deg", [0.0])
-    if not isinstance(tt, list) or not tt or not all(isinstance(a, (int, float)) for a in tt):
+    if (not isinstance(tt, list) or not tt
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) for a in tt)):
         raise SchemaError("rig.turntable_deg must be a non-empty list of angles", where)
     pr = rig.table("projector")
+    if np.linalg.norm(pr.vec("position") - pr.vec("target", default=[0, 0, 0.0])) < 1e-9:
+        raise SchemaError("rig.projector position and target coincide", where, "aim the projector at the object")
     lz = rig.table("lasers")
     cm = rig.table("camera_model")
     camera_model = CameraModel(cm.num("full_scale", 20.0, lo=1e-12), cm.num("dynamic_range_db", 120.0, lo=20, hi=200),
@@ -285,7 +291,7 @@ def load_scene(path: str | Path) -> Scene:
     effects = top.get("effects", [])
     if not isinstance(effects, list):
         raise SchemaError("effects must be a list of names", where)
-    unknown = [e for e in effects if e not in KNOWN_EFFECTS]
+    unknown = [e for e in effects if not isinstance(e, str) or e not in KNOWN_EFFECTS]
     if unknown:
         raise SchemaError(f"unknown effects {unknown}", where, f"known effects: {list(KNOWN_EFFECTS)}")
     storage = str(rig.get("frame_storage", "half"))
@@ -310,7 +316,7 @@ def load_scene(path: str | Path) -> Scene:
         camera_model=camera_model, drift_amplitude=dr.num("amplitude", 0.0, lo=0, hi=0.9),
         drift_period_s=dr.num("period_s", 600.0, lo=1e-3), effects=tuple(effects), eval_lights=lights,
         eval_camera=eval_cam, frame_storage=storage, frame_compression=comp,
-        seed=int(top.num("seed", 0)), raw=raw)
+        seed=int(top.num("seed", 0, lo=0, hi=2**63 - 1)), raw=raw)
 
 
 def default_scene_path() -> Path:

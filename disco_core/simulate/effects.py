@@ -1,0 +1,267 @@
+"""The effects of the virtual rig (issue #2; paper §3.2, §4.1, §4.2): only listed effects are computed.
+
+Each effect is a small pure function (or, for interreflection, a once-per-scene precomputation) that the
+driver :mod:`disco_core.simulate.rig` calls only when the scene lists the effect; an unlisted effect costs
+nothing and consumes no random numbers.
+
+- ``fresnel``: :func:`transmittance` — exact unpolarised Fresnel transmittance in and out (η from the
+  material); otherwise 1.
+- ``beam_footprint``: :func:`beam_subrays` — the Gaussian beam (§4.1: "about 2 mm") as a 7-point cubature
+  of the 2D Gaussian (Stroud's degree-5 rule: the centre with weight 1/2 and six rays on the 1/e² radius
+  with 1/12 each), realised as small angular offsets of the projector ray, so that each sub-ray hits the
+  real surface (foreshortening, partial misses at silhouettes). Without it: a single ray.
+- ``specular``: :func:`specular_glints` — the laser's surface reflection. Power ``P F_r(θ_i)`` goes into a
+  Gaussian lobe of width ``SPECULAR_LOBE_RAD`` around the mirror direction (a slightly rough surface);
+  the camera sees the intensity in its direction as a point source at the hit point, blurred to a
+  Gaussian of ``GLINT_SIGMA_PX`` pixels. The lobe is taken about the smooth (interpolated vertex) normal,
+  the surface the mesh approximates, so glints do not jump from facet to facet. With the demo rig an
+  aligned glint is about as bright as the subsurface peak (a few percent of the lasers glint per view).
+- ``shot_noise``, ``read_noise``, ``dynamic_range``: :func:`apply_camera` — Poisson photon noise
+  (``photons_at_full_scale`` photons at full scale), Gaussian read noise of ``read_noise * floor``, and the
+  LARS III response (§4.2): clipping at full scale and a floating quantiser. The LARS pixel picks an
+  exposure time among powers of two and digitises the charge; we model that as a float with
+  ``LARS_MANTISSA_BITS`` (10) bits of mantissa whose smallest step is the 120 dB floor: uniform steps of
+  ``floor`` up to ``2^10 floor``, relative steps of ``2^-10`` above (the "denormal" range is the longest
+  exposure). Negative readings clip to 0.
+- ``laser_drift``: :func:`drift_factor` — ``P(t) = P (1 + a sin(2π t / T + φ_c))`` with a different,
+  seeded phase per laser.
+- ``interreflection``: :class:`Interreflection` — one bounce, see its docstring for the approximation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..constants import (GLINT_SIGMA_PX, INTERREFLECTION_SAMPLES, LARS_MANTISSA_BITS, SPECULAR_LOBE_RAD,
+                         VISIBILITY_TOL_MM)
+from ..geometry.frames import Camera
+from ..geometry.mesh import Mesh
+from ..geometry.raycast import first_hits, visible_from
+from ..optics.fresnel import fresnel_reflectance, fresnel_transmittance
+from .lit_image import rd_weighted_sum
+from .scene import CameraModel
+
+#: Stroud's 7-point degree-5 cubature of the 2D Gaussian: (radius / (1/e^2 radius), angle, weight)
+_BEAM_RULE = [(0.0, 0.0, 0.5)] + [(1.0, j * np.pi / 3.0, 1.0 / 12.0) for j in range(6)]
+#: lobe values below this are no glint (no cost, exact zero)
+_LOBE_CUTOFF = 1e-6
+
+
+def transmittance(cos_theta, eta: float, enabled: bool) -> np.ndarray:
+    """Fresnel transmittance ``(n,)`` for cosines ``(n,)``; ones when the ``fresnel`` effect is off."""
+    c = np.asarray(cos_theta, dtype=np.float64)
+    return fresnel_transmittance(c, eta) if enabled else np.ones(c.shape)
+
+
+def beam_subrays(directions: np.ndarray, distance_mm: np.ndarray, beam_radius_mm: float,
+                 enabled: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-rays of a Gaussian beam.
+
+    ``directions (k, 3)`` unit central rays, ``distance_mm (k,)`` distance to their hit. Returns
+    ``(sub (k, S, 3) unit directions, weights (S,) summing to 1)``; the ring rays are tilted by
+    ``atan(beam_radius / distance)`` so that they land on the 1/e² radius in the plane normal to the beam.
+    ``S = 1`` (the central ray) when disabled or the radius is 0.
+    """
+    d = np.asarray(directions, dtype=np.float64)
+    if not enabled or beam_radius_mm <= 0:
+        return d[:, None, :].copy(), np.ones(1)
+    helper = np.where(np.abs(d[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    u = np.cross(d, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(d, u)
+    tan = beam_radius_mm / np.maximum(np.asarray(distance_mm, float), 1e-6)
+    rule = np.array(_BEAM_RULE)
+    off = rule[:, 0][None, :, None] * tan[:, None, None] * (
+        np.cos(rule[:, 1])[None, :, None] * u[:, None, :] + np.sin(rule[:, 1])[None, :, None] * v[:, None, :])
+    sub = d[:, None, :] + off
+    sub /= np.linalg.norm(sub, axis=2, keepdims=True)
+    return sub, rule[:, 2].copy()
+
+
+def specular_glints(mesh: Mesh, camera: Camera, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray,
+                    weights: np.ndarray, eta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Glints of the laser's surface reflection in one view, per milliwatt of laser power.
+
+    ``points, normals, dirs (k, S, 3)`` sub-ray hits, unit normals and unit incident directions;
+    ``weights (k, S)`` sub-ray power fractions (0 for a miss). Returns sparse ``(laser (n,) int64, pixel
+    (n,) int64 row-major, radiance (n,) float64 per mW)``, to be added to the laser frames; only sub-rays
+    whose mirror lobe reaches the camera and whose hit point the camera sees are rendered.
+    """
+    k, S = weights.shape
+    p, n, d = points.reshape(-1, 3), normals.reshape(-1, 3), dirs.reshape(-1, 3)
+    w = weights.reshape(-1)
+    cos_i = -np.einsum("ij,ij->i", d, n)
+    mirror = d + 2.0 * cos_i[:, None] * n
+    to_cam = camera.center - p
+    dist = np.linalg.norm(to_cam, axis=1)
+    to_cam /= np.maximum(dist, 1e-12)[:, None]
+    ang = np.arccos(np.clip(np.einsum("ij,ij->i", mirror, to_cam), -1.0, 1.0))
+    lobe = np.exp(-0.5 * (ang / SPECULAR_LOBE_RAD) ** 2)
+    cand = np.flatnonzero((w > 0) & (cos_i > 0) & (lobe > _LOBE_CUTOFF))
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    if len(cand) == 0:
+        return empty
+    cand = cand[visible_from(mesh, p[cand], camera.center, n[cand])]
+    if len(cand) == 0:
+        return empty
+    # intensity (mW/sr per mW) of a point source; sum over pixels of L = I f^2 / dist^2 (pinhole)
+    intensity = w[cand] * fresnel_reflectance(cos_i[cand], eta) * lobe[cand] / (2.0 * np.pi * SPECULAR_LOBE_RAD**2)
+    f = camera.K[0, 0]
+    total = intensity * f * f / dist[cand] ** 2
+    uv, _ = camera.project(p[cand])
+    rad = int(np.ceil(3.0 * GLINT_SIGMA_PX))
+    oy, ox = np.mgrid[-rad:rad + 1, -rad:rad + 1]
+    cu = np.rint(uv[:, 0]).astype(np.int64)[:, None] + ox.ravel()[None, :]
+    cv = np.rint(uv[:, 1]).astype(np.int64)[:, None] + oy.ravel()[None, :]
+    g = np.exp(-0.5 * ((cu - uv[:, :1]) ** 2 + (cv - uv[:, 1:]) ** 2) / GLINT_SIGMA_PX**2)
+    g /= 2.0 * np.pi * GLINT_SIGMA_PX**2
+    ok = (cu >= 0) & (cu < camera.width) & (cv >= 0) & (cv < camera.height)
+    laser = np.broadcast_to((cand // S)[:, None], cu.shape)
+    val = total[:, None] * g
+    return laser[ok].astype(np.int64), (cv * camera.width + cu)[ok], val[ok]
+
+
+def quantise_lars(radiance: np.ndarray, floor: float, full_scale: float,
+                  bits: int = LARS_MANTISSA_BITS) -> np.ndarray:
+    """The LARS III response: clip to ``[0, full_scale]``, then a float quantiser with ``bits`` of
+    mantissa whose smallest (uniform, "denormal") step is ``floor``. Shape of the input; float32 stays
+    float32 (exact: the quantised values have 10 significant bits), anything else becomes float64."""
+    r = np.asarray(radiance)
+    if r.dtype != np.float32:
+        r = r.astype(np.float64)
+    dt = r.dtype.type
+    x = np.clip(r, dt(0.0), dt(full_scale))
+    x *= dt(1.0 / floor)
+    # step = 1 below 2^bits, 2^(e - bits) above, e = floor(log2 x) (frexp: x = m 2^p, m in [0.5, 1))
+    _, p = np.frexp(x)
+    p -= 1 + bits
+    np.maximum(p, 0, out=p)
+    step = np.ldexp(np.ones_like(x), p)
+    x /= step
+    np.rint(x, out=x)
+    x *= step
+    x *= dt(floor)
+    np.minimum(x, dt(full_scale), out=x)
+    x[r >= full_scale] = dt(full_scale)
+    return x
+
+
+def apply_camera(radiance: np.ndarray, model: CameraModel, effects, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """Camera effects on radiance frames ``(..., P) float64`` (mW mm^-2 sr^-1) -> ``(radiance, draws)``
+    (float32 after ``dynamic_range``, whose output has 10 significant bits; float64 otherwise).
+
+    Applies, in this order and only if listed: ``shot_noise``, ``read_noise``, ``dynamic_range``.
+    ``draws`` counts the random numbers taken from ``rng`` (0 when no noise is listed).
+    """
+    x = radiance
+    draws = 0
+    if "shot_noise" in effects:
+        scale = model.photons_at_full_scale / model.full_scale
+        x = np.maximum(x, 0.0)
+        lit = x > 0  # Poisson(0) is 0: only lit pixels draw
+        x[lit] = rng.poisson(x[lit] * scale) / scale
+        draws += int(lit.sum())
+    if "read_noise" in effects and model.read_noise > 0:
+        x = x + rng.normal(0.0, model.read_noise * model.floor, size=x.shape)
+        draws += x.size
+    if "dynamic_range" in effects:
+        x = quantise_lars(np.asarray(x, dtype=np.float32), model.floor, model.full_scale)
+    return x, draws
+
+
+def drift_phases(seed: int) -> np.ndarray:
+    """``(3,)`` phases (radians) of the power drift of the r, g, b lasers; seeded, independent of the
+    noise stream, and at least 60° apart."""
+    base = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xD81F7]).uniform(0.0, 2.0 * np.pi)
+    return np.mod(base + np.array([0.0, 2.0, 4.0]) * np.pi / 3.0 + np.array([0.0, 0.3, -0.2]), 2.0 * np.pi)
+
+
+def drift_factor(t_s, amplitude: float, period_s: float, phase: float) -> np.ndarray:
+    """Relative laser power ``1 + a sin(2π t / T + φ)`` at times ``t_s (n,)`` seconds."""
+    return 1.0 + amplitude * np.sin(2.0 * np.pi * np.asarray(t_s, float) / period_s + phase)
+
+
+@dataclass
+class DriftCurve:
+    """The recorded drift of one laser (written to the truth folder)."""
+
+    name: str
+    amplitude: float
+    period_s: float
+    phase: float
+
+    def __call__(self, t_s) -> np.ndarray:
+        return drift_factor(t_s, self.amplitude, self.period_s, self.phase)
+
+
+class Interreflection:
+    """One bounce of light between parts of the object (the ``interreflection`` effect).
+
+    Approximation (documented departure; a real object's interreflections are a full radiosity solution):
+
+    - The surface is represented by ``N = INTERREFLECTION_SAMPLES`` area-weighted random points ``x_j``
+      (seeded, independent of the noise stream), each standing for ``A = area / N``.
+    - The light that the laser response makes leave sample ``j`` has radiance ``Ft(θ) B_j / π`` with
+      ``B_j = sum_s R_d(x_s, x_j) Ft_i(s) P w_s`` (the same subsurface term as the frames). It reaches
+      sample ``i`` with the form factor ``cos θ_i cos θ_j A_i A_j V_ij / (π r²)`` (visibility by ray
+      casting, ``r² >= A`` so neighbours do not blow up), enters with ``Ft(θ_i)``, scatters again through
+      ``R_d`` and leaves towards the pixels: ``L += Ft_o / π sum_i R_d(x_i, x_o) Φ_i``. The transfer
+      matrix is precomputed once per scene.
+    - A sample stands for a patch, not a point: both R_d evaluations use the sample pushed ``sqrt(A)/2``
+      below the surface along its normal, which smooths the kernel's peak over the patch (no bright dots).
+    - Only the laser's subsurface response bounces (not the glints), and only once; the lit image has none.
+    """
+
+    def __init__(self, points, normals, areas, transfer, field):
+        self.points, self.normals, self.areas = points, normals, areas
+        self.transfer = transfer.astype(np.float32)  # (N, N) symmetric
+        self.params = field.params(points)
+
+    @staticmethod
+    def build(scene, n_samples: int | None = None) -> "Interreflection":
+        """Sample the surface and precompute the one-bounce transfer matrix (O(N²) rays once)."""
+        mesh = scene.mesh
+        n = int(n_samples or INTERREFLECTION_SAMPLES)
+        rng = np.random.default_rng([int(scene.seed) & 0xFFFFFFFF, 0x1B0])
+        face = rng.choice(mesh.n_faces, size=n, p=mesh.face_areas / mesh.face_areas.sum())
+        r1, r2 = rng.random(n), rng.random(n)
+        s = np.sqrt(r1)
+        bary = np.column_stack([1 - s, s * (1 - r2), s * r2])
+        x = np.einsum("ij,ijk->ik", bary, mesh.vertices[mesh.faces[face]])
+        nrm = mesh.face_normals[face]
+        area = float(mesh.face_areas.sum()) / n
+        ia, ib = np.triu_indices(n, 1)
+        d = x[ib] - x[ia]
+        dist = np.linalg.norm(d, axis=1)
+        d /= np.maximum(dist, 1e-12)[:, None]
+        ci = np.einsum("ij,ij->i", nrm[ia], d)
+        cj = -np.einsum("ij,ij->i", nrm[ib], d)
+        ok = (ci > 1e-6) & (cj > 1e-6) & (dist > 1e-9)
+        ia, ib, d, dist, ci, cj = ia[ok], ib[ok], d[ok], dist[ok], ci[ok], cj[ok]
+        o = x[ia] + nrm[ia] * 1e-3
+        hit, _, hp, _ = first_hits(mesh, o, d)
+        vis = ~(hit & (np.linalg.norm(hp - o, axis=1) < dist - VISIBILITY_TOL_MM))
+        ia, ib, dist, ci, cj = ia[vis], ib[vis], dist[vis], ci[vis], cj[vis]
+        fres = scene.has("fresnel")
+        g = (area * area * ci * cj / (np.pi * np.maximum(dist * dist, area))
+             * transmittance(ci, scene.material.eta, fres) * transmittance(cj, scene.material.eta, fres))
+        T = np.zeros((n, n))
+        T[ia, ib] = g
+        T[ib, ia] = g
+        shifted = x - nrm * (0.5 * np.sqrt(area))
+        return Interreflection(shifted, nrm, np.full(n, area), T, scene.material)
+
+    def entering_flux(self, field, sub_points, sub_entry, sub_params) -> np.ndarray:
+        """``(k, N, 3) float32`` flux (per mW of laser power) entering each sample after one bounce, for
+        laser sub-ray hits ``sub_points (k, S, 3)`` with entry weights ``sub_entry (k, S)``."""
+        w = np.repeat(np.asarray(sub_entry, float)[..., None], 3, axis=2)
+        B = rd_weighted_sum(field, sub_points, w, sub_params, self.points, self.params)  # (k, N, 3)
+        return np.einsum("knc,nm->kmc", B, self.transfer, optimize=True).astype(np.float32)
+
+    def pixel_kernel(self, field, points, params, channels=(0, 1, 2)) -> np.ndarray:
+        """``(N, m, len(channels)) float32`` R_d from each sample to pixel surface ``points (m, 3)`` (with
+        their ``params``); the bounced radiance per mW is ``Ft_o / pi * flux[..., c] @ kernel[..., i]``."""
+        n = len(self.points)
+        return rd_weighted_sum(field, self.points[:, None, :], np.ones((n, 1)), self.params, points, params,
+                               channels=channels)
