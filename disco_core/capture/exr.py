@@ -1,7 +1,8 @@
 """OpenEXR frame I/O: lossless linear HDR frames (DESIGN.md, "Formats").
 
 Single-channel frames are ``(H, W) float32`` in memory and stored as half (default) or float;
-compression is a speed/size trade-off measured in ``make bench`` (none and RLE decode fastest).
+compression is a speed/size trade-off measured in ``disco bench exr`` (on noisy frames zip decodes
+faster than RLE at a fifth of the raw size; table in docs/simulation.md).
 Reading validates size and finiteness and raises ``FrameError`` naming the file.
 """
 from __future__ import annotations

@@ -110,6 +110,14 @@ class Mesh:
         return self.vertices.max(0) - self.vertices.min(0)
 
 
+def interpolated_normals(mesh: "Mesh", face, bary) -> np.ndarray:
+    """``(n, 3)`` unit shading normals: vertex normals interpolated with barycentric ``bary (n, 3)`` in
+    ``face (n,)``. The object's surface is the smooth surface the mesh approximates: the virtual rig,
+    the ground truth and processing all use these normals (never the facets' own)."""
+    n = np.einsum("hj,hjk->hk", np.asarray(bary, float), mesh.vertex_normals[mesh.faces[np.asarray(face)]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
 def check_mesh(vertices, faces, where: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
     """Validate and return ``(vertices float64 (n,3), faces int64 (m,3))``.
 

@@ -1,7 +1,8 @@
 """``disco bench``: speed tables (numbers live here, never in tests).
 
 - ``exr``: frame storage as a speed decision — write/read frames per second and bytes per frame for
-  each storage dtype and compression, on realistic noisy frames.
+  each storage dtype and compression, on real simulated frames (the demo scene's first view); the demo
+  scene's choice (float, zip) and the measured table are in ``disco_core/data/demo_scene.toml``.
 - ``resampling``: §5's goal — resampling throughput in frames/s and its ratio to merely decoding the
   same EXR frames (target: at most 1.5x).
 - ``holefill``: the paper's explicit iteration against the sparse direct solve: seconds and error
@@ -30,29 +31,62 @@ def table(rows: list[dict], title: str) -> str:
     return "\n".join(out) + "\n"
 
 
-def bench_exr(n: int = 300, shape=(128, 160)) -> list[dict]:
-    from ..capture.exr import COMPRESSIONS, read_frame, write_frame
+def _real_frames(work: Path, n: int) -> np.ndarray:
+    """``(n, H, W) float32`` realistic laser frames: the demo scene's first view simulated into ``work``
+    (float storage without compression, so the frames are the simulator's exact float32 values; ~5 s),
+    ``n`` frames evenly spread over its three colours in acquisition order."""
+    import dataclasses
 
-    rng = np.random.default_rng(0)
-    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
-    # a laser-spot frame: exponential glow over an object silhouette, plus read noise
-    r = np.hypot(yy - shape[0] * 0.45, xx - shape[1] * 0.55)
-    obj = ((yy - shape[0] / 2) ** 2 / (0.4 * shape[0]) ** 2 + (xx - shape[1] / 2) ** 2 / (0.4 * shape[1]) ** 2) < 1
-    img = (500 * np.exp(-r / 6.0) * obj + rng.normal(0, 1e-3, shape) * obj).astype(np.float32)
+    from ..capture.dataset import CaptureDataset
+    from ..constants import CHANNELS
+    from ..simulate.rig import simulate_capture
+    from ..simulate.scene import default_scene_path, load_scene
+
+    scene = dataclasses.replace(load_scene(default_scene_path()), frame_storage="float", frame_compression="none")
+    cap = work / "capture"
+    simulate_capture(scene, cap, truth_out=work / "capture.truth", max_views=1)
+    ds = CaptureDataset(cap)
+    lasers = ds.views[0].lasers
+    pick = np.linspace(0, 3 * len(lasers) - 1, min(n, 3 * len(lasers))).astype(np.int64)
+    return np.concatenate([ds.read_frames(0, c, lasers[pick[(pick // len(lasers)) == i] % len(lasers)])
+                           for i, c in enumerate(CHANNELS)])
+
+
+def bench_exr(n: int = 300, reps: int = 2) -> list[dict]:
+    """Write/read frames per second and bytes per frame for each storage dtype and compression.
+
+    Measured on REAL frames (:func:`_real_frames`: noise, 120 dB range, glints, the object's silhouette)
+    since compression ratios depend on the noise; reading uses :func:`~disco_core.capture.exr.read_frame`
+    like processing does. Best of ``reps`` passes over ``n`` frames per setting (~20 s in all).
+    ``max_rel_error`` is the largest ``|stored - exact| / max(|exact|, floor)`` (half rounds, float is exact).
+    """
+    from ..capture.exr import COMPRESSIONS, STORAGE_DTYPES, read_frame, write_frame
+    from ..simulate.scene import default_scene_path, load_scene
+
+    floor = load_scene(default_scene_path()).camera_model.floor
     rows = []
     with tempfile.TemporaryDirectory() as d:
-        for storage in ("half", "float"):
+        frames = _real_frames(Path(d), n)
+        n = len(frames)
+        for storage in STORAGE_DTYPES:
             for comp in COMPRESSIONS:
-                t = time.perf_counter()
-                for i in range(n):
-                    write_frame(f"{d}/{storage}_{comp}_{i}.exr", img, storage, comp)
-                tw = time.perf_counter() - t
-                t = time.perf_counter()
-                for i in range(n):
-                    read_frame(f"{d}/{storage}_{comp}_{i}.exr")
-                tr = time.perf_counter() - t
+                paths = [f"{d}/{storage}_{comp}_{i:05d}.exr" for i in range(n)]
+                tw = tr = float("inf")
+                for _ in range(max(1, reps)):
+                    t = time.perf_counter()
+                    for p, f in zip(paths, frames):
+                        write_frame(p, f, storage, comp)
+                    tw = min(tw, time.perf_counter() - t)
+                    t = time.perf_counter()
+                    back = [read_frame(p) for p in paths]
+                    tr = min(tr, time.perf_counter() - t)
+                err = max(float(np.max(np.abs(b - f) / np.maximum(np.abs(f), floor)))
+                          for b, f in zip(back, frames))
                 rows.append({"storage": storage, "compression": comp, "write_fps": n / tw, "read_fps": n / tr,
-                             "bytes_per_frame": os.path.getsize(f"{d}/{storage}_{comp}_0.exr")})
+                             "bytes_per_frame": int(round(sum(os.path.getsize(p) for p in paths) / n)),
+                             "max_rel_error": err})
+                for p in paths:
+                    os.unlink(p)
     return rows
 
 
@@ -85,7 +119,7 @@ def run_bench(what: str, out: Path) -> str:
     out.mkdir(parents=True, exist_ok=True)
     parts = []
     if what in ("exr", "all"):
-        parts.append(table(bench_exr(), "EXR frame storage (160x128 frames)"))
+        parts.append(table(bench_exr(), "EXR frame storage (demo scene, first view, 160x128 frames)"))
     if what in ("resampling", "all"):
         parts.append(table(bench_resampling(out), "Resampling throughput vs decoding (demo capture)"))
     if what in ("holefill", "all"):

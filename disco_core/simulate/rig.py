@@ -19,8 +19,9 @@ Departures from the real rig, and why:
   coefficients, interreflection exitance) is computed once per angle and shared by all cameras.
 - Timestamps are 15 frames/s (§4) with pauses for the laser warm-up at each colour change, turntable
   moves and camera moves (``constants.SIM_*``); the lit image takes one frame time.
-- Fresnel factors use the geometric (face) normal of the mesh at each hit; the specular lobe uses the
-  smooth interpolated normal (see :mod:`~disco_core.simulate.effects`).
+- The object is the smooth surface the mesh approximates: Fresnel factors, cosines and the specular
+  lobe use the interpolated vertex normal at each hit (``geometry.mesh.interpolated_normals``), as the
+  ground truth of :mod:`~disco_core.simulate.truth_render` and processing do.
 - The truth (hit points, faces, drift curves) goes to a sibling folder that processing never opens.
 """
 from __future__ import annotations
@@ -41,6 +42,7 @@ from ..errors import InputError
 from ..fsutil import atomic_save_npy, atomic_write_json
 from ..geometry.frames import (Camera, Projector, intrinsics, lab_to_world, look_at, projector_lab_to_world,
                                projector_looking_at)
+from ..geometry.mesh import interpolated_normals
 from ..geometry.raycast import first_hits
 from . import effects as fx
 from .lit_image import rd_weighted_sum, render_lit
@@ -131,10 +133,8 @@ def _laser_hits(scene: Scene, proj: Projector, grid: np.ndarray) -> _LaserHits:
         s_hit, s_face, s_pt, s_bary = first_hits(mesh, np.broadcast_to(proj.position, (k * S, 3)),
                                                  sub.reshape(-1, 3))
     s_face = np.where(s_hit, s_face, 0)
-    normals = mesh.face_normals[s_face]
-    smooth = np.einsum("ij,ijk->ik", s_bary, mesh.vertex_normals[mesh.faces[s_face]])
-    smooth /= np.maximum(np.linalg.norm(smooth, axis=1, keepdims=True), 1e-12)
-    cos_i = np.clip(-np.einsum("ij,ij->i", sub.reshape(-1, 3), normals), 0.0, 1.0)
+    smooth = interpolated_normals(mesh, s_face, s_bary)
+    cos_i = np.clip(-np.einsum("ij,ij->i", sub.reshape(-1, 3), smooth), 0.0, 1.0)
     power = np.where(s_hit, np.broadcast_to(w, (k, S)).reshape(-1), 0.0)
     entry = power * fx.transmittance(cos_i, scene.material.eta, scene.has("fresnel"))
     s_pt = np.where(s_hit[:, None], s_pt, np.repeat(p_c, S, axis=0))  # a missed sub-ray carries no power
@@ -154,9 +154,9 @@ class _Pixels:
 
 def _pixels(scene: Scene, cam: Camera) -> _Pixels:
     o, d = cam.all_pixel_rays()
-    hit, face, pt, _ = first_hits(scene.mesh, o, d)
+    hit, face, pt, bary = first_hits(scene.mesh, o, d)
     idx = np.flatnonzero(hit)
-    n = scene.mesh.face_normals[face[idx]]
+    n = interpolated_normals(scene.mesh, face[idx], bary[idx])
     cos_o = np.clip(-np.einsum("ij,ij->i", d[idx], n), 0.0, 1.0)
     return _Pixels(hit, idx, pt[idx], n, fx.transmittance(cos_o, scene.material.eta, scene.has("fresnel")),
                    scene.material.params(pt[idx]))

@@ -11,6 +11,7 @@ import trimesh
 from disco_core.capture.dataset import CaptureDataset
 from disco_core.errors import InputError, SchemaError
 from disco_core.geometry.frames import Camera, intrinsics, look_at, projector_looking_at, rot_z
+from disco_core.geometry.mesh import interpolated_normals
 from disco_core.geometry.raycast import first_hits, visible_from
 from disco_core.optics.fresnel import fresnel_transmittance
 from disco_core.simulate import effects as fx
@@ -99,13 +100,14 @@ def expected_radiance(scene, view, laser_hit, fresnel: bool):
     """Ground truth of paper Eq. 1 at every pixel, from the geometry and the material field alone."""
     cam = view.camera
     o, d = cam.all_pixel_rays()
-    hit, face, pt, _ = first_hits(scene.mesh, o, d)
-    n = scene.mesh.face_normals[np.where(hit, face, 0)]
-    ft_o = fresnel_transmittance(-np.einsum("ij,ij->i", d, n), scene.material.eta) if fresnel else np.ones(len(d))
+    hit, face, pt, bary = first_hits(scene.mesh, o, d)
+    n = interpolated_normals(scene.mesh, np.where(hit, face, 0), bary)
+    ft_o = fresnel_transmittance(np.clip(-np.einsum("ij,ij->i", d, n), 0, 1), scene.material.eta) if fresnel else np.ones(len(d))
     ld = laser_hit - view.projector.position
     ld /= np.linalg.norm(ld)
-    _, lf, _, _ = first_hits(scene.mesh, view.projector.position[None], ld[None])
-    ft_i = fresnel_transmittance(-ld @ scene.mesh.face_normals[lf[0]], scene.material.eta) if fresnel else 1.0
+    _, lf, _, lb = first_hits(scene.mesh, view.projector.position[None], ld[None])
+    ft_i = (fresnel_transmittance(-ld @ interpolated_normals(scene.mesh, lf, lb)[0], scene.material.eta)
+            if fresnel else 1.0)
     rd = scene.material.rd_cross(laser_hit[None], pt[hit])[0]  # (m, 3)
     L = np.zeros((len(d), 3))
     L[hit] = ft_o[hit, None] / np.pi * rd * ft_i * scene.laser_power_mw[None, :]

@@ -1,0 +1,169 @@
+"""Images of a relit model from a camera (paper §3.1: the global response is Gouraud-interpolated
+between vertices; §8: rendering), EXR/PNG output and camera files.
+
+One ray per pixel centre (``Camera.all_pixel_rays`` + Embree first hits). At a hit with
+barycentric coordinates ``b`` in face ``(i, j, k)``:
+``L = Ft_o(|n . v|, eta) * (b . B[face]) / pi`` with ``n`` the normalised interpolation of the
+vertex normals (smooth shading, as the model's vertices carry the radiosity) and ``v`` the unit
+direction to the camera. Pixels that miss the object are 0 and False in the mask.
+
+PNG previews are tone-mapped: linear radiance times an exposure (by default the one that maps the
+``percentile``-th percentile of the object pixels' brightest channel to 1), clipped, sRGB-encoded.
+Pass the same exposure to compare images side by side.
+
+Camera files (TOML)::
+
+    [camera]
+    position = [x, y, z]      # mm, world (turntable) frame
+    target = [x, y, z]
+    width = 128
+    height = 112
+    fov_x_deg = 36.0
+"""
+from __future__ import annotations
+
+import io
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from ..capture.exr import write_rgb
+from ..dtypes import IMAGE_DTYPE, finite_or_zero
+from ..errors import InputError, SchemaError
+from ..fsutil import atomic_write_bytes
+from ..geometry.frames import Camera, intrinsics, look_at
+from ..geometry.raycast import first_hits
+from ..model.bundle import Model
+from ..simulate.scene import CameraSpec, _camera_spec, _Reader
+from .relight import transmittance
+
+#: default percentile of object pixels mapped to white in previews
+PREVIEW_PERCENTILE = 99.0
+
+
+def camera_from_spec(spec: CameraSpec) -> Camera:
+    """A :class:`Camera` at ``spec.position`` looking at ``spec.target`` (world frame, +Z up)."""
+    R, t = look_at(spec.position, spec.target)
+    return Camera(intrinsics(spec.width, spec.height, spec.fov_x_deg), R, t, int(spec.width), int(spec.height))
+
+
+def load_camera(path: str | Path) -> Camera:
+    """Read a camera TOML file (``[camera]`` table, see the module docstring) -> :class:`Camera`."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise InputError("camera file not found", where, "check the path given to --camera")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SchemaError(f"not valid TOML: {exc}", where) from exc
+    if not isinstance(raw.get("camera"), dict):
+        raise SchemaError("missing [camera] table", where, "add [camera] with position, target, width, height, fov_x_deg")
+    r = _Reader(raw["camera"], where, "camera.")
+    for k in ("position", "target"):
+        if k not in r.d:
+            raise SchemaError(f"missing key 'camera.{k}'", where)
+    return camera_from_spec(_camera_spec(r))
+
+
+def pixel_hits(mesh, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cast one ray per pixel: ``(hit (P,) bool, face (P,), point (P,3), bary (P,3), ray dir (P,3))``,
+    ``P = height * width`` in row-major order."""
+    o, d = camera.all_pixel_rays()
+    hit, face, point, bary = first_hits(mesh, o, d)
+    return hit, face, point, bary, d
+
+
+def render_model_image(model: Model, radiosity, camera: Camera, fresnel: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Radiance image of the relit model.
+
+    ``radiosity (N, 3)`` -> ``image (H, W, 3) float32``; ``(n_lights, N, 3)`` ->
+    ``(n_lights, H, W, 3)`` (one ray cast for all lights). Also returns ``mask (H, W) bool``
+    (pixels on the object). Units mW mm^-2 sr^-1.
+    """
+    mesh = model.mesh
+    B = np.asarray(radiosity, dtype=np.float64)
+    single = B.ndim == 2
+    if single:
+        B = B[None]
+    if B.ndim != 3 or B.shape[1:] != (mesh.n_vertices, 3):
+        raise InputError(f"radiosity has shape {np.shape(radiosity)}, expected ({mesh.n_vertices}, 3) or "
+                         f"(n_lights, {mesh.n_vertices}, 3)")
+    H, W = camera.height, camera.width
+    hit, face, _, bary, d = pixel_hits(mesh, camera)
+    idx = np.flatnonzero(hit)
+    fv = mesh.faces[face[idx]]  # (h, 3)
+    b = bary[idx]
+    n = np.einsum("hj,hjk->hk", b, mesh.vertex_normals[fv])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    cos = np.abs(np.einsum("ij,ij->i", n, d[idx]))
+    ft = transmittance(cos, model.eta, fresnel)
+    Bp = np.einsum("hj,lhjc->lhc", b, B[:, fv, :])  # Gouraud interpolation, (n_lights, h, 3)
+    img = np.zeros((B.shape[0], H * W, 3), IMAGE_DTYPE)
+    img[:, idx] = Bp * (ft / np.pi)[None, :, None]
+    img = finite_or_zero(img.reshape(B.shape[0], H, W, 3))
+    mask = hit.reshape(H, W)
+    return (img[0] if single else img), mask
+
+
+def exposure_for(image, mask=None, percentile: float = PREVIEW_PERCENTILE) -> float:
+    """Exposure (multiplier) mapping the ``percentile`` of the brightest channel over ``mask`` to 1."""
+    img = np.asarray(image, dtype=np.float64)
+    m = np.ones(img.shape[:2], bool) if mask is None else np.asarray(mask, bool)
+    v = img.max(axis=-1)[m] if m.any() else np.zeros(1)
+    ref = float(np.percentile(v, percentile)) if v.size else 0.0
+    return 1.0 / ref if ref > 0 and np.isfinite(ref) else 1.0
+
+
+def srgb_encode(x) -> np.ndarray:
+    """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1 curve)."""
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def tonemap(image, mask=None, exposure: float | None = None, background=(0.0, 0.0, 0.0)
+            ) -> tuple[np.ndarray, float]:
+    """``image (H, W, 3)`` radiance -> ``(uint8 (H, W, 3) sRGB, exposure used)``."""
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"image has shape {img.shape}, expected (H, W, 3)")
+    ex = exposure_for(img, mask) if exposure is None else float(exposure)
+    out = srgb_encode(finite_or_zero(img * ex))
+    if mask is not None:
+        out[~np.asarray(mask, bool)] = np.asarray(background, float)
+    return np.round(out * 255.0).astype(np.uint8), ex
+
+
+def write_png(path: str | Path, rgb8: np.ndarray) -> Path:
+    """Write an ``(H, W, 3) uint8`` image as PNG, atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+
+    buf = io.BytesIO()
+    mpimg.imsave(buf, np.ascontiguousarray(rgb8), format="png")
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
+def write_preview(path: str | Path, image, mask=None, exposure: float | None = None) -> float:
+    """Tone-map ``image`` and write it as PNG; returns the exposure used."""
+    rgb8, ex = tonemap(image, mask, exposure)
+    write_png(path, rgb8)
+    return ex
+
+
+def write_exr_image(path: str | Path, image) -> Path:
+    """Write an ``(H, W, 3)`` radiance image as a float RGB EXR (lossless)."""
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"image has shape {img.shape}, expected (H, W, 3)", str(path))
+    write_rgb(path, finite_or_zero(img), storage="float", compression="zips")
+    return Path(path)
+
+
+__all__ = ["camera_from_spec", "load_camera", "pixel_hits", "render_model_image", "exposure_for",
+           "srgb_encode", "tonemap", "write_png", "write_preview", "write_exr_image", "PREVIEW_PERCENTILE"]
