@@ -26,8 +26,12 @@ RAY_OFFSET_MM = 1e-4
 VISIBILITY_TOL_MM = 0.05
 
 # --- per-view precompute, spot detection and resampling (paper §5, §6.1) -----------------------------
-#: a vertex's four bilinear pixel rays must hit the mesh within this many pixel footprints of it
-STENCIL_TOL_PX = 3.0
+#: a vertex's four bilinear pixel rays must hit the mesh within this many (foreshortened) pixel footprints
+STENCIL_TOL_PX = 2.0
+#: ... and never farther than this many mean edge lengths of the vertex (the sample must represent it)
+STENCIL_MAX_EDGES = 1.0
+#: ... on triangles whose normal is within acos(this) of the vertex normal
+STENCIL_MIN_COS_NORMAL = 0.7
 #: grazing-angle limit (degrees) for viewing and laser incidence (§3.2, §5)
 GRAZING_LIMIT_DEG = 80.0
 #: a spot is visible if its peak exceeds this many times the median of a ring around it
@@ -70,3 +74,5 @@ IRLS_EPS_LOG = 1e-3
 SPLIT_RAYS = 8
 #: a ring ray landing farther than this many (foreshortened) beam radii from the centre splits the beam
 SPLIT_FACTOR = 2.0
+#: log-space bilinear interpolation only where all four pixels exceed this many noise floors
+LOG_INTERP_SNR = 20.0

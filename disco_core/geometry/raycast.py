@@ -68,7 +68,10 @@ def visible_from(mesh: Mesh, points, viewpoint, normals=None, tol_mm: float = 0.
     dist = np.linalg.norm(d, axis=1)
     d = d / np.maximum(dist, 1e-12)[:, None]
     hit, _, hp, _ = first_hits(mesh, np.broadcast_to(viewpoint, p.shape), d)
-    vis = hit & (np.linalg.norm(hp - p, axis=1) < tol_mm + 1e-6 * dist)
+    # occluded only by a hit clearly before the point: a ray aimed exactly at a vertex or an edge can slip
+    # between the triangles (Embree is not watertight) and must not make the point invisible
+    t_hit = np.linalg.norm(hp - np.asarray(viewpoint, float), axis=1)
+    vis = ~hit | (t_hit > dist - tol_mm - 1e-6 * dist)
     if normals is not None:
         vis &= np.einsum("ij,ij->i", np.asarray(normals), -d) > 0
     return vis

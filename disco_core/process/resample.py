@@ -1,0 +1,416 @@
+"""Resampling the laser frames into the global term F (paper §6.1, "Data Resampling"; §5 for the
+streaming and the per-view precompute; §3.2 for inverting Eq. 1).
+
+For every view (:func:`.precompute.precompute_view`, once) frames are streamed colour by colour in
+batches (``CaptureDataset.iter_frames``, decoded one batch ahead in a thread; memory never scales with
+the number of frames):
+
+1. **spot** (:func:`.spots.detect_spots`, vectorised over the batch): visible?, integer and sub-pixel
+   peak (Gaussian fit on the log of the 3x3 neighbourhood), searched around the projector's predicted
+   spot;
+2. **hit point**: the camera ray through the sub-pixel peak is cast against the mesh (one
+   ``first_hits`` call per batch) -> face, barycentric coordinates, point; it is checked against the
+   projector's predicted hit (``hit_tolerance_mm``): frames that disagree are rejected and counted.
+   ``hit_source="projector"`` uses the calibrated projector ray for the hit instead (the check still
+   applies); the paper back-projects the peak, which is the default;
+3. **samples**: every usable vertex's value, interpolated from its four-pixel stencil (one gather per
+   batch, ``(b, n)``), turned into R_d by inverting Eq. 1 — outside the beam the foreshortening is
+   omitted (§3.2)::
+
+       R_d(x_s, x_r) = pi * value / (value_per_radiance * F_t,o(r) * F_t,i(s) * P_c) * white_balance_c
+
+   (``white_balance`` multiplies after dividing by the power: ``capture.dataset.Manifest``);
+4. **splatting** (§6.1: "the incident light ... is assumed to contribute to the three vertices of
+   the enclosing triangle. We weight the light according to the barycentric coordinates"): with the
+   confidence ``w = conf_view(r) * conf_light(s)`` (cosines of the viewing and incidence angles)::
+
+       num[r, j, c] += w * b_j * sample        den[r, j, c] += w * b_j      (j: the hit face's vertices)
+
+   as one sparse-dense product per batch (:mod:`.accumulate` has the layout and why);
+5. **combine** all views and colours: ``F = num / den``; non-positive samples (noise) are kept in
+   the mean — they are unbiased — and only the final mean is clamped at 0 (still observed).
+
+Departures from the paper, and why (numbers: ``tests/core/test_resample.py`` and the report):
+
+- **log-space interpolation** (``interpolation="log"``, default; ``"linear"`` is the paper's
+  bilinear intensity): R_d falls off exponentially, and bilinear interpolation of the intensity over
+  the demo's 0.65 mm pixels overestimates by ~1 % on average and up to 10-15 % near the spot; where
+  all four pixels exceed ``LOG_INTERP_SNR`` noise floors the logarithm is interpolated instead (exact
+  for a local exponential), elsewhere the intensity (unbiased under noise). The stencil weights
+  themselves are exact for functions linear *on the surface* (:func:`.precompute.surface_weights`)
+  and each pixel's own F_t,o is divided out before interpolating;
+- frames whose mirror direction at the hit points within ``specular_reject_deg`` of the camera lose
+  the samples within ``specular_radius_mm`` of the spot (a glint sits there), instead of §5's
+  per-pixel "close to a specular highlight" mask (our frames are per spot, so the highlight is
+  where the spot is); clipped pixels (``saturation_value``) are rejected too;
+- frames whose beam footprint straddles an occluding contour are rejected (``reject_split_beams``;
+  part of the power lands elsewhere: :func:`.precompute.split_beams`);
+- the noise floor (spot visibility, where to interpolate in log space) is estimated per view and
+  colour from pixels that see no object, unless ``noise_floor`` is given;
+- a virtual capture's manifest lists the simulated ``effects``; F_t and the beam footprint are only
+  corrected for when listed (:func:`effective_optics`); a real capture's manifest has no such list;
+- ``use_hidden_spots`` (off by default, better than the paper): when the spot is hidden from the
+  camera but the calibrated projector ray hits the mesh, the frame's other pixels are still valid
+  samples of R_d(x_s, .) and are used with the projector's hit;
+- ``exclude_radius_mm`` optionally drops samples next to the spot (inside the beam Eq. 1's
+  inversion without foreshortening is wrong; the paper keeps them, and so does the default).
+
+Output indexing (the project convention): ``F[r, k, c]`` = R_d from vertex k (light in) to vertex r
+(light out), mm^-2; ``weight``/``observed`` are ``(N, N)`` over the same indices.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..capture.dataset import CaptureDataset
+from ..constants import (EPS_DIV, GRAZING_LIMIT_DEG, HIT_TOLERANCE_MM, LIT_MIN_BARY, SPECULAR_RADIUS_MM,
+                         SPECULAR_REJECT_DEG, SPOT_RING_PX, SPOT_THRESHOLD)
+from ..errors import InputError, ProcessingError
+from ..geometry.mesh import interpolated_normals
+from ..geometry.raycast import first_hits
+from .accumulate import GlobalAccumulator, ViewAccumulator
+from .precompute import ViewPrecompute, incidence, precompute_view
+from .sampling import colour_context, estimate_noise, interpolate_stencils, search_window
+from .stream import prefetch, view_frames
+from .spots import detect_spots
+
+_COS_GRAZING = math.cos(math.radians(GRAZING_LIMIT_DEG))
+#: histogram of hit errors (mm): bin width and range, for the mean / p95 without storing per-frame values
+_HIST_STEP_MM, _HIST_MAX_MM = 0.005, 50.0
+
+
+@dataclass
+class ResampleOptions:
+    """Options of :func:`resample_capture` (see the module docstring)."""
+
+    batch: int = 256  # frames per batch (streaming)
+    min_cos_view: float = _COS_GRAZING  # reject grazing viewing angles
+    min_cos_light: float = _COS_GRAZING  # reject grazing laser incidence
+    specular_reject_deg: float = SPECULAR_REJECT_DEG  # mirror direction this close to the camera: glint
+    specular_radius_mm: float = SPECULAR_RADIUS_MM  # ... then drop samples this close to the spot
+    spot_threshold: float = SPOT_THRESHOLD  # peak / local background for a visible spot
+    spot_ring_px: int = SPOT_RING_PX  # radius of the background ring (pixels)
+    noise_floor: float | None = None  # frame units; None: estimated per view and colour (background pixels)
+    interpolation: str = "log"  # "linear" (paper: bilinear intensity) or "log" (bilinear in log space)
+    saturation_value: float | None = None  # frame value of clipped pixels (None: manifest's, if any)
+    hit_tolerance_mm: float = HIT_TOLERANCE_MM  # camera-derived hit vs projector-predicted hit
+    hit_source: str = "peak"  # "peak" (paper) or "projector"
+    spot_search: str = "window"  # "window" (around the projector's predicted spot) or "frame" (whole frame)
+    use_hidden_spots: bool = False  # use frames whose spot is hidden but predicted by the projector
+    exclude_radius_mm: float = 0.0  # drop samples this close to the spot
+    prefetch: bool = True  # decode the next batch in a background thread while this one is processed
+    reject_split_beams: bool = True  # drop frames whose beam footprint straddles an occluding contour
+
+    def check(self) -> None:
+        if self.spot_search not in ("window", "frame"):
+            raise InputError(f"spot_search {self.spot_search!r}", "ResampleOptions", "use 'window' or 'frame'")
+        if self.interpolation not in ("linear", "log"):
+            raise InputError(f"interpolation {self.interpolation!r}", "ResampleOptions", "use 'linear' or 'log'")
+        if self.hit_source not in ("peak", "projector"):
+            raise InputError(f"hit_source {self.hit_source!r}", "ResampleOptions", "use 'peak' or 'projector'")
+        if int(self.batch) < 1:
+            raise InputError(f"batch {self.batch} < 1", "ResampleOptions")
+        for name in ("min_cos_view", "min_cos_light"):
+            v = getattr(self, name)
+            if not (0.0 < v <= 1.0):
+                raise InputError(f"{name} = {v} outside (0, 1]", "ResampleOptions",
+                                 "give a cosine, e.g. cos(80 deg)")
+
+
+@dataclass
+class Resampled:
+    """The resampled global term (before hole filling)."""
+
+    F: np.ndarray  # (N, N, 3) float32 mm^-2; 0 where unobserved
+    weight: np.ndarray  # (N, N) float32 summed confidence x barycentric weight, minimum over channels
+    observed: np.ndarray  # (N, N) bool  weight > 0
+    lit: np.ndarray  # (N,) bool  some accepted spot put barycentric weight on vertex k
+    row_confidence: np.ndarray  # (N,) float32 best viewing confidence of vertex r over all views
+    stats: dict = field(default_factory=dict)
+
+
+class _Stats:
+    """Counters and timers of one run."""
+
+    def __init__(self):
+        self.c = dict(frames_read=0, frames_skipped=0, spots_visible=0, frames_accepted=0, hidden_used=0,
+                      rejected_not_visible=0, rejected_hit_mismatch=0, rejected_grazing=0, rejected_split_beam=0,
+                      specular_frames=0,
+                      samples=0, samples_rejected_specular=0, samples_rejected_saturated=0,
+                      samples_rejected_excluded=0)
+        self.hist = np.zeros(int(_HIST_MAX_MM / _HIST_STEP_MM) + 1, np.int64)
+        self.err_sum = 0.0
+        self.err_max = 0.0
+        self.noise: list[float] = []
+        self.t = dict(precompute_s=0.0, decode_s=0.0, process_s=0.0, finish_s=0.0)
+
+    def add_errors(self, e: np.ndarray) -> None:
+        if e.size:
+            self.err_sum += float(e.sum())
+            self.err_max = max(self.err_max, float(e.max()))
+            np.add.at(self.hist, np.minimum((e / _HIST_STEP_MM).astype(np.int64), len(self.hist) - 1), 1)
+
+    def as_dict(self) -> dict:
+        n = int(self.hist.sum())
+        p95 = float(np.searchsorted(np.cumsum(self.hist), 0.95 * n) * _HIST_STEP_MM) if n else 0.0
+        noise = {"noise_floor_median": float(np.median(self.noise)) if self.noise else 0.0}
+        return {**self.c, **noise, "hit_checked": n, "hit_error_mean_mm": self.err_sum / n if n else 0.0,
+                "hit_error_p95_mm": p95, "hit_error_max_mm": self.err_max, **self.t}
+
+
+def effective_optics(man) -> tuple[float, float]:
+    """``(eta, beam_radius_mm)`` to invert Eq. 1 with. A virtual capture's manifest lists the effects it
+    simulated (``effects``); an effect it does not list is not in the frames and is not corrected for:
+    without ``fresnel`` F_t = 1 (eta = 1), without ``beam_footprint`` the beam is a ray. A real capture's
+    manifest has no ``effects`` list: both always hold."""
+    eta, beam = float(man.eta), float(man.beam_radius_mm)
+    effects = man.raw.get("effects")
+    if isinstance(effects, list):
+        if "fresnel" not in effects:
+            eta = 1.0
+        if "beam_footprint" not in effects:
+            beam = 0.0
+    return eta, beam
+
+
+def _manifest_saturation(ds: CaptureDataset) -> float | None:
+    raw = ds.manifest.raw
+    for key in ("saturation_value", "value_at_full_scale"):
+        for d in (raw, raw.get("camera_model", {}) if isinstance(raw.get("camera_model"), dict) else {}):
+            v = d.get(key)
+            if isinstance(v, (int, float)) and v > 0:
+                return float(v)
+    return None
+
+
+def resample_capture(dataset, options: ResampleOptions | None = None,
+                     progress: Callable[[int, int], object] | None = None,
+                     workdir: str | Path | None = None) -> Resampled:
+    """Resample a capture into F (§6.1). ``dataset``: a :class:`CaptureDataset` or its folder.
+
+    ``progress(done_frames, total_frames)`` is called after every batch; returning ``False``
+    cancels (``ProcessingError``). ``workdir``: memory-map the ``(N, N, 3)`` accumulator, which becomes
+    ``F``, as ``workdir/F.npy``. Returns :class:`Resampled`.
+    """
+    options = options or ResampleOptions()
+    options.check()
+    ds = dataset if isinstance(dataset, CaptureDataset) else CaptureDataset(dataset)
+    man = ds.manifest
+    mesh = ds.mesh
+    N = mesh.n_vertices
+    eta, beam_r = effective_optics(man)
+    vpr = float(man.value_per_radiance)
+    if not vpr > 0:
+        raise InputError(f"value_per_radiance = {vpr}", str(ds.root / "manifest.json"), "must be positive")
+    power = np.array([float(l.get("power_mw", 0.0)) for l in man.lasers])
+    if not np.all(power > 0):
+        raise InputError(f"laser powers {power.tolist()} mW", str(ds.root / "manifest.json"), "must be positive")
+    wb = np.asarray(man.white_balance, float)
+    sat = options.saturation_value if options.saturation_value is not None else _manifest_saturation(ds)
+    st = _Stats()
+    glob = GlobalAccumulator(N, workdir)
+    lit = np.zeros(N, bool)
+    row_conf = np.zeros(N, np.float32)
+    total = 3 * sum(int(v.lasers.size) for v in ds.views)
+    done = 0
+    for view in ds.views:
+        t0 = time.perf_counter()
+        pre = precompute_view(ds, view, mesh, eta, options, beam_radius_mm=beam_r)
+        row_conf = np.maximum(row_conf, pre.conf)
+        st.t["precompute_s"] += time.perf_counter() - t0
+        if pre.n_usable == 0:
+            st.c["frames_skipped"] += 3 * int(view.lasers.size)
+            done += 3 * int(view.lasers.size)
+            continue
+        acc = ViewAccumulator(N, pre.n_usable, mesh.faces[pre.pred_face[pre.pred_hit]].ravel())
+        stencil = np.ascontiguousarray(pre.stencil.T).ravel()  # corner-major: 4 runs of n pixel indices
+        window = search_window(pre, view.camera, options.hit_tolerance_mm, options.spot_search == "frame")
+        ctx: dict = {}
+        stream = prefetch(view_frames(ds, view.index, man.colors, int(options.batch)), options.prefetch)
+        try:
+            while True:
+                t1 = time.perf_counter()
+                item = next(stream, None)
+                if item is None:
+                    break
+                ci, lasers, frames = item
+                t2 = time.perf_counter()
+                st.t["decode_s"] += t2 - t1
+                if ctx.get("ci") != ci:
+                    ctx = colour_context(pre, ci, vpr, wb, power, options.noise_floor)
+                    ctx.update(stencil=stencil, sat=sat, acc=acc, lit=lit, view=view, eta=eta, window=window)
+                if ctx["floor"] is None:
+                    ctx["floor"] = estimate_noise(frames, pre.background)
+                    st.noise.append(ctx["floor"])
+                _process_batch(ds, mesh, options, st, lasers, frames, **ctx)
+                st.t["process_s"] += time.perf_counter() - t2
+                done += len(lasers)
+                if progress is not None and progress(done, total) is False:
+                    raise ProcessingError("resampling cancelled", f"view {view.index}, colour {man.colors[ci]}")
+        finally:
+            stream.close()
+        t3 = time.perf_counter()
+        glob.flush(acc, pre.idx, pre.conf[pre.idx])
+        st.t["process_s"] += time.perf_counter() - t3
+    t4 = time.perf_counter()
+    F, weight = glob.finish()
+    st.t["finish_s"] = time.perf_counter() - t4
+    stats = st.as_dict()
+    stats.update(views=len(ds.views), n_vertices=N, frames_total=total,
+                 observed_fraction=float(np.mean(weight > 0)), lit_fraction=float(np.mean(lit)))
+    return Resampled(F=F, weight=weight, observed=weight > 0, lit=lit, row_confidence=row_conf, stats=stats)
+
+
+def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frames, *, pre: ViewPrecompute,
+                   ci: int, w4: tuple, gain: np.ndarray, stencil: np.ndarray, power: float, sat,
+                   acc: ViewAccumulator, lit: np.ndarray, view, eta: float, floor: float, window: int) -> None:
+    """Spot, hit, samples and splatting for one batch ``frames (b, H, W)`` of laser positions ``lasers``."""
+    b = len(lasers)
+    st.c["frames_read"] += b
+    k = np.searchsorted(pre.lasers, lasers)
+    if np.any(k >= pre.lasers.size) or np.any(pre.lasers[np.minimum(k, pre.lasers.size - 1)] != lasers):
+        raise ProcessingError("frame laser indices are not in the view's laser list", f"view {pre.view}")
+    centers = np.where(pre.pred_hit[k][:, None], pre.pred_uv[k], np.nan) if window > 0 else None
+    spots = detect_spots(frames, options.spot_threshold, options.spot_ring_px, noise_floor=floor,
+                         centers=centers, radius=window)
+    vis = spots.visible
+    st.c["spots_visible"] += int(vis.sum())
+    cam = view.camera
+
+    # camera-derived hits (one ray cast for the batch) and the check against the projector
+    face = np.full(b, -1, np.int64)
+    point = np.zeros((b, 3))
+    bary = np.zeros((b, 3))
+    cam_hit = np.zeros(b, bool)
+    vi = np.flatnonzero(vis)
+    if vi.size:
+        o, d = cam.pixel_rays(spots.peak_uv[vi])
+        h, f_, p_, b_ = first_hits(mesh, o, d)
+        cam_hit[vi], face[vi], point[vi], bary[vi] = h, f_, p_, b_
+    ph = pre.pred_hit[k]
+    both = cam_hit & ph
+    err = np.full(b, np.inf)
+    err[both] = np.linalg.norm(point[both] - pre.pred_point[k[both]], axis=1)
+    st.add_errors(err[both])
+    match = both & (err <= options.hit_tolerance_mm)
+    accept = vis & match
+    use_pred = np.zeros(b, bool) if options.hit_source == "peak" else accept.copy()
+    if options.use_hidden_spots:
+        # hidden: the image shows no consistent spot where the projector's ray hits the mesh unseen, or
+        # shows none at all; a visible, inconsistent spot where the camera should see it is an error
+        hidden = ph & ~accept & (~vis | ~pre.pred_visible[k])
+        st.c["hidden_used"] += int(hidden.sum())
+        use_pred |= hidden
+        accept |= hidden
+    st.c["rejected_not_visible"] += int((~vis & ~accept).sum())
+    st.c["rejected_hit_mismatch"] += int((vis & ~accept).sum())
+    if options.reject_split_beams:
+        split = accept & pre.pred_split[k]
+        st.c["rejected_split_beam"] += int(split.sum())
+        accept &= ~split
+    face = np.where(use_pred, pre.pred_face[k], face)
+    bary = np.where(use_pred[:, None], pre.pred_bary[k], bary)
+    point = np.where(use_pred[:, None], pre.pred_point[k], point)
+
+    a_idx = np.flatnonzero(accept)
+    if a_idx.size == 0:
+        return
+    fa, ba, pa = face[a_idx], bary[a_idx], point[a_idx]
+    normals = interpolated_normals(mesh, fa, ba)
+    spec_c = math.cos(math.radians(options.specular_reject_deg))
+    cos_i, ft_i, spec = incidence(pa, normals, view.projector.position, cam.center, eta, spec_c)
+    ok = cos_i >= options.min_cos_light
+    st.c["rejected_grazing"] += int((~ok).sum())
+    if not ok.any():
+        return
+    a_idx, fa, ba, pa, cos_i, ft_i, spec = (x[ok] for x in (a_idx, fa, ba, pa, cos_i, ft_i, spec))
+    st.c["frames_accepted"] += int(a_idx.size)
+    a = a_idx.size
+
+    # samples: bilinear look-up at the usable vertices (one gather for the batch), Eq. 1 inverted
+    n = pre.n_usable
+    g = np.take(frames.reshape(b, -1), stencil, axis=1).reshape(b, 4, n)  # corner-major (measured fastest)
+    if a < b:
+        g = g[a_idx]
+    vals = interpolate_stencils(g, w4, gain, options.interpolation, floor)  # (a, n): conf_v * R_d * F_t,i * P_c
+    conf_v = pre.conf[pre.idx]
+    mask = None
+    # per-sample rejections only in the frames that need them
+    need_dist = spec if options.exclude_radius_mm <= 0 else np.ones(a, bool)
+    need_sat = np.zeros(a, bool) if sat is None else (spots.peak_value[a_idx] >= sat)
+    if need_dist.any() or need_sat.any():
+        mask = np.ones((a, n), bool)
+        if need_dist.any():
+            rd = np.flatnonzero(need_dist)
+            dist = np.linalg.norm(mesh.vertices[pre.idx][None, :, :] - pa[rd][:, None, :], axis=2)  # (m, n)
+            if options.exclude_radius_mm > 0:
+                ex = dist < options.exclude_radius_mm
+                st.c["samples_rejected_excluded"] += int(ex.sum())
+                mask[rd] &= ~ex
+            sr = spec[rd]
+            if sr.any():
+                sx = (dist[sr] < options.specular_radius_mm) & mask[rd[sr]]
+                st.c["samples_rejected_specular"] += int(sx.sum())
+                mask[rd[sr]] &= ~sx
+            st.c["specular_frames"] += int(spec.sum())
+        if need_sat.any():
+            rs = np.flatnonzero(need_sat)
+            sx = (g[rs].max(axis=1) >= sat) & mask[rs]
+            st.c["samples_rejected_saturated"] += int(sx.sum())
+            mask[rs] &= ~sx
+        if mask.all():
+            mask = None
+        else:
+            vals[~mask] = 0.0
+    st.c["samples"] += int(a * n - (0 if mask is None else (~mask).sum()))
+
+    # splat over the three vertices of the hit face: W^T (|U| x a) sparse, 3 entries per frame
+    fv = mesh.faces[fa]  # (a, 3)
+    lit[fv[ba > LIT_MIN_BARY]] = True
+    uniq, inv = np.unique(fv.ravel(), return_inverse=True)
+    Wd = sp.csr_matrix(((cos_i[:, None] * ba).ravel(), (inv.ravel(), np.repeat(np.arange(a), 3))),
+                       shape=(uniq.size, a))  # conf_light * b_j
+    Wn = Wd.copy()
+    Wn.data = Wn.data / (np.maximum(ft_i, EPS_DIV) * power)[Wn.indices]  # the spot's F_t,i * P_c
+    Wn = Wn.astype(np.float32)
+    pos = acc.positions(uniq)
+    acc.num[ci, pos] += Wn @ vals
+    acc.lsum[ci, pos] += np.asarray(Wd.sum(axis=1)).ravel()
+    if mask is not None:  # the denominators of the masked samples, subtracted when F is finished
+        f_m, r_m = np.nonzero(~mask)
+        wj = cos_i[:, None] * ba  # (a, 3) conf_light * b_j
+        acc.add_masked(ci, np.repeat(pre.idx[r_m], 3), fv[f_m].ravel(),
+                       (conf_v[r_m, None] * wj[f_m]).ravel())
+
+
+def bench_resampling(dataset, options: ResampleOptions | None = None, repeat: int = 1) -> dict:
+    """Time decoding all frames (``read_frames`` only) against the full :func:`resample_capture`.
+
+    Returns ``{frames, decode_s, decode_fps, resample_s, resample_fps, ratio, stats}`` (ratio = resample /
+    decode time; the goal is <= 1.5). With ``repeat > 1`` both are run alternately and the fastest of each
+    is kept (other processes on the machine disturb single runs).
+    """
+    options = options or ResampleOptions()
+    ds = dataset if isinstance(dataset, CaptureDataset) else CaptureDataset(dataset)
+    decode, resample, res, frames = math.inf, math.inf, None, 0
+    for _ in range(max(1, int(repeat))):
+        frames = 0
+        t0 = time.perf_counter()
+        for view in ds.views:
+            for color in ds.manifest.colors:
+                for s in range(0, view.lasers.size, int(options.batch)):
+                    frames += len(ds.read_frames(view.index, color, view.lasers[s:s + int(options.batch)]))
+        decode = min(decode, time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        res = resample_capture(ds, options)
+        resample = min(resample, time.perf_counter() - t1)
+    return {"frames": frames, "decode_s": decode, "decode_fps": frames / max(decode, 1e-12),
+            "resample_s": resample, "resample_fps": frames / max(resample, 1e-12),
+            "ratio": resample / max(decode, 1e-12), "stats": res.stats}
