@@ -43,15 +43,20 @@ def _capture_fingerprint(ds: CaptureDataset) -> str:
 
 
 def _diagnostic_columns(res: Resampled) -> np.ndarray:
-    """Lit columns with the largest share of missing rows (the interesting ones for Figure 4)."""
-    lit = np.flatnonzero(res.lit)
-    if lit.size == 0:
+    """Lit columns whose diagonal was measured, spread over the share of missing rows, the one
+    closest to half missing first (the paper's Figure 4 shows such a column)."""
+    n = len(res.lit)
+    cand = np.flatnonzero(res.lit & res.observed[np.arange(n), np.arange(n)])
+    if cand.size == 0:
+        cand = np.flatnonzero(res.lit)
+    if cand.size == 0:
         return np.zeros(0, np.int64)
-    missing = (~res.observed[:, lit]).mean(axis=0)
-    # spread choices over the range of missing fractions, most-missing first
-    order = lit[np.argsort(-missing, kind="stable")]
+    missing = (~res.observed[:, cand]).mean(axis=0)
+    order = cand[np.argsort(missing, kind="stable")]
     pick = np.unique(np.linspace(0, len(order) - 1, min(N_DIAGNOSTIC_COLUMNS, len(order))).astype(int))
-    return order[pick]
+    cols = order[pick]
+    half = np.argmin(np.abs((~res.observed[:, cols]).mean(axis=0) - 0.5))
+    return np.r_[cols[half], np.delete(cols, half)]
 
 
 def _save_checkpoint(work: Path, fp: str, res: Resampled) -> None:

@@ -112,10 +112,10 @@ def _figure4(model: Model, out_dir: Path, where: str) -> Path | None:
         raise SchemaError(f"diagnostics columns_before has shape {before.shape} for {len(index)} columns of "
                           f"{N} vertices", where, "re-run `disco process`")
     miss = ~np.asarray(model.observed, bool)[:, index] | ~(np.isfinite(before).all(axis=2)) | (before.max(axis=2) <= 0)
+    # processing puts the most instructive column first (lit, its diagonal measured, about half
+    # of its rows missing); fall back to the lit one with the most missing entries
     lit = np.asarray(model.lit, bool)[index]
-    # the most instructive column: the lit one with the most missing entries
-    score = np.where(lit, miss.sum(axis=0), -1)
-    j = int(np.argmax(score))
+    j = 0 if lit[0] and miss[:, 0].mean() < 1.0 else int(np.argmax(np.where(lit, miss.sum(axis=0), -1)))
     k = int(index[j])
     return figure_column(out_dir / "figure4_column.png", model.mesh, np.where(np.isfinite(before[:, j]), before[:, j], 0),
                          model.F_column(k), miss[:, j], k)
