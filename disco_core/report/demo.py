@@ -41,6 +41,11 @@ def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str,
     t = time.perf_counter()
     metrics = evaluate(bundle, scene, out / "eval")
     stages["evaluate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    from .figures_sim import write_capture_figures
+
+    write_capture_figures(capture, out / "capture_figures")
+    stages["figures"] = time.perf_counter() - t
     stages["total"] = time.perf_counter() - t0
 
     report = {
@@ -51,11 +56,11 @@ def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str,
         **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))},
     }
     atomic_write_json(out / "report.json", report)
-    atomic_write_bytes(out / "report.md", _markdown(report, scene, metrics).encode())
+    atomic_write_bytes(out / "report.md", _markdown(report, scene, out / "eval").encode())
     return report
 
 
-def _markdown(report: dict, scene, metrics: dict) -> str:
+def _markdown(report: dict, scene, eval_dir: Path) -> str:
     lines = [f"# disco demo — scene `{report['scene']}`", "", scene.notes.strip(), "",
              "## Stages (seconds)", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in report["stages"].items()]
@@ -68,8 +73,9 @@ def _markdown(report: dict, scene, metrics: dict) -> str:
         p = report.get(f"relight.{l.name}.psnr_db")
         if r is not None:
             lines.append(f"| {l.name} | {r:.4f} | {p:.1f} |")
-    figs = sorted((Path(metrics.get("figures_dir", "eval"))).glob("*.png")) if "figures_dir" in metrics else []
-    if figs:
-        lines += ["", "## Figures", ""]
-        lines += [f"![{f.stem}](eval/{f.name})" for f in figs]
+    for title, folder in (("Capture", eval_dir.parent / "capture_figures"), ("Evaluation", eval_dir)):
+        figs = sorted(folder.glob("*.png"))
+        if figs:
+            lines += ["", f"## {title} figures", ""]
+            lines += [f"![{f.stem}]({folder.name}/{f.name})" for f in figs]
     return "\n".join(lines) + "\n"
