@@ -6,7 +6,7 @@
     disco evaluate cow.disco --scene scene.toml --out eval/
     disco demo --out DIR
     disco validate PATH
-    disco bench {resampling,holefill,exr}
+    disco bench {resampling,holefill,exr} [--quick] [--figures DIR]
 
 Errors from ``disco_core`` (``DiscoError``) print one line naming what, where and the fix, and exit 2.
 """
@@ -72,7 +72,8 @@ def _cmd_process(a) -> int:
 def _cmd_render(a) -> int:
     from .render.render_cli import render_bundle
 
-    render_bundle(a.bundle, [Path(p) for p in a.light], Path(a.camera), Path(a.out), terms=a.terms)
+    stats = render_bundle(a.bundle, [Path(p) for p in a.light], Path(a.camera), Path(a.out), terms=a.terms)
+    print(json.dumps(stats, indent=2))
     return 0
 
 
@@ -107,7 +108,7 @@ def _cmd_validate(a) -> int:
 def _cmd_bench(a) -> int:
     from .report.bench import run_bench
 
-    print(run_bench(a.what, Path(a.out)))
+    print(run_bench(a.what, Path(a.out), quick=a.quick, figures=Path(a.figures) if a.figures else None))
     return 0
 
 
@@ -161,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="benchmarks that print tables")
     s.add_argument("what", choices=["resampling", "holefill", "exr", "all"])
     s.add_argument("--out", default="bench_out")
+    s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400)")
+    s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")
     s.set_defaults(func=_cmd_bench)
     return p
 

@@ -30,7 +30,8 @@ from ..errors import SchemaError
 from ..fsutil import atomic_write_json
 from ..model.bundle import Model, load_bundle
 from ..simulate.scene import Scene
-from ..simulate.truth_render import TRUTH_SAMPLES, truth_F, truth_image
+from ..simulate.truth_render import TRUTH_SAMPLES, truth_image
+from ..simulate.truth_throughput import truth_F
 from .image import camera_from_spec, render_model_image, write_exr_image
 from .relight import relight_vertices
 
@@ -66,7 +67,7 @@ def _log_rmse(d: np.ndarray, sel: np.ndarray):
 
 
 def score_F(model: Model, material_field, columns: int = 256, seed: int = 0) -> dict:
-    """Score F against :func:`~disco_core.simulate.truth_render.truth_F` on ``columns`` random columns.
+    """Score F against :func:`~disco_core.simulate.truth_throughput.truth_F` on ``columns`` random columns.
 
     Keys: ``F.observed_fraction`` (all of F), ``F.lit_fraction``, ``F.n_columns``,
     ``F.log_rmse_observed``, ``F.log_rmse_filled``, ``F.log_rmse_filled_near`` (filled entries

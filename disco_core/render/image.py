@@ -35,7 +35,7 @@ from ..fsutil import atomic_write_bytes
 from ..geometry.frames import Camera, intrinsics, look_at
 from ..geometry.raycast import first_hits
 from ..model.bundle import Model
-from ..simulate.scene import CameraSpec, _camera_spec, _Reader
+from ..simulate.scene import CameraSpec, parse_camera_table
 from .relight import transmittance
 
 #: default percentile of object pixels mapped to white in previews
@@ -60,11 +60,7 @@ def load_camera(path: str | Path) -> Camera:
         raise SchemaError(f"not valid TOML: {exc}", where) from exc
     if not isinstance(raw.get("camera"), dict):
         raise SchemaError("missing [camera] table", where, "add [camera] with position, target, width, height, fov_x_deg")
-    r = _Reader(raw["camera"], where, "camera.")
-    for k in ("position", "target"):
-        if k not in r.d:
-            raise SchemaError(f"missing key 'camera.{k}'", where)
-    return camera_from_spec(_camera_spec(r))
+    return camera_from_spec(parse_camera_table(raw["camera"], where))
 
 
 def pixel_hits(mesh, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

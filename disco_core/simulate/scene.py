@@ -211,6 +211,21 @@ def _camera_spec(r: _Reader, template: CameraSpec | None = None, posed: bool = T
     return CameraSpec(pos, tgt, w, h, fov)
 
 
+def parse_camera_table(d: dict, where: str, prefix: str = "camera.") -> CameraSpec:
+    """A posed camera from a TOML table (the ``[camera]`` of a camera file for ``disco render``):
+    ``position``, ``target`` (mm, world frame), ``width``, ``height`` (pixels, 8..16384) and
+    ``fov_x_deg`` (1..170), all required (a scene's ``[evaluate.camera]`` may leave out ``target``). Raises ``SchemaError`` naming
+    ``where`` and the key (``prefix`` + key)."""
+    if not isinstance(d, dict):
+        raise SchemaError(f"{prefix.rstrip('.') or 'camera'} must be a table", where,
+                          "give position, target, width, height, fov_x_deg")
+    r = _Reader(d, where, prefix)
+    for k in ("position", "target"):
+        if k not in d:
+            raise SchemaError(f"missing key {prefix + k!r}", where, "a camera needs a position and a target (mm)")
+    return _camera_spec(r)
+
+
 def _light(r: _Reader) -> LightSpec:
     name = str(r.get("name"))
     typ = str(r.get("type"))

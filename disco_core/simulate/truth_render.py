@@ -39,11 +39,8 @@ Cost: the R_d block of a chunk of pixels against all samples is computed once an
 lights at once (a matrix product over the sample axis), in float32 (the sums in float64 are not
 needed: relative error ~1e-6).
 
-**True F** (:func:`truth_F`): ``F[r, k] = ∫ hat_k(x) R_d(x, x_r) dA / A_k`` — the hat-function-
-weighted average over vertex k's fan that a model's F estimates (the Galerkin convention of §6).
-Quadrature on the regular subdivision of each fan triangle (``level^2`` points, weight = hat value
-x sub-area); for rows close to a triangle (within ``near_factor`` x its longest edge) the peaked
-``R_d`` is integrated with ``near_level^2`` points instead.
+**True F**: :func:`truth_F` (in :mod:`disco_core.simulate.truth_throughput`, re-exported here)
+integrates the same kernel over the vertices' triangle fans.
 """
 from __future__ import annotations
 
@@ -51,8 +48,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from ..dtypes import IMAGE_DTYPE, finite_or_zero
 from ..errors import InputError
@@ -155,19 +150,30 @@ def crack_factor(field: MaterialField, xo, xi) -> np.ndarray:
     ``(a, b, 3)`` temporaries or divisions: with ``u = x_o - c``, ``v = x_i - c`` and the signed
     plane distances ``s_o, s_i`` the crossing point is ``p - c = (s_o v - s_i u) / (s_o - s_i)``, so
     it lies in the disk iff ``s_o^2 |v|^2 + s_i^2 |u|^2 - 2 s_o s_i u.v < R^2 (s_o - s_i)^2``.
+    Only pairs on opposite sides of the plane are tested (the two blocks ``s_o > 0 > s_i`` and
+    ``s_o < 0 < s_i``).
     """
+    xo = np.asarray(xo, float).reshape(-1, 3)
+    xi = np.asarray(xi, float).reshape(-1, 3)
     f = np.ones((len(xo), len(xi)), np.float32)
     for c in field.cracks:
         u = np.asarray(xo - c.point, np.float32)
         v = np.asarray(xi - c.point, np.float32)
         nrm = np.asarray(c.normal, np.float32)
-        so, si = (u @ nrm)[:, None], (v @ nrm)[None, :]
-        uu, vv = np.einsum("ij,ij->i", u, u)[:, None], np.einsum("ij,ij->i", v, v)[None, :]
-        sosi = so * si
-        lhs = (so * so) * vv + uu * (si * si) - 2.0 * sosi * (u @ v.T)
-        dd = so - si
-        hit = (sosi < 0) & (lhs < np.float32(c.radius_mm ** 2) * dd * dd)
-        f[hit] *= np.float32(c.transmission)
+        so_all, si_all = u @ nrm, v @ nrm
+        uu_all, vv_all = np.einsum("ij,ij->i", u, u), np.einsum("ij,ij->i", v, v)
+        for ia, ib in ((so_all > 0, si_all < 0), (so_all < 0, si_all > 0)):  # the two opposite-side blocks
+            ia, ib = np.flatnonzero(ia), np.flatnonzero(ib)
+            if not len(ia) or not len(ib):
+                continue
+            so, si = so_all[ia, None], si_all[None, ib]
+            sosi = so * si
+            lhs = (so * so) * vv_all[None, ib] + uu_all[ia, None] * (si * si) - 2.0 * sosi * (u[ia] @ v[ib].T)
+            dd = so - si
+            hit = lhs < np.float32(c.radius_mm ** 2) * dd * dd
+            if hit.any():
+                blk = np.ix_(ia, ib)
+                f[blk] = np.where(hit, f[blk] * np.float32(c.transmission), f[blk])
     return f
 
 
@@ -208,13 +214,54 @@ def near_term(field: MaterialField, xo, po: PointParams, rho: float) -> np.ndarr
 _SUB_BLOCK = 1 << 15
 
 
+def _halves(p: PointParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-point halves of the coefficients, ``(3, n) float32`` each, so that a pair's mean needs one
+    addition: ``sigma_s'/2``, ``sigma_t/2`` and ``3 sigma_a / 2`` (for ``sigma_tr^2 = 3 sigma_a sigma_t``)."""
+    ss, sa = np.asarray(p.sigma_s_prime, float), np.asarray(p.sigma_a, float)
+    f = lambda x: np.ascontiguousarray(x.T, dtype=np.float32)
+    return f(0.5 * ss), f(0.5 * (ss + sa)), f(1.5 * sa)
+
+
+def _rd_channel(r2, hs_a, hs_b, ht_a, ht_b, ha3_a, ha3_b, zv_over_zr) -> np.ndarray:
+    """``4 pi R_d`` of one channel (no boundary transmissions, no cracks), float32, shaped like ``r2``.
+
+    ``r2``: squared distances (mm^2, float32); the coefficient halves of the two points (see
+    :func:`_halves`) broadcast against it (numpy float32 scalars for a homogeneous set of pairs).
+    Jensen's dipole with ``alpha' = sigma_s'/sigma_t``, ``z_r = 1/sigma_t``, ``z_v = z_r (1 + 4A/3)``,
+    written with few array passes: ``sum_z z (1 + sigma_tr d) e^{-sigma_tr d} / d^3`` times alpha'.
+    """
+    one = np.float32(1.0)
+    st = ht_a + ht_b
+    zr = one / st
+    nstr = -np.sqrt((ha3_a + ha3_b) * st)  # -sigma_tr
+    zr2 = zr * zr
+    acc = None
+    for k in (one, np.float32(zv_over_zr)):  # the real and the virtual source
+        d2 = r2 + (zr2 if k == one else zr2 * (k * k))
+        d = np.sqrt(d2)
+        t = nstr * d  # -sigma_tr d
+        term = (one - t) * np.exp(t)
+        d2 *= d
+        term /= d2
+        term *= zr if k == one else zr * k
+        if acc is None:
+            acc = term
+        else:
+            acc += term
+    acc *= (hs_a + hs_b) * zr  # alpha'
+    return acc
+
+
 def dipole_kernel(field: MaterialField, xo, po: PointParams, xi, pi: PointParams, soften_mm: float = 0.0,
-                  with_tau: bool = True) -> np.ndarray:
+                  with_tau: bool = True, crack: np.ndarray | None = None) -> np.ndarray:
     """``(3, a, b) float32``: R_d(x_i[b], x_o[a]) per channel exactly as
     :meth:`MaterialField.rd_cross` defines it (dipole of the mean coefficients, cracks), evaluated
-    at the softened distance of :func:`softened_r2` with radius ``soften_mm`` (0: exact). ``with_tau=False`` leaves out the boundary transmissions
-    ``tau_i tau_o`` (the caller folds them into its weights). Evaluated in cache-sized sub-blocks
-    of rows (memory traffic, not arithmetic, bounds this on a CPU)."""
+    at the softened distance of :func:`softened_r2` with radius ``soften_mm`` (0: exact).
+    ``with_tau=False`` leaves out the boundary transmissions ``tau_i tau_o`` (the caller folds them
+    into its weights). Evaluated in cache-sized sub-blocks of rows (memory traffic, not arithmetic,
+    bounds this on a CPU). The field's R_d is symmetric, so ``dipole_kernel(f, y, py, x, px)`` is
+    the transpose of ``dipole_kernel(f, x, px, y, py)``. ``crack``: the ``(a, b)`` result of
+    :func:`crack_factor` when the caller has it already."""
     xo = np.asarray(xo, float).reshape(-1, 3)
     xi = np.asarray(xi, float).reshape(-1, 3)
     a, b = len(xo), len(xi)
@@ -224,40 +271,28 @@ def dipole_kernel(field: MaterialField, xo, po: PointParams, xi, pi: PointParams
     homo = _homogeneous(po, pi)
     _, _, zr1, zv1 = dipole_constants(1.0, 1.0, field.eta)
     zv_over_zr = np.float32(zv1 / zr1)  # 1 + 4A/3, independent of the coefficients
-    f32 = lambda x: np.asarray(x, np.float32)
-    # per-point halves of the coefficients, so a pair's mean is one addition
-    hs_o, ha_o = f32(0.5 * po.sigma_s_prime), f32(0.5 * po.sigma_a)
-    hs_i, ha_i = f32(0.5 * pi.sigma_s_prime), f32(0.5 * pi.sigma_a)
-    tau_o, tau_i = f32(po.tau), f32(pi.tau)
-    rows = max(1, _SUB_BLOCK // b)
+    ho, hi = _halves(po), _halves(pi)
+    tau_o = np.ascontiguousarray(np.asarray(po.tau, float).T, dtype=np.float32)  # (3, a)
+    tau_i = np.ascontiguousarray(np.asarray(pi.tau, float).T, dtype=np.float32)
     c4pi = np.float32(1.0 / (4.0 * np.pi))
+    rows = max(1, _SUB_BLOCK // b)
     r2_all = softened_r2(_sq_dist(xo, xi), soften_mm).astype(np.float32)
-    crack_all = crack_factor(field, xo, xi) if field.cracks else None
+    crack_all = None if not field.cracks else crack_factor(field, xo, xi) if crack is None else crack
     for r0 in range(0, a, rows):  # cache-sized blocks of rows, vectorised inside
         sl = slice(r0, r0 + rows)
         r2 = r2_all[sl]
-        crack = None if crack_all is None else crack_all[sl]
         for c in range(3):  # channels
             if homo:
-                ss = hs_o[0, c] + hs_i[0, c]
-                sa = ha_o[0, c] + ha_i[0, c]
+                args = [h[c, 0] for pair in zip(ho, hi) for h in pair]
             else:
-                ss = hs_o[sl, c, None] + hs_i[None, :, c]
-                sa = ha_o[sl, c, None] + ha_i[None, :, c]
-            st = ss + sa
-            s_tr = np.sqrt(np.float32(3.0) * sa * st)
-            z_r = np.float32(1.0) / st
-            acc = None
-            for z in (z_r, z_r * zv_over_zr):
-                d = np.sqrt(r2 + z * z)
-                t = s_tr * d
-                term = z * (t + np.float32(1.0)) * np.exp(-t) / (d * d * d)
-                acc = term if acc is None else acc + term
-            acc *= (ss / st) * c4pi  # alpha' / (4 pi)
+                args = [x for h_o, h_i in zip(ho, hi) for x in (h_o[c, sl, None], h_i[c, None, :])]
+            acc = _rd_channel(r2, *args, zv_over_zr)
             if with_tau:
-                acc *= tau_o[sl, c, None] * tau_i[None, :, c]
-            if crack is not None:
-                acc *= crack
+                acc *= (c4pi * tau_o[c, sl, None]) * tau_i[c, None, :]
+            else:
+                acc *= c4pi
+            if crack_all is not None:
+                acc *= crack_all[sl]
             out[c, sl] = acc
     return out
 
@@ -337,102 +372,16 @@ def truth_image(scene_mesh: Mesh, material_field: MaterialField, lights, camera:
     return img.reshape(len(lights), H, W, 3), hit.reshape(H, W)
 
 
-# --------------------------------------------------------------------------------------- true F
+def __getattr__(name: str):
+    """``truth_F`` and ``triangle_rule`` live in :mod:`.truth_throughput` (imported on first use: it
+    imports this module's kernel)."""
+    if name in ("truth_F", "triangle_rule"):
+        from . import truth_throughput
 
-def _fan_triples(mesh: Mesh, columns: np.ndarray):
-    """``(face, corner, column index)`` for every corner of a face that is one of ``columns``."""
-    pos = np.full(mesh.n_vertices, -1, np.int64)
-    pos[columns] = np.arange(len(columns))
-    f, j = np.nonzero(pos[mesh.faces] >= 0)
-    return f, j, pos[mesh.faces[f, j]]
-
-
-def _rd_indexed(field: MaterialField, Y, py: PointParams, iy, X, px: PointParams, ix) -> np.ndarray:
-    """``(n, 3) float64`` R_d(Y[iy[n]], X[ix[n]]) for matched pairs, from precomputed point
-    parameters (same definition as :meth:`MaterialField.rd_pairs`)."""
-    xi, xo = Y[iy], X[ix]
-    r2 = np.sum((xi - xo) ** 2, axis=1)[:, None]
-    ss = 0.5 * (py.sigma_s_prime[iy] + px.sigma_s_prime[ix])
-    sa = 0.5 * (py.sigma_a[iy] + px.sigma_a[ix])
-    alpha, s_tr, z_r, z_v = dipole_constants(ss, sa, field.eta)
-    rd = 0.0
-    for z in (z_r, z_v):
-        d = np.sqrt(r2 + z * z)
-        rd = rd + z * (1 + s_tr * d) * np.exp(-s_tr * d) / d**3
-    rd = rd * alpha / (4 * np.pi) * py.tau[iy] * px.tau[ix]
-    for c in field.cracks:
-        u, v = xo - c.point, xi - c.point
-        so, si = u @ c.normal, v @ c.normal
-        lhs = so * so * np.sum(v * v, 1) + si * si * np.sum(u * u, 1) - 2 * so * si * np.sum(u * v, 1)
-        hit = (so * si < 0) & (lhs < c.radius_mm ** 2 * (so - si) ** 2)
-        rd = rd * np.where(hit, c.transmission, 1.0)[:, None]
-    return rd
+        return getattr(truth_throughput, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def truth_F(mesh: Mesh, material_field: MaterialField, columns, level: int = 4, near_level: int = 14,
-            near_factor: float = 2.0) -> np.ndarray:
-    """True throughput ``(N, len(columns), 3) float64`` mm^-2 for the vertex ``columns``:
-    ``F[r, i] = ∫ hat_k R_d(x, x_r) dA / A_k`` with ``k = columns[i]`` (see the module docstring)."""
-    field = material_field
-    cols = np.asarray(columns, np.int64).reshape(-1)
-    N = mesh.n_vertices
-    if cols.size and (cols.min() < 0 or cols.max() >= N):
-        raise InputError(f"columns must lie in [0, {N}), got [{cols.min()}, {cols.max()}]")
-    out = np.zeros((N, len(cols), 3))
-    if not cols.size:
-        return out
-    tf, tj, ti = _fan_triples(mesh, cols)
-    A = mesh.vertex_areas[cols]
-    fu, finv = np.unique(tf, return_inverse=True)  # faces in any fan, and each triple's face slot
-    X = mesh.vertices
-    px = field.params(X)
-
-    # coarse: all rows against level^2 points per fan face
-    bq = subdivision_bary(level)
-    nq = len(bq)
-    S = face_samples(mesh, fu, level)
-    ps = field.params(S.points)
-    # sparse (n_points, n_cols): weight * hat / A for every (point, triple)
-    rows_q = (finv[:, None] * nq + np.arange(nq)[None, :]).ravel()
-    vals = (S.weights[rows_q] * bq[np.tile(np.arange(nq), len(tf)), np.repeat(tj, nq)] / np.repeat(A[ti], nq))
-    Wq = sp.csr_matrix((vals, (rows_q, np.repeat(ti, nq))), shape=(len(S.points), len(cols)))
-    blk = max(nq, (KERNEL_BLOCK // max(N, 1)) // nq * nq)
-    for q0 in range(0, len(S.points), blk):  # blocks of quadrature points
-        sl = slice(q0, q0 + blk)
-        K = dipole_kernel(field, X, px, S.points[sl], ps.take(sl))  # (3, N, q) float32
-        Wb = Wq[sl].toarray().astype(np.float32)  # (q, n_cols), small
-        for c in range(3):
-            out[:, :, c] += K[c] @ Wb
-
-    # near rows: replace the coarse quadrature of (face, row) pairs close to the face by a fine one
-    tri = X[mesh.faces[fu]]
-    cen = tri.mean(axis=1)
-    reach = near_factor * np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
-    dm = cKDTree(cen).sparse_distance_matrix(cKDTree(X), float(reach.max()), output_type="coo_matrix")
-    keep = dm.data < reach[dm.row]
-    pf, pr = dm.row[keep], dm.col[keep]  # (face slot, row) pairs
-    if len(pf):
-        delta = np.zeros((len(pf), 3, 3))  # (pair, corner, channel)
-        for b, sign in ((subdivision_bary(near_level), 1.0), (bq, -1.0)):  # fine minus coarse
-            nb = len(b)
-            Q = face_samples(mesh, fu, int(round(np.sqrt(nb))))  # nb points per face slot, in order
-            pq = field.params(Q.points)
-            chunk = max(1, 400_000 // nb)
-            for p0 in range(0, len(pf), chunk):  # blocks of pairs, vectorised inside
-                f_, r_ = pf[p0:p0 + chunk], pr[p0:p0 + chunk]
-                iq = (f_[:, None] * nb + np.arange(nb)[None, :]).ravel()
-                rd = _rd_indexed(field, Q.points, pq, iq, X, px, np.repeat(r_, nb)).reshape(len(f_), nb, 3)
-                wq = Q.weights[f_ * nb]  # (p,) sub-area of the face's points
-                delta[p0:p0 + chunk] += sign * np.einsum("pqc,qj,p->pjc", rd, b, wq)
-        # scatter to the columns whose fans contain the face: triple (face slot, corner) -> column
-        slot_corner = np.full((len(fu), 3), -1, np.int64)
-        slot_corner[finv, tj] = ti
-        colx = slot_corner[pf]  # (pairs, 3)
-        pp, jj = np.nonzero(colx >= 0)
-        ci = colx[pp, jj]
-        np.add.at(out, (pr[pp], ci), delta[pp, jj] / A[ci][:, None])
-    return finite_or_zero(np.maximum(out, 0.0))
-
-
-__all__ = ["SurfaceSamples", "subdivision_bary", "face_samples", "surface_samples", "dipole_kernel",
-           "interpolated_normals", "truth_radiance_at", "truth_image", "truth_F", "TRUTH_SAMPLES", "NEAR_RADIUS_SPACINGS"]
+__all__ = ["SurfaceSamples", "subdivision_bary", "face_samples", "surface_samples", "dipole_kernel", "crack_factor",
+           "softened_r2", "near_term", "interpolated_normals", "truth_radiance_at", "truth_image", "TRUTH_SAMPLES",
+           "NEAR_RADIUS_SPACINGS", "KERNEL_BLOCK"]

@@ -13,7 +13,7 @@ from disco_core.errors import SchemaError
 from disco_core.model.bundle import Model, write_bundle
 from disco_core.render.evaluate import FILLED_NEAR_MM, evaluate, image_metrics
 from disco_core.simulate.scene import load_scene
-from disco_core.simulate.truth_render import truth_F
+from disco_core.simulate.truth_throughput import truth_F
 
 SCENE = """
 schema_version = 1

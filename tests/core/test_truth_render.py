@@ -1,5 +1,8 @@
-"""The ground-truth renderer and the true F against closed forms and the material field's own R_d."""
+"""The ground-truth renderer (simulate.truth_render) and the true F (simulate.truth_throughput) against
+closed forms and the material field's own R_d."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -11,8 +14,8 @@ from disco_core.optics.dipole import Material, dipole_total_reflectance
 from disco_core.optics.fresnel import fresnel_transmittance
 from disco_core.simulate.material_field import Crack, MaterialField, Patch, Veins
 from disco_core.simulate.scene import LightSpec
-from disco_core.simulate.truth_render import (crack_factor, dipole_kernel, subdivision_bary, surface_samples,
-                                              truth_F, truth_image)
+from disco_core.simulate.truth_render import crack_factor, dipole_kernel, subdivision_bary, surface_samples, truth_image
+from disco_core.simulate.truth_throughput import triangle_rule, truth_F
 
 MARBLE = Material.named("marble")
 
@@ -50,6 +53,12 @@ def test_subdivision_quadrature_is_exact_for_linear_functions():
         b = subdivision_bary(m)
         assert b.shape == (m * m, 3) and np.all(b > 0)
         np.testing.assert_allclose(b.mean(axis=0), [1 / 3] * 3, atol=1e-14)  # centroid rule: exact for linear
+    for m in (1, 2):  # Dunavant's rule: exact for polynomials of degree 5 (integral of b1^p b2^q = 2 p! q! / (p+q+2)!)
+        b, w = triangle_rule(m)
+        assert b.shape == (7 * m * m, 3) and np.all(b > 0) and w.sum() == pytest.approx(1.0, abs=1e-14)
+        for p, q in ((0, 0), (1, 0), (2, 3), (4, 1), (0, 5)):
+            exact = 2.0 * math.factorial(p) * math.factorial(q) / math.factorial(p + q + 2)
+            assert np.sum(w * b[:, 1] ** p * b[:, 2] ** q) == pytest.approx(exact, rel=1e-12)
     mesh = icosphere()
     s = surface_samples(mesh, 5000)
     assert 0.6 * 5000 < len(s.points) < 1.6 * 5000
@@ -100,13 +109,16 @@ def test_truth_image_converges_with_sample_density():
     assert np.all(np.isfinite(hi)) and hi.min() >= 0 and hi[:, ~mask].max() == 0
 
 
-@pytest.mark.parametrize("cracks", [False, True])
-def test_truth_F_matches_a_dense_quadrature_of_the_field(cracks):
+@pytest.mark.parametrize("kind", ["homogeneous", "veins", "cracks"])
+def test_truth_F_matches_a_dense_quadrature_of_the_field(kind):
     """F[r, k] = hat-weighted average of R_d over k's fan, computed independently with rd_cross."""
     mesh = icosphere(2)
     field = rich_field()
-    if not cracks:
+    cracks = kind == "cracks"
+    if kind == "veins":
         field = MaterialField(field.base, field.veins, field.patches, (), field.eta)
+    elif kind == "homogeneous":
+        field = MaterialField(field.base, eta=field.eta)
     cols = np.array([0, 7, 100])
     F = truth_F(mesh, field, cols)
     assert F.shape == (mesh.n_vertices, 3, 3)
@@ -120,11 +132,13 @@ def test_truth_F_matches_a_dense_quadrature_of_the_field(cracks):
         w = (mesh.face_areas[fan][:, None] / (m * m) * b[:, corner].T).ravel()  # hat x sub-area
         ref[:, i] = np.einsum("q,qrc->rc", w, field.rd_cross(pts, mesh.vertices)) / mesh.vertex_areas[k]
     rel = np.abs(F / ref - 1)
-    # measured: median 1e-3, max 1.1 % (far entries of 3.6 mm triangles) without the crack
-    assert np.median(rel) < 3e-3
+    # measured: median 1.2e-4, max 0.28 % without the crack; with it median 2.4e-4, 0.2 % of the
+    # entries above 5 %, max 5.6 % (the 16-point centroid rule this replaced: 1.1e-3 / 1.1 %, and
+    # 1.8 % of the entries above 5 %, max 20 %); the reference is itself a 576-point centroid rule
+    assert np.median(rel) < 5e-4
     if not cracks:
-        assert rel.max() < 0.02
+        assert rel.max() < 0.006
     else:  # the crack makes R_d discontinuous inside some fans: those entries converge slowly
-        assert np.mean(rel > 0.05) < 0.05 and rel.max() < 0.5
+        assert np.mean(rel > 0.05) < 0.01 and rel.max() < 0.15
     # the diagonal is each column's peak
     assert np.all(F[cols, np.arange(3)] >= F.max(axis=0) * 0.999)
