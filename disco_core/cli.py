@@ -6,7 +6,7 @@
     disco evaluate cow.disco --scene scene.toml --out eval/
     disco demo --out DIR
     disco validate PATH
-    disco bench {resampling,holefill,exr} [--quick] [--figures DIR]
+    disco bench {resampling,holefill,exr,relight} [--quick] [--figures DIR]
 
 Errors from ``disco_core`` (``DiscoError``) print one line naming what, where and the fix, and exit 2.
 """
@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "all"])
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "all"])
     s.add_argument("--out", default="bench_out")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")

@@ -1,0 +1,150 @@
+"""``disco bench relight``: what relighting costs per frame (paper §8: rendering with the global term).
+
+One frame = one light: irradiance with self-shadows at the vertices and the incident flux
+(:func:`~disco_core.render.relight.incident_flux`), radiosity ``B = F Phi``
+(:func:`~disco_core.render.relight.apply_F`, F read from the memory-mapped bundle in row blocks) and the
+image (one Embree ray per pixel + Gouraud, :func:`~disco_core.render.image.render_model_image`) from the
+scene's held-out camera at its own size and at twice its size. Measured for F stored as float32 and
+float16 (bundles written with :func:`~disco_core.model.bundle.write_bundle`), with the bundle size on disk
+and the float16 price in accuracy (its B and image against the float32 ones).
+
+Departure: F is SYNTHETIC — ``F[r, k, c] = w_c exp(-|x_r - x_k| / 5 mm) / (2 pi 25 mm^2)`` over all
+vertex pairs, a dense matrix of the size and value range of a measured one. The true hat-averaged F
+(:func:`~disco_core.simulate.truth_throughput.truth_F`) takes far too long to build for all columns
+of the cow; the time of each step does not depend on the values, only the float16 accuracy rows do.
+Times are warm (page cache, Embree BVH built; the BVH build is its own row), best of ``reps``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: length (mm) and channel weights of the synthetic F
+SYNTH_LENGTH_MM = 5.0
+SYNTH_WEIGHTS = (1.0, 0.8, 0.6)
+
+
+def synthetic_F(mesh, length_mm: float = SYNTH_LENGTH_MM, weights=SYNTH_WEIGHTS) -> np.ndarray:
+    """``(N, N, 3) float32`` dense ``w_c exp(-d / length) / (2 pi length^2)`` (mm^-2), d vertex distances (mm)."""
+    from scipy.spatial.distance import cdist
+
+    v = np.asarray(mesh.vertices, np.float64)
+    base = np.exp(-cdist(v, v) / length_mm).astype(np.float32)
+    base *= np.float32(1.0 / (2.0 * np.pi * length_mm**2))
+    F = np.empty(base.shape + (3,), np.float32)
+    for c, w in enumerate(weights):  # three channels
+        np.multiply(base, np.float32(w), out=F[:, :, c])
+    return F
+
+
+def _best(fn, reps: int):
+    """``(best seconds, last result)`` of ``reps`` calls of ``fn()``."""
+    best, out = float("inf"), None
+    for _ in range(max(1, reps)):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
+
+
+def bench_relight(scene=None, reps: int = 9, scales=(1, 2)) -> list[dict]:
+    """Per-frame relighting times (ms) for F stored as float32 and float16, bundle sizes (MB) and the
+    float16 accuracy (relative to float32), on ``scene`` (default: the demo scene, 2930-vertex cow)
+    with its ``[[evaluate.lights]]`` (one per type) and ``[evaluate.camera]`` scaled by ``scales``.
+
+    Returns rows ``{"step", "unit", "float32", "float16"}``. ~5-15 s on the demo cow (2 busy cores).
+    """
+    from ..model.bundle import Model, load_bundle, write_bundle
+    from ..simulate.scene import default_scene_path, load_scene
+    from .image import camera_from_spec, render_model_image
+    from .relight import apply_F, incident_flux
+
+    scene = load_scene(default_scene_path()) if scene is None else scene
+    mesh = scene.mesh
+    N = mesh.n_vertices
+    fresnel = scene.has("fresnel")
+    lights = {}
+    for l in scene.eval_lights:  # the first light of each type
+        lights.setdefault(l.type, l)
+    specs = []
+    if scene.eval_camera is not None:
+        specs = [dataclasses.replace(scene.eval_camera, width=scene.eval_camera.width * s,
+                                     height=scene.eval_camera.height * s) for s in scales]
+    dtypes = ("float32", "float16")
+    res = {d: {} for d in dtypes}
+    order: list[tuple[str, str]] = []
+
+    def put(d, step, unit, value):
+        if (step, unit) not in order:
+            order.append((step, unit))
+        res[d][(step, unit)] = float(value)
+
+    B_ref = img_ref = None
+    with tempfile.TemporaryDirectory() as tmp:
+        F = synthetic_F(mesh)
+        model = Model(mesh, F, np.ones((N, N), bool), np.ones(N, bool), np.ones(N, np.float32), scene.material.eta)
+        for d in dtypes:
+            t = time.perf_counter()
+            path = write_bundle(Path(tmp) / f"bench_{d}.disco", model, d)
+            put(d, "write bundle", "s", time.perf_counter() - t)
+        del F, model
+        for d in dtypes:
+            path = Path(tmp) / f"bench_{d}.disco"
+            put(d, "bundle on disk", "MB", _dir_bytes(path) / 1e6)
+            put(d, "F.npy on disk", "MB", os.path.getsize(path / "F.npy") / 1e6)
+            t = time.perf_counter()
+            m = load_bundle(path, mmap=True)
+            put(d, "load bundle (mmap)", "ms", 1e3 * (time.perf_counter() - t))
+            cams = [camera_from_spec(s) for s in specs]
+            if d == dtypes[0] and cams:  # first ray cast on a fresh mesh builds the BVH
+                t = time.perf_counter()
+                render_model_image(m, np.zeros((N, 3)), cams[0], fresnel)
+                put(d, "Embree BVH build + first cast", "ms", 1e3 * (time.perf_counter() - t))
+            irr_ms = []
+            phi = None
+            for typ, l in lights.items():
+                s, p = _best(lambda l=l: incident_flux(m, [l], fresnel), reps)
+                put(d, f"irradiance + shadows ({typ})", "ms", 1e3 * s)
+                irr_ms.append(1e3 * s)
+                phi = p if phi is None else phi
+            if phi is None:
+                continue
+            s, B = _best(lambda: apply_F(m.F, phi, m.F_scale), reps)
+            put(d, "B = F Phi (1 light)", "ms", 1e3 * s)
+            f_ms = 1e3 * s
+            if len(lights) > 1:
+                phis = np.concatenate([incident_flux(m, [l], fresnel) for l in lights.values()])
+                s, _ = _best(lambda: apply_F(m.F, phis, m.F_scale), reps)
+                put(d, f"B = F Phi ({len(lights)} lights in one pass)", "ms", 1e3 * s)
+            for spec, cam in zip(specs, cams):
+                s, (img, _) = _best(lambda cam=cam: render_model_image(m, B[0], cam, fresnel), reps)
+                put(d, f"image {spec.width}x{spec.height}", "ms", 1e3 * s)
+                put(d, f"total per frame {spec.width}x{spec.height}", "ms", float(np.mean(irr_ms)) + f_ms + 1e3 * s)
+                if spec is specs[0]:
+                    if d == dtypes[0]:
+                        B_ref, img_ref = B, img
+                    else:
+                        ref = np.abs(B_ref).max()
+                        put(d, "B max abs diff / max B, vs float32", "1", np.abs(B - B_ref).max() / max(ref, 1e-300))
+                        den = np.sqrt(np.mean(img_ref.astype(np.float64) ** 2))
+                        put(d, "image RMS diff / RMS, vs float32", "1",
+                            np.sqrt(np.mean((img.astype(np.float64) - img_ref) ** 2)) / max(den, 1e-300))
+            del m
+    return [{"step": step, "unit": unit, **{dt: res[dt].get((step, unit), "-") for dt in dtypes}}
+            for step, unit in order]
+
+
+#: the table title for :func:`bench_relight` rows (``disco bench relight``)
+TITLE = ("Relighting time per frame (demo cow, 2930 vertices; SYNTHETIC dense F = exp(-d/5 mm), for timing "
+         "only; F memory-mapped; warm, best of 9)")
+
+__all__ = ["bench_relight", "synthetic_F", "TITLE", "SYNTH_LENGTH_MM", "SYNTH_WEIGHTS"]

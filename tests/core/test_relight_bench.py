@@ -1,0 +1,38 @@
+"""``disco bench relight`` smoke test on a small sphere: the table has every step, sizes match the
+known storage (4 vs 2 bytes per F entry), values are finite. No timing assertions."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import trimesh
+
+from disco_core.geometry.mesh import make_mesh
+from disco_core.render.relight_bench import bench_relight, synthetic_F
+from disco_core.simulate.scene import default_scene_path, load_scene
+
+
+def test_bench_relight_small_sphere():
+    tm = trimesh.creation.icosphere(2, radius=12.0)  # 162 vertices
+    mesh = make_mesh(tm.vertices + [0.0, 0.0, 28.0], tm.faces, "ico")
+    scene = dataclasses.replace(load_scene(default_scene_path()), mesh=mesh)
+    rows = bench_relight(scene, reps=1)
+    by = {r["step"]: r for r in rows}
+    N = mesh.n_vertices
+    for d, nbytes in (("float32", 4), ("float16", 2)):
+        assert abs(by["F.npy on disk"][d] * 1e6 - N * N * 3 * nbytes) <= 256  # + the .npy header
+    for step in ("irradiance + shadows (directional)", "irradiance + shadows (spot)", "irradiance + shadows (point)",
+                 "B = F Phi (1 light)", "image 128x112", "image 256x224", "total per frame 256x224"):
+        assert np.isfinite(by[step]["float32"]) and by[step]["float32"] > 0
+        assert np.isfinite(by[step]["float16"]) and by[step]["float16"] > 0
+    assert by["B max abs diff / max B, vs float32"]["float16"] < 1e-3  # half precision: 2^-11 relative
+
+
+def test_synthetic_F_is_the_formula():
+    tm = trimesh.creation.icosphere(1, radius=5.0)
+    mesh = make_mesh(tm.vertices, tm.faces, "ico")
+    F = synthetic_F(mesh, 5.0, (1.0, 0.5, 0.25))
+    d = np.linalg.norm(mesh.vertices[:, None] - mesh.vertices[None], axis=2)
+    want = np.exp(-d / 5.0) / (2 * np.pi * 25.0)
+    np.testing.assert_allclose(F[:, :, 0], want, rtol=1e-6)
+    np.testing.assert_allclose(F[:, :, 2], 0.25 * want, rtol=1e-6)
