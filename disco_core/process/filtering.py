@@ -25,8 +25,9 @@ the log / colour space of F lives with the driver, :mod:`.holefill`:
   one factorisation and the capacitance method;
 - :func:`median_irls` — the direct counterpart of ``psi = sign``: the weighted-L1 (median) steady state
   by iteratively reweighted least squares;
-- :func:`explicit_fill` — the paper's iteration itself, vectorised over all columns (one sparse matrix
-  times a dense ``(N, columns*planes)`` block per iteration).
+- :func:`explicit_fill` — the paper's iteration itself, vectorised over columns (one sparse matrix
+  times a dense float32 ``(rows, columns*planes)`` block per iteration, in chunks of columns with
+  similar holes, updating only the rows that hold an unknown).
 
 Departures, and why: the explicit step is normalised per vertex, ``alpha * sum_n w_rn (x_n - x_r) /
 sum_n w_rn`` (Jacobi; stable for ``alpha <= 1``) — a global step would have to stay below
@@ -37,7 +38,9 @@ paper's ``sign((x_n - x_r) / e_nr)`` would ignore ``e``). Unknown entries with n
 value in their column (a mesh component never observed) are not touched and are reported in the
 returned ``isolated`` mask; the caller decides their value.
 
-Shapes: ``X (N, M, P) float64`` — N graph vertices (rows), M columns, P planes; ``unknown (N, M) bool``.
+Shapes: ``X (N, M, P)`` float32 or float64 (filled in place, its dtype kept; the direct solves
+compute in float64, the explicit iteration in float32) — N graph vertices (rows), M columns, P planes;
+``unknown (N, M) bool``.
 """
 from __future__ import annotations
 
@@ -61,6 +64,8 @@ MAX_BATCH_UNKNOWNS = 20_000
 DENSE_MAX_UNKNOWNS = 700
 #: most float64 right-hand-side elements in one batch (~128 MB)
 MAX_BATCH_RHS = 16_000_000
+#: columns iterated together by the explicit solver when no hook couples them (bounded temporaries)
+_EXPLICIT_CHUNK = 256
 
 
 @dataclass(eq=False)
@@ -386,7 +391,7 @@ def solve_dirichlet(g: FilterGraph, X: np.ndarray, unknown: np.ndarray, edge_wei
                     solve: bool = True) -> tuple[np.ndarray, dict]:
     """Fill ``X[unknown]`` in place with the discrete harmonic interpolant, column by column.
 
-    ``X (N, M, P) float64``; ``unknown (N, M) bool``. ``edge_weights (m, E)``: per-column weights
+    ``X (N, M, P)`` float32/64; ``unknown (N, M) bool``. ``edge_weights (m, E)``: per-column weights
     (IRLS) instead of ``g.w`` for the ``m`` columns that have unknowns (in column order) — then every
     column is its own block. With ``solve=False`` only the
     isolation analysis runs. Returns ``(isolated (N, M) bool, info)``; isolated entries are untouched.
@@ -452,10 +457,11 @@ def edge_scale(g: FilterGraph, X: np.ndarray, known: np.ndarray) -> np.ndarray:
 def explicit_fill(g: FilterGraph, X: np.ndarray, unknown: np.ndarray, iterations: int, alpha: float,
                   psi: str = "least_squares", tolerance: float = 0.0, sigma: np.ndarray | None = None,
                   hook: Callable[[np.ndarray, np.ndarray], None] | None = None) -> tuple[np.ndarray, dict]:
-    """The paper's iteration on all columns at once, in place on ``X (N, M, P)``.
+    """The paper's iteration on the columns of ``X (N, M, P)`` with unknowns, in place.
 
     Unknown entries start at their column's mean known value (per plane). Each iteration computes
-    ``Y = Wn @ T`` (``T`` the float32 ``(N, m*P)`` block of the columns with unknowns) and moves unknown
+    ``Y = Wn @ T`` (``T`` the float32 ``(N, m*P)`` block of the columns with unknowns, in chunks of
+    ``_EXPLICIT_CHUNK`` columns when there is no hook) and moves unknown
     entries by ``alpha (Y - T)`` (least squares) or ``alpha sigma sum_n wn_rn sign(x_n - x_r)``
     (median). ``hook(T, upd)`` may change ``T`` after each update ``upd`` (the close rule of §6.2).
     Stops early when the largest update is below ``tolerance``. Returns ``(isolated, info)``.
@@ -470,40 +476,73 @@ def explicit_fill(g: FilterGraph, X: np.ndarray, unknown: np.ndarray, iterations
     if len(cols) == 0:
         return isolated, info
     un = unknown[:, cols]
-    kn = ~un
-    sub = X[:, cols]  # (N, m, P) copy
-    cnt = np.maximum(kn.sum(axis=0), 1)[:, None]
-    mean = np.einsum("nm,nmp->mp", kn.astype(np.float64), sub) / cnt
-    sub = np.where(un[..., None], mean[None], sub)
-    T = np.ascontiguousarray(sub.reshape(N, -1), dtype=np.float32)
-    U = np.repeat((un & ~isolated[:, cols]).astype(np.float32), P, axis=1)
+    m = len(cols)
     Wn = g.Wn.astype(np.float32)
     if psi == "median":
         s = edge_scale(g, X, ~unknown) if sigma is None else np.asarray(sigma, float)
-        step = np.tile(np.float32(alpha) * s.astype(np.float32), len(cols))[None, :]
-        # signed, weighted incidence: (Ma @ sign(T[b] - T[a])) gives sum_n wn_rn sign(x_n - x_r)
+        step = s.astype(np.float32)  # (P,) sigma; alpha is applied with the mask
+        # signed, weighted incidence: (Mab @ sign(T[b] - T[a])) gives sum_n wn_rn sign(x_n - x_r)
         wa = g.w / np.maximum(g.degree[g.a], 1e-300)
         wbb = g.w / np.maximum(g.degree[g.b], 1e-300)
         E = g.n_edges
-        Ma = sp.csr_matrix((wa, (g.a, np.arange(E))), shape=(N, E)).astype(np.float32)
-        Mb = sp.csr_matrix((wbb, (g.b, np.arange(E))), shape=(N, E)).astype(np.float32)
-    for it in range(int(iterations)):
+        Mab = sp.csr_matrix((np.r_[wa, -wbb], (np.r_[g.a, g.b], np.r_[np.arange(E), np.arange(E)])),
+                            shape=(N, E)).astype(np.float32)
+    # Columns are independent problems: without a hook (which couples them) they are iterated in
+    # chunks of columns with similar holes (ordered by the mean index of their unknown rows), and only
+    # the rows with an unknown in the chunk are updated — the float32 working block stays small and
+    # ~60 % of the rows drop out of the sparse product on the demo cow.
+    if hook is None:
+        key = (un * np.arange(N)[:, None]).sum(axis=0) / np.maximum(un.sum(axis=0), 1)
+        order, chunk = np.argsort(key, kind="stable"), _EXPLICIT_CHUNK
+    else:
+        order, chunk = np.arange(m), max(m, 1)
+    for c0 in range(0, m, chunk):
+        sel = order[c0:c0 + chunk]
+        cols_c, un_c = cols[sel], un[:, sel]
+        mc = len(cols_c)
+        # T: the float32 (N, mc*P) block: known values, unknowns at their column's mean known value;
+        # U: (N, mc, 1) bool, the entries that move (isolated ones keep their value)
+        sub = np.asarray(X[:, cols_c], np.float64)
+        kn = ~un_c
+        mean = np.einsum("nm,nmp->mp", kn.astype(np.float64), sub) / np.maximum(kn.sum(axis=0), 1)[:, None]
+        U = (un_c & ~isolated[:, cols_c])[..., None]
+        T = np.empty((N, mc * P), np.float32)
+        T3 = T.reshape(N, mc, P)  # a view (T is C-contiguous): T's updates show in T3
+        T3[...] = np.where(U, mean[None], sub)
+        del sub
+        ia = np.flatnonzero(U.any(axis=(1, 2))) if hook is None else np.arange(N)
+        full = len(ia) == N
+        AU = np.float32(alpha) * U[ia].astype(np.float32)  # (na, mc, 1): alpha where an entry moves
         if psi == "least_squares":
-            upd = np.float32(alpha) * U * (Wn @ T - T)
-        else:  # in column chunks: the (E, chunk) sign array stays small
-            upd = np.empty_like(T)
-            for c0 in range(0, T.shape[1], 4096):
-                sl = slice(c0, c0 + 4096)
-                sgn = np.sign(T[g.b, sl] - T[g.a, sl])
-                upd[:, sl] = U[:, sl] * step[:, sl] * (Ma @ sgn - Mb @ sgn)
-        T += upd
-        if hook is not None:
-            hook(T, upd)
-        info["iterations"] = it + 1
-        if tolerance > 0 and (it % 10 == 9 or it == iterations - 1):
-            info["last_update"] = float(np.max(np.abs(upd))) if upd.size else 0.0
-            if info["last_update"] < tolerance:
-                break
-    out = T.reshape(N, len(cols), P).astype(np.float64)
-    X[:, cols] = np.where(un[..., None], out, X[:, cols])
+            Wa = Wn if full else Wn[ia]
+        else:
+            ea = np.flatnonzero(np.isin(g.a, ia) | np.isin(g.b, ia))  # edges that touch a moving row
+            Mc = Mab if full else Mab[ia][:, ea]
+            ga, gb = (g.a, g.b) if full else (g.a[ea], g.b[ea])
+            step_c = np.tile(step, mc)[None, :]
+        last = 0.0
+        for it in range(int(iterations)):
+            if psi == "least_squares":
+                upd = Wa @ T  # (na, mc*P): the one temporary, updated in place
+                upd -= T if full else T[ia]
+            else:  # in column slices: the (E, slice) sign array stays small
+                upd = np.empty((len(ia), mc * P), np.float32)
+                for s0 in range(0, T.shape[1], 4096):
+                    sl = slice(s0, s0 + 4096)
+                    upd[:, sl] = step_c[:, sl] * (Mc @ np.sign(T[gb, sl] - T[ga, sl]))
+            upd3 = upd.reshape(len(ia), mc, P)
+            upd3 *= AU
+            if full:
+                T += upd
+            else:
+                T[ia] += upd
+            if hook is not None:
+                hook(T, upd)
+            info["iterations"] = max(info["iterations"], it + 1)
+            if tolerance > 0 and (it % 10 == 9 or it == iterations - 1):
+                last = float(np.max(np.abs(upd))) if upd.size else 0.0
+                if last < tolerance:
+                    break
+        info["last_update"] = max(info["last_update"], last)
+        X[:, cols_c] = np.where(un_c[..., None], T3, X[:, cols_c])  # the unknowns only; X keeps its dtype
     return isolated, info

@@ -42,7 +42,12 @@ The steps, in the paper's order:
    one iteration updates the far entries by the far rule, an auxiliary ``D`` by the diagonal-neighbour
    rule ``D += alpha (A D + b - D)``, and the close points by ``alpha (close_blend D +
    (1 - close_blend) far - x)`` — the same steady state.
-5. **Symmetrise** at the end.
+5. **Symmetrise** at the end, back to linear RGB.
+
+Memory: the ``(N, N, 3)`` filter-space array is float32 (:data:`FILTER_DTYPE`; log values keep ~1e-6
+absolute precision there); the output array holds the step-1 linear values of the known entries from
+the start (clamped at the floor at the end), so measurements never pass through the log planes and
+round-trip exactly; whole-matrix passes work on ``_BLOCK`` rows at a time.
 
 Solvers: ``"explicit"`` runs the paper's iteration (``iterations`` steps of ``alpha``, starting from
 each column's mean); ``"direct"`` solves the steady state of the least-squares iteration (a Laplace
@@ -81,9 +86,14 @@ from .filtering import (PSI_CHOICES, FilterGraph, PointConstrainedFill, constrai
                         median_irls, solve_dirichlet, symmetrise)
 
 SOLVERS = ("direct", "explicit")
+#: dtype of the (N, N, 3) filter-space array: log values (|ln F| < ~40) and u'v' keep ~1e-6 absolute
+#: precision in float32 (1e-6 relative in F), far below the 5 % noise of a measurement; the sparse
+#: solves still run in float64 on the gathered right-hand sides. Measured entries do not pass through
+#: it (they keep their linear float32 values), so the 120 dB round trip stays exact.
+FILTER_DTYPE = np.float32
 #: ranks of an entry for the mask-aware symmetrisation: higher wins, equal ranks are averaged
 UNKNOWN, FLOOR, FILLED, KNOWN = 0, 1, 2, 3
-_BLOCK = 512  # rows per block for the whole-matrix passes (bounded temporaries)
+_BLOCK = 128  # rows per block for the whole-matrix passes (bounded temporaries: ~9 MB each at N = 2930)
 #: direct solver, step 4: sweeps of (close points <- blend of D and the far average; far re-solved)
 #: until the close points move less than FAR_OUTER_TOL (log units); each sweep shrinks it ~3x
 FAR_OUTER_MAX_SWEEPS = 12
@@ -195,7 +205,8 @@ def _clean_weight(w) -> np.ndarray:
 
 
 def _symmetrise_observed(F, obs, weight, X) -> None:
-    """Step 1 into ``X (N, N, 3) float64``: weighted mean of the observed ones of (r,k), (k,r)."""
+    """Step 1 into ``X (N, N, 3)`` (float32): weighted mean of the observed ones of (r,k), (k,r),
+    computed in float64 per block."""
     n = F.shape[0]
     for i0 in range(0, n, _BLOCK):
         I = slice(i0, min(i0 + _BLOCK, n))
@@ -393,14 +404,17 @@ def fill_holes(F, observed, lit, mesh, weight=None, options: FillOptions | None 
     st: dict = {"solver": o.solver, "psi": o.psi, "color_space": o.color_space, "n_vertices": N}
     tick = lambda i: progress(i, 5) if progress is not None else None
 
-    # 1. symmetrise the observations (linear RGB), then move into log space
+    # 1. symmetrise the observations (linear RGB, into the output array), then move into log space
     t = time.perf_counter()
-    finite = np.isfinite(F).all(axis=2)
+    finite = np.empty((N, N), bool)
+    for i0 in range(0, N, _BLOCK):
+        finite[i0:i0 + _BLOCK] = np.isfinite(F[i0:i0 + _BLOCK]).all(axis=2)
     obs = observed & finite
+    del finite
     st["n_observed"] = int(obs.sum())
-    st["n_nonfinite_observed"] = int((observed & ~finite).sum())
-    X = np.empty((N, N, 3), np.float64)
-    _symmetrise_observed(F, obs, weight, X)
+    st["n_nonfinite_observed"] = int((observed & ~obs).sum())
+    out = np.empty((N, N, 3), np.float32)  # known entries keep these linear values to the end
+    _symmetrise_observed(F, obs, weight, out)
     known = obs | obs.T
     rank = np.where(known, KNOWN, UNKNOWN).astype(np.int8)
     st["n_known_after_symmetrisation"] = int(known.sum())
@@ -409,11 +423,12 @@ def fill_holes(F, observed, lit, mesh, weight=None, options: FillOptions | None 
     st["lit_columns"] = int(lit_eff.sum())
     st["lit_without_data"] = int((lit & ~lit_eff).sum())
     st["data_in_unlit_columns"] = int((~lit & lit_eff).sum())
-    peak = _column_peaks(X, known, o.color_space)
+    peak = _column_peaks(out, known, o.color_space)
+    X = np.empty((N, N, 3), FILTER_DTYPE)  # the filter space (log), float32: see FILTER_DTYPE
     for i0 in range(0, N, _BLOCK):
         I = slice(i0, min(i0 + _BLOCK, N))
         fl = _floor(peak[I], peak, o)
-        X[I] = np.where(known[I][..., None], to_filter_space(X[I], fl, o.color_space),
+        X[I] = np.where(known[I][..., None], to_filter_space(out[I], fl, o.color_space),
                         floor_planes(fl, o.color_space))
 
     def set_floor(mask):
@@ -468,10 +483,11 @@ def fill_holes(F, observed, lit, mesh, weight=None, options: FillOptions | None 
     # 5. symmetrise, back to linear RGB
     t = time.perf_counter()
     symmetrise(X, rank)
-    out = np.empty((N, N, 3), np.float32)
-    for i0 in range(0, N, _BLOCK):
+    for i0 in range(0, N, _BLOCK):  # filled entries from the filter space; known ones stay linear
         I = slice(i0, min(i0 + _BLOCK, N))
-        out[I] = from_filter_space(X[I], o.color_space)
+        fl = _floor(peak[I], peak, o)[..., None]
+        out[I] = np.where(known[I][..., None], np.maximum(out[I], fl), from_filter_space(X[I], o.color_space))
+    del X
     if not np.isfinite(out).all():
         raise ProcessingError("hole filling produced non-finite values", "fill_holes",
                               "report this with the input arrays")

@@ -11,15 +11,25 @@ noise. Accuracy is the RMS of ``ln F - ln F_true`` over the filled entries (both
 A second case isolates one large contiguous hole (:func:`contiguous_hole_rows`), where the explicit
 iteration's slow convergence shows (the realistic mask leaves holes only a few edges wide after the
 symmetric copies, so there 200 iterations come within ~2 % of the steady state).
+
+``FULL_ITERATIONS`` are the explicit counts of ``disco bench holefill``, ``QUICK_ITERATIONS`` those of
+``--quick`` (< 60 s with the figures). :func:`bench_with_column` also keeps one column of the direct
+fill (:class:`ColumnCase`, the paper's Figure 4) for :mod:`disco_core.report.figures_holefill`.
 """
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from ..constants import LOG_FLOOR_ABS, LOG_FLOOR_REL
-from .holefill import FillOptions, fill_holes
+from .holefill import FillOptions, FillResult, fill_holes
+
+#: iteration counts of the explicit solver in the full benchmark and in ``--quick`` (< 60 s in all)
+FULL_ITERATIONS = (50, 200, 1000)
+QUICK_ITERATIONS = (20, 100, 400)
 
 
 def truth_matrix(field, vertices, block: int = 256) -> np.ndarray:
@@ -120,11 +130,13 @@ def contiguous_hole_rows(iterations=(50, 200, 1000), n_columns: int = 48) -> lis
     return rows
 
 
-def bench_holefill(iterations=(50, 200, 1000), problem=None, contiguous: bool = True) -> list[dict]:
+def bench_holefill(iterations=FULL_ITERATIONS, problem=None, contiguous: bool = True,
+                   on_result: Callable[[str, int, FillResult], None] | None = None) -> list[dict]:
     """Rows ``{case, solver, iterations, seconds, log_rmse_filled, log_rmse_columns,
     log_rmse_never_lit}``: on :func:`demo_problem` (or ``problem = (mesh, F_true, F_obs, observed,
     lit)``) the column-mean baseline, :func:`fill_holes` with the explicit iteration at each count of
-    ``iterations`` and with the direct solve; then (``contiguous``) :func:`contiguous_hole_rows`."""
+    ``iterations`` and with the direct solve; then (``contiguous``) :func:`contiguous_hole_rows`.
+    ``on_result(solver, iterations, result)`` sees each :class:`FillResult` (e.g. to keep a column)."""
     mesh, F_true, F_obs, observed, lit = problem if problem is not None else demo_problem()
     known = observed | observed.T
     lit_eff = observed.any(axis=0)
@@ -146,9 +158,68 @@ def bench_holefill(iterations=(50, 200, 1000), problem=None, contiguous: bool = 
         res = fill_holes(F_obs, observed, lit, mesh, options=FillOptions(solver="explicit", iterations=int(its),
                                                                          tolerance=0.0))
         rows.append(row("explicit", int(its), time.perf_counter() - t, res.F))
+        if on_result is not None:
+            on_result("explicit", int(its), res)
+        del res
     t = time.perf_counter()
     res = fill_holes(F_obs, observed, lit, mesh, options=FillOptions(solver="direct"))
     rows.append(row("direct", 0, time.perf_counter() - t, res.F))
+    if on_result is not None:
+        on_result("direct", 0, res)
+    del res
     if contiguous:
         rows += contiguous_hole_rows(iterations)
     return rows
+
+
+# ------------------------------------------------------------------------------ one column (Figure 4)
+
+@dataclass
+class ColumnCase:
+    """One column ``k`` of F on the demo problem (the paper's Figure 4): ``before (N, 3)`` the
+    observations (0 where missing), ``missing (N,) bool`` rows not observed in column k, ``after``
+    the filled column, ``truth`` the material field's ``R_d(x_k, x_r)``; all mm^-2."""
+
+    mesh: object
+    k: int
+    before: np.ndarray
+    missing: np.ndarray
+    after: np.ndarray
+    truth: np.ndarray
+    solver: str = "direct"
+
+
+def pick_column(mesh, observed, lit) -> int:
+    """A lit column with a large hole on the side its light point faces: the most missing rows whose
+    normals are within 60 degrees of the light point's (the column camera of the figure looks along
+    that normal), among columns missing 20-60 % of their rows."""
+    n = mesh.vertex_normals
+    miss = ~observed
+    frac = miss.mean(axis=0)
+    facing = (n @ n.T) > 0.5  # [r, k]: row r faces the way vertex k does
+    score = np.where(lit & (frac > 0.2) & (frac < 0.6), (miss & facing).sum(axis=0), -1)
+    return int(np.argmax(score))
+
+
+def column_case(problem, result: FillResult, k: int | None = None, solver: str = "direct") -> ColumnCase:
+    """The :class:`ColumnCase` of ``result`` on ``problem = (mesh, F_true, F_obs, observed, lit)``."""
+    mesh, F_true, F_obs, observed, lit = problem
+    k = pick_column(mesh, observed, lit) if k is None else int(k)
+    obs = observed[:, k]
+    return ColumnCase(mesh, k, np.where(obs[:, None], np.asarray(F_obs[:, k], float), 0.0), ~obs,
+                      np.asarray(result.F[:, k], float), np.asarray(F_true[:, k], float), solver)
+
+
+def bench_with_column(quick: bool = False) -> tuple[list[dict], ColumnCase]:
+    """:func:`bench_holefill` on the demo problem (``QUICK_ITERATIONS`` or ``FULL_ITERATIONS``) and the
+    :class:`ColumnCase` of its direct fill: everything :func:`~disco_core.report.figures_holefill.
+    write_holefill_figures` draws."""
+    problem = demo_problem()
+    keep: dict = {}
+
+    def grab(solver, its, res):
+        if solver == "direct":
+            keep["case"] = column_case(problem, res)
+
+    rows = bench_holefill(QUICK_ITERATIONS if quick else FULL_ITERATIONS, problem=problem, on_result=grab)
+    return rows, keep["case"]

@@ -6,7 +6,8 @@
 - ``resampling``: §5's goal — resampling throughput in frames/s and its ratio to merely decoding the
   same EXR frames (target: at most 1.5x).
 - ``holefill``: the paper's explicit iteration against the sparse direct solve: seconds and error
-  of the filled entries against ground truth.
+  of the filled entries against ground truth, and the figures of
+  :mod:`disco_core.report.figures_holefill` (``--quick``: fewer iterations, < 60 s).
 """
 from __future__ import annotations
 
@@ -108,13 +109,19 @@ def bench_resampling(out: Path) -> list[dict]:
     return [r]
 
 
-def bench_holefill(out: Path) -> list[dict]:
-    from ..process.holefill_bench import bench_holefill as _bench
+def bench_holefill(out: Path, quick: bool = False, figures: Path | None = None) -> list[dict]:
+    """§6.2's explicit iteration (``QUICK_ITERATIONS`` with ``quick``: < 60 s) against the direct solve
+    on the demo cow; writes ``holefill_tradeoff.png`` and ``holefill_column.png`` into ``figures``
+    (default ``out``)."""
+    from ..process.holefill_bench import bench_with_column
+    from .figures_holefill import write_holefill_figures
 
-    return _bench()
+    rows, column = bench_with_column(quick=quick)
+    write_holefill_figures(rows, Path(figures) if figures is not None else out, column)
+    return rows
 
 
-def run_bench(what: str, out: Path) -> str:
+def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = None) -> str:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     parts = []
@@ -123,7 +130,12 @@ def run_bench(what: str, out: Path) -> str:
     if what in ("resampling", "all"):
         parts.append(table(bench_resampling(out), "Resampling throughput vs decoding (demo capture)"))
     if what in ("holefill", "all"):
-        parts.append(table(bench_holefill(out), "Hole filling: paper's explicit iteration vs direct solve"))
+        parts.append(table(bench_holefill(out, quick, figures),
+                           "Hole filling: paper's explicit iteration vs direct solve"))
+    if what in ("relight", "all"):
+        from ..render.relight_bench import TITLE, bench_relight
+
+        parts.append(table(bench_relight(), TITLE))
     text = "\n".join(parts)
     atomic_write_bytes(out / f"bench_{what}.md", text.encode())
     return text
