@@ -64,6 +64,7 @@ def _cmd_process(a) -> int:
     if a.iterations is not None:
         opts.fill.iterations = a.iterations
     opts.resample.hit_source = a.hit_source
+    opts.resample.censor = not a.no_censor
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
     return 0
@@ -130,8 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hole filling: sparse solve of the steady state (default) or the paper's iteration")
     s.add_argument("--psi", choices=["least_squares", "median"], default="least_squares")
     s.add_argument("--iterations", type=int, help="iterations of the explicit solver")
-    s.add_argument("--hit-source", choices=["peak", "projector"], default="peak",
-                   help="hit point from the camera's sub-pixel peak (paper) or from the projector ray")
+    s.add_argument("--hit-source", choices=["peak", "projector"], default="projector",
+                   help="hit point from the projector ray (default; the peak then only checks it) or from the "
+                        "camera's sub-pixel peak (paper)")
+    s.add_argument("--no-censor", action="store_true",
+                   help="average every sample, also below the noise (paper); default: such entries are observed as 0")
     s.add_argument("--f-dtype", choices=["float32", "float16"], default="float32")
     s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
     s.set_defaults(func=_cmd_process)

@@ -76,3 +76,9 @@ SPLIT_RAYS = 8
 SPLIT_FACTOR = 2.0
 #: log-space bilinear interpolation only where all four pixels exceed this many noise floors
 LOG_INTERP_SNR = 20.0
+#: background pixels exactly 0 in at least this fraction: the camera clips at 0 (noise sigma = sqrt(2) RMS)
+CLIPPED_ZERO_FRACTION = 0.25
+#: censoring (§6.1 departure): an F entry below this many noise sigmas (R_d units) is "observed: tiny"
+DETECT_SIGMA = 3.0
+#: with the projector's hits, the back-projected peak only checks consistency: this many hit tolerances
+PROJECTOR_CHECK_FACTOR = 2.0

@@ -24,7 +24,10 @@ Departures from the paper, and why:
   camera rays through the four pixel centres of a vertex's bilinear stencil hit the mesh close to
   the vertex (within ``STENCIL_TOL_PX`` foreshortened pixel footprints, and never farther than
   ``STENCIL_MAX_EDGES`` mean edge lengths, so that the sample still represents the vertex) on triangles
-  whose normals agree with the vertex normal (``STENCIL_MIN_COS_NORMAL``). Otherwise a vertex just inside a
+  whose normals agree with the vertex normal (``STENCIL_MIN_COS_NORMAL``), each seen under a non-grazing
+  angle (``min_cos_view``, as for the vertex: a pixel's value is divided by its own F_t,o, which
+  vanishes at grazing — on the demo cow 114 of 5526 stencils, one of which had made an F entry 1e4x too
+  high). Otherwise a vertex just inside a
   silhouette or next to an occluding contour would mix background or another surface part into
   its sample — at 160x128 pixels (the demo) that is a large fraction of the visible vertices.
 - ``F_t,o`` is evaluated per stencil pixel, at the pixel's own surface point and triangle normal
@@ -287,10 +290,12 @@ def precompute_view(source, view: View, mesh: Mesh, eta: float | None = None, op
         dev = np.linalg.norm(hp[pos] - V[gidx][:, None, :], axis=2)  # (g, 4)
         n_pix = n_hit[pos]  # (g, 4, 3)
         agree = np.einsum("gjk,gk->gj", n_pix, vn[gidx]) >= STENCIL_MIN_COS_NORMAL
-        ok = np.all(hit[pos] & (dev <= tol[:, None]) & agree, axis=1)
+        # each pixel must see its own surface point under a non-grazing angle too: its value is divided by
+        # its F_t,o, which vanishes at grazing (one such pixel of 5526 stencils made F 1e4x too high)
+        cos_pix = np.clip(-np.einsum("ij,ij->i", d, n_hit), 0.0, 1.0)
+        ok = np.all(hit[pos] & (dev <= tol[:, None]) & agree & (cos_pix[pos] >= options.min_cos_view), axis=1)
         good[gidx[~ok]] = False
         # F_t,o as the camera sees it: at each stencil pixel's own surface point, bilinearly weighted
-        cos_pix = np.clip(-np.einsum("ij,ij->i", d, n_hit), 0.0, 1.0)
         ft_pix = fresnel_transmittance(cos_pix, eta)
         gk = gidx[ok]
         wts_all[gk] = surface_weights(hp[pos[ok]], V[gk], vn[gk], wts_all[gk])

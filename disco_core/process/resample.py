@@ -9,10 +9,16 @@ the number of frames):
    peak (Gaussian fit on the log of the 3x3 neighbourhood), searched around the projector's predicted
    spot;
 2. **hit point**: the camera ray through the sub-pixel peak is cast against the mesh (one
-   ``first_hits`` call per batch) -> face, barycentric coordinates, point; it is checked against the
-   projector's predicted hit (``hit_tolerance_mm``): frames that disagree are rejected and counted.
-   ``hit_source="projector"`` uses the calibrated projector ray for the hit instead (the check still
-   applies); the paper back-projects the peak, which is the default;
+   ``first_hits`` call per batch) -> face, barycentric coordinates, point, and checked against the
+   projector's predicted hit: frames that disagree are rejected and counted. The paper uses the
+   back-projected peak as the hit (``hit_source="peak"``, tolerance ``hit_tolerance_mm``); the default
+   ``"projector"`` takes the hit from the calibrated projector ray and the peak only checks that the
+   camera saw that spot (``PROJECTOR_CHECK_FACTOR`` times the tolerance: ``check_tolerance``). Measured
+   on the demo cow: relit smooth / spot_flank / back rel. RMSE 0.163 / 0.118 / 0.331 against 0.176 /
+   0.126 / 0.325 with the peak, 7749 frames accepted instead of 7537; on one view of the demo without
+   noise, F 5-20 mm off the spot p99 error 2.5-5 % against 16-28 % (the peak's hit errors reach
+   ~1.5 mm at grazing views; ``test_resample``). A real rig whose projector calibration is worse than
+   its cameras' should use ``"peak"``;
 3. **samples**: every usable vertex's value, interpolated from its four-pixel stencil (one gather per
    batch, ``(b, n)``), turned into R_d by inverting Eq. 1 — outside the beam the foreshortening is
    omitted (§3.2)::
@@ -27,8 +33,9 @@ the number of frames):
        num[r, j, c] += w * b_j * sample        den[r, j, c] += w * b_j      (j: the hit face's vertices)
 
    as one sparse-dense product per batch (:mod:`.accumulate` has the layout and why);
-5. **combine** all views and colours: ``F = num / den``; non-positive samples (noise) are kept in
-   the mean — they are unbiased — and only the final mean is clamped at 0 (still observed).
+5. **combine** all views and colours: ``F = num / den``, clamped at 0; with ``censor`` (default) a
+   channel whose mean is below ``detect_sigma`` times the mean noise sigma of its samples is set to 0
+   (still observed; ``Resampled.censored`` marks entries censored in all channels), see below.
 
 Departures from the paper, and why (numbers: ``tests/core/test_resample.py`` and the report):
 
@@ -47,6 +54,23 @@ Departures from the paper, and why (numbers: ``tests/core/test_resample.py`` and
   part of the power lands elsewhere: :func:`.precompute.split_beams`);
 - the noise floor (spot visibility, where to interpolate in log space) is estimated per view and
   colour from pixels that see no object, unless ``noise_floor`` is given;
+- **censoring** (``censor=True``; ``False`` is the paper's plain mean of every sample). A camera that
+  clips at 0 after the read noise (the virtual rig's LARS model; HDR cameras without a black-level
+  offset) records ``max(0, s + n)``, whose mean is ``~0.4 sigma`` for ``s << sigma``: averaging does
+  not remove it. On the demo cow (full_scale 2) R_d 20-40 mm from the spot is ~1e-7 mm^-2 while one
+  sample's noise is ~1e-6: the plain mean read those entries 2x too high, beyond 40 mm e^4.8 = 120x, and
+  the relit back light came out 22x too bright (rel. RMSE 16). Each sample's noise in R_d units is the
+  view's and colour's pixel sigma (:func:`.sampling.estimate_sigma`) through the same inversion as the
+  sample, ``pi sigma wb_c / (value_per_radiance F_t,o F_t,i P_c)``; an entry whose mean is below
+  ``detect_sigma`` times the weighted mean of its samples' sigmas is *observed as 0*, which hole
+  filling holds at its log floor (``LOG_FLOOR_REL`` of the column peaks). Measured on the demo:
+  relit back light rel. RMSE 16 -> 0.33, smooth 1.2 -> 0.16. The threshold is
+  on the samples' sigma, not on the standard error of the mean (``censor_statistic="mean"``): the
+  rectified bias does not average away, so entries seen many times pass the smaller threshold with
+  their bias (measured: 440x the truth beyond 40 mm, back light 0.35 instead of 0.33); 2 sigmas
+  let single-sample noise through (back light 4.5), 3 and 5 sigmas are equal to 1 %. Correcting the
+  rectification bias above the threshold is not worth it: at 3 sigmas it is 4e-4 sigma. Below the
+  threshold the true signal is lost (entries under 1e-5 mm^-2 carry 0.3 % of the demo's relit radiance);
 - a virtual capture's manifest lists the simulated ``effects``; F_t and the beam footprint are only
   corrected for when listed (:func:`effective_optics`); a real capture's manifest has no such list;
 - ``use_hidden_spots`` (off by default, better than the paper): when the spot is hidden from the
@@ -71,13 +95,14 @@ import scipy.sparse as sp
 
 from ..capture.dataset import CaptureDataset
 from ..constants import (EPS_DIV, GRAZING_LIMIT_DEG, HIT_TOLERANCE_MM, LIT_MIN_BARY, SPECULAR_RADIUS_MM,
-                         SPECULAR_REJECT_DEG, SPOT_RING_PX, SPOT_THRESHOLD)
+                         SPECULAR_REJECT_DEG, SPOT_RING_PX, SPOT_THRESHOLD, DETECT_SIGMA,
+                         PROJECTOR_CHECK_FACTOR)
 from ..errors import InputError, ProcessingError
 from ..geometry.mesh import interpolated_normals
 from ..geometry.raycast import first_hits
 from .accumulate import GlobalAccumulator, ViewAccumulator
 from .precompute import ViewPrecompute, incidence, precompute_view
-from .sampling import colour_context, estimate_noise, interpolate_stencils, search_window
+from .sampling import colour_context, estimate_noise, estimate_sigma, interpolate_stencils, search_window
 from .stream import prefetch, view_frames
 from .spots import detect_spots
 
@@ -97,16 +122,29 @@ class ResampleOptions:
     specular_radius_mm: float = SPECULAR_RADIUS_MM  # ... then drop samples this close to the spot
     spot_threshold: float = SPOT_THRESHOLD  # peak / local background for a visible spot
     spot_ring_px: int = SPOT_RING_PX  # radius of the background ring (pixels)
-    noise_floor: float | None = None  # frame units; None: estimated per view and colour (background pixels)
+    noise_floor: float | None = None  # frame units; None: estimated per view and colour (background pixels);
+    #                                  given, it is also the read noise sigma that censoring uses
     interpolation: str = "log"  # "linear" (paper: bilinear intensity) or "log" (bilinear in log space)
     saturation_value: float | None = None  # frame value of clipped pixels (None: manifest's, if any)
     hit_tolerance_mm: float = HIT_TOLERANCE_MM  # camera-derived hit vs projector-predicted hit
-    hit_source: str = "peak"  # "peak" (paper) or "projector"
+    hit_source: str = "projector"  # "projector" (calibrated ray; measured more accurate) or "peak" (paper)
+    hit_check_mm: float | None = None  # tolerance of that check; None: hit_tolerance_mm with "peak" hits,
+    #                                    PROJECTOR_CHECK_FACTOR times it with "projector" hits
     spot_search: str = "window"  # "window" (around the projector's predicted spot) or "frame" (whole frame)
     use_hidden_spots: bool = False  # use frames whose spot is hidden but predicted by the projector
     exclude_radius_mm: float = 0.0  # drop samples this close to the spot
     prefetch: bool = True  # decode the next batch in a background thread while this one is processed
     reject_split_beams: bool = True  # drop frames whose beam footprint straddles an occluding contour
+    censor: bool = True  # entries below detect_sigma noise sigmas are observed as 0 (False: the paper's plain mean)
+    detect_sigma: float = DETECT_SIGMA  # ... in units of the entry's noise (see censor_statistic)
+    censor_statistic: str = "sample"  # "sample": the samples' mean sigma; "mean": the standard error of the mean
+
+    def check_tolerance(self) -> float:
+        """The tolerance (mm) of the check of the back-projected peak against the projector's hit."""
+        if self.hit_check_mm is not None:
+            return float(self.hit_check_mm)
+        f = 1.0 if self.hit_source == "peak" else PROJECTOR_CHECK_FACTOR
+        return f * float(self.hit_tolerance_mm)
 
     def check(self) -> None:
         if self.spot_search not in ("window", "frame"):
@@ -115,6 +153,10 @@ class ResampleOptions:
             raise InputError(f"interpolation {self.interpolation!r}", "ResampleOptions", "use 'linear' or 'log'")
         if self.hit_source not in ("peak", "projector"):
             raise InputError(f"hit_source {self.hit_source!r}", "ResampleOptions", "use 'peak' or 'projector'")
+        if self.censor_statistic not in ("sample", "mean"):
+            raise InputError(f"censor_statistic {self.censor_statistic!r}", "ResampleOptions", "use 'sample' or 'mean'")
+        if not (self.detect_sigma >= 0 and math.isfinite(self.detect_sigma)):
+            raise InputError(f"detect_sigma = {self.detect_sigma}", "ResampleOptions", "give a number of sigmas >= 0")
         if int(self.batch) < 1:
             raise InputError(f"batch {self.batch} < 1", "ResampleOptions")
         for name in ("min_cos_view", "min_cos_light"):
@@ -134,6 +176,7 @@ class Resampled:
     lit: np.ndarray  # (N,) bool  some accepted spot put barycentric weight on vertex k
     row_confidence: np.ndarray  # (N,) float32 best viewing confidence of vertex r over all views
     stats: dict = field(default_factory=dict)
+    censored: np.ndarray | None = None  # (N, N) bool observed, below the noise in all channels (F = 0 there)
 
 
 class _Stats:
@@ -149,6 +192,7 @@ class _Stats:
         self.err_sum = 0.0
         self.err_max = 0.0
         self.noise: list[float] = []
+        self.sigma: list[float] = []
         self.t = dict(precompute_s=0.0, decode_s=0.0, process_s=0.0, finish_s=0.0)
 
     def add_errors(self, e: np.ndarray) -> None:
@@ -160,7 +204,8 @@ class _Stats:
     def as_dict(self) -> dict:
         n = int(self.hist.sum())
         p95 = float(np.searchsorted(np.cumsum(self.hist), 0.95 * n) * _HIST_STEP_MM) if n else 0.0
-        noise = {"noise_floor_median": float(np.median(self.noise)) if self.noise else 0.0}
+        noise = {"noise_floor_median": float(np.median(self.noise)) if self.noise else 0.0,
+                 "noise_sigma_median": float(np.median(self.sigma)) if self.sigma else 0.0}
         return {**self.c, **noise, "hit_checked": n, "hit_error_mean_mm": self.err_sum / n if n else 0.0,
                 "hit_error_p95_mm": p95, "hit_error_max_mm": self.err_max, **self.t}
 
@@ -231,7 +276,7 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
             continue
         acc = ViewAccumulator(N, pre.n_usable, mesh.faces[pre.pred_face[pre.pred_hit]].ravel())
         stencil = np.ascontiguousarray(pre.stencil.T).ravel()  # corner-major: 4 runs of n pixel indices
-        window = search_window(pre, view.camera, options.hit_tolerance_mm, options.spot_search == "frame")
+        window = search_window(pre, view.camera, options.check_tolerance(), options.spot_search == "frame")
         ctx: dict = {}
         stream = prefetch(view_frames(ds, view.index, man.colors, int(options.batch)), options.prefetch)
         try:
@@ -249,7 +294,14 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
                 if ctx["floor"] is None:
                     ctx["floor"] = estimate_noise(frames, pre.background)
                     st.noise.append(ctx["floor"])
-                _process_batch(ds, mesh, options, st, lasers, frames, **ctx)
+                if "sigma" not in ctx:  # the colour's read noise, as a sample's sigma in R_d units
+                    sigma = estimate_sigma(frames, pre.background) if options.noise_floor is None \
+                        else float(options.noise_floor)
+                    ctx["sigma"] = sigma
+                    st.sigma.append(sigma)
+                    acc.noise_row[ci] = sigma * ctx["noise_row"]
+                _process_batch(ds, mesh, options, st, lasers, frames,
+                               **{k: v for k, v in ctx.items() if k not in ("sigma", "noise_row")})
                 st.t["process_s"] += time.perf_counter() - t2
                 done += len(lasers)
                 if progress is not None and progress(done, total) is False:
@@ -260,12 +312,18 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
         glob.flush(acc, pre.idx, pre.conf[pre.idx])
         st.t["process_s"] += time.perf_counter() - t3
     t4 = time.perf_counter()
-    F, weight = glob.finish()
+    F, weight, censored, cst = glob.finish(options.censor_statistic if options.censor else None,
+                                           options.detect_sigma)
     st.t["finish_s"] = time.perf_counter() - t4
     stats = st.as_dict()
+    stats.update(cst)
     stats.update(views=len(ds.views), n_vertices=N, frames_total=total,
                  observed_fraction=float(np.mean(weight > 0)), lit_fraction=float(np.mean(lit)))
-    return Resampled(F=F, weight=weight, observed=weight > 0, lit=lit, row_confidence=row_conf, stats=stats)
+    observed = weight > 0
+    if censored is not None:
+        stats["censored_fraction"] = float(censored.sum() / max(int(observed.sum()), 1))  # of the observed
+    return Resampled(F=F, weight=weight, observed=observed, lit=lit, row_confidence=row_conf, stats=stats,
+                     censored=censored)
 
 
 def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frames, *, pre: ViewPrecompute,
@@ -299,7 +357,7 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     err = np.full(b, np.inf)
     err[both] = np.linalg.norm(point[both] - pre.pred_point[k[both]], axis=1)
     st.add_errors(err[both])
-    match = both & (err <= options.hit_tolerance_mm)
+    match = both & (err <= options.check_tolerance())
     accept = vis & match
     use_pred = np.zeros(b, bool) if options.hit_source == "peak" else accept.copy()
     if options.use_hidden_spots:
@@ -375,17 +433,17 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     fv = mesh.faces[fa]  # (a, 3)
     lit[fv[ba > LIT_MIN_BARY]] = True
     uniq, inv = np.unique(fv.ravel(), return_inverse=True)
-    Wd = sp.csr_matrix(((cos_i[:, None] * ba).ravel(), (inv.ravel(), np.repeat(np.arange(a), 3))),
-                       shape=(uniq.size, a))  # conf_light * b_j
-    Wn = Wd.copy()
-    Wn.data = Wn.data / (np.maximum(ft_i, EPS_DIV) * power)[Wn.indices]  # the spot's F_t,i * P_c
-    Wn = Wn.astype(np.float32)
+    wj = cos_i[:, None] * ba  # (a, 3) conf_light * b_j
+    wn = wj / (np.maximum(ft_i, EPS_DIV) * power)[:, None]  # ... / the spot's F_t,i * P_c
+    inv = inv.ravel()
+    Wn = sp.csr_matrix((wn.ravel().astype(np.float32), (inv, np.repeat(np.arange(a), 3))), shape=(uniq.size, a))
     pos = acc.positions(uniq)
     acc.num[ci, pos] += Wn @ vals
-    acc.lsum[ci, pos] += np.asarray(Wd.sum(axis=1)).ravel()
+    acc.lsum[ci, pos] += np.bincount(inv, wj.ravel(), uniq.size)
+    acc.nsum[ci, pos] += np.bincount(inv, wn.ravel(), uniq.size)  # the noise sums (censoring)
+    acc.n2sum[ci, pos] += np.bincount(inv, (wn * wn).ravel(), uniq.size)
     if mask is not None:  # the denominators of the masked samples, subtracted when F is finished
         f_m, r_m = np.nonzero(~mask)
-        wj = cos_i[:, None] * ba  # (a, 3) conf_light * b_j
         acc.add_masked(ci, np.repeat(pre.idx[r_m], 3), fv[f_m].ravel(),
                        (conf_v[r_m, None] * wj[f_m]).ravel())
 

@@ -203,3 +203,29 @@ def test_bad_laser_indices_raise(sphere):
         precompute_view(np.zeros((2, 2)), v, sphere, eta=1.3)
     with pytest.raises(InputError):
         precompute_view(np.zeros((2, 2)), v, sphere)
+
+
+def test_every_stencil_pixel_sees_its_surface_point_under_a_non_grazing_angle():
+    """The demo cow's ears and legs: a vertex seen at 55 degrees can have a stencil pixel whose ray grazes
+    (or meets from behind) the smooth surface it hits; its F_t,o vanishes and dividing the pixel by it
+    made one F entry 1e4x too high. Such stencils are rejected; the rest keep F_t,o >= F_t(cos_min)."""
+    from disco_core.simulate.rig import view_poses
+    from disco_core.simulate.scene import default_scene_path, load_scene
+
+    scene = load_scene(default_scene_path())
+    mesh = scene.mesh
+    opts = ResampleOptions()
+    ft_min = float(fresnel_transmittance(np.array([opts.min_cos_view]), 1.3)[0])
+    n_usable = 0
+    for _, _, _, cam, proj in view_poses(scene)[:2]:
+        pre = precompute_view(np.zeros((1, 2)), _view(cam, proj, 1), mesh, eta=1.3, options=opts)
+        n_usable += pre.n_usable
+        W = cam.width
+        pix = pre.stencil.ravel()
+        o, d = cam.pixel_rays(np.column_stack([pix % W, pix // W]).astype(np.float64))
+        hit, face, _, bary = first_hits(mesh, o, d)
+        assert hit.all()
+        cos = -np.einsum("ij,ij->i", d, interpolated_normals(mesh, face, bary))
+        assert cos.min() >= opts.min_cos_view - 1e-9
+        assert pre.stencil_ft.min() >= ft_min - 1e-9
+    assert n_usable > 1000

@@ -55,10 +55,11 @@ def _camera():
 NO_SPEC = dict(specular_reject_deg=0.0)
 
 
-def render_capture(root, mesh, field, targets, noise=0.0, storage="float", seed=0, glint=0.0):
+def render_capture(root, mesh, field, targets, noise=0.0, storage="float", seed=0, glint=0.0, clip=False):
     """Write a one-view capture whose lasers aim at ``targets (k, 3)``; returns the truth per laser.
 
-    ``glint``: add a Gaussian glint (sigma 1 px, ``glint`` times the frame's peak) at the spot of every
+    ``noise``: Gaussian read noise (frame units), clipped at 0 afterwards when ``clip`` (a camera without
+    a black-level offset: the LARS model of the virtual rig). ``glint``: add a Gaussian glint (sigma 1 px, ``glint`` times the frame's peak) at the spot of every
     laser whose mirror direction lies within 10 degrees of the camera."""
     cam = _camera()
     proj = projector_looking_at(PROJ_POS, [0.0, 0.0, 0.0])
@@ -94,6 +95,8 @@ def render_capture(root, mesh, field, targets, noise=0.0, storage="float", seed=
                 img += glint * img.max() * g
             if noise:
                 img += rng.normal(0.0, noise, img.shape)
+            if clip:
+                np.maximum(img, 0.0, out=img)
             wr.write_frame(0, name, j, img.reshape(H, W).astype(np.float32), t_s=0.0)
     view = View(0, 0, 0.0, cam, proj, np.arange(len(grid), dtype=np.int64), lit)
     wr.write_manifest({"units": "mm", "mesh": "mesh.ply", "laser_grid": "laser_grid.npy",
@@ -103,7 +106,8 @@ def render_capture(root, mesh, field, targets, noise=0.0, storage="float", seed=
                        "white_balance": WB.tolist(), "beam_radius_mm": 0.0,
                        "frame_storage": {"dtype": storage, "compression": "none"}})
     wr.close()
-    return {"point": lp, "face": lf, "bary": barycentric(mesh, lf, lp), "cos_i": cos_i, "shiny": shiny}
+    return {"point": lp, "face": lf, "bary": barycentric(mesh, lf, lp), "cos_i": cos_i, "shiny": shiny,
+            "ft_i": ft_i}
 
 
 def _truth_F(mesh, field, truth, sel, rows):
@@ -285,6 +289,72 @@ def test_noise_keeps_f_finite_non_negative_and_unbiased(tmp_path, sphere, field,
     assert np.median(np.abs(got[strong] / tru[strong] - 1)) < 0.02
     # where the signal is below the noise, F is clamped at 0 but stays observed
     assert (res.observed & (res.F.min(axis=2) == 0)).any()
+
+
+def test_clipped_read_noise_is_censored_not_averaged(tmp_path, sphere, field, scene_targets):
+    """Read noise clipped at 0 (the virtual rig's camera) is rectified: ``E[max(0, n)] = 0.4 sigma``. Far from
+    the spot, where R_d is orders of magnitude below the noise, the paper's plain mean (``censor=False``)
+    reads that bias as signal; censored, those entries are observed zeros, which hole filling holds at its
+    floor instead of the noise. Entries above the noise keep their unbiased means. Against the true R_d."""
+    from disco_core.process.holefill import fill_holes
+
+    pts, kinds = scene_targets
+    good = np.flatnonzero(kinds == "good")
+    sigma = 2e-3  # frame units
+    truth = render_capture(tmp_path / "c", sphere, field, pts[good], noise=sigma, seed=4, clip=True)
+    ds = CaptureDataset(tmp_path / "c")
+    on = resample_capture(ds, ResampleOptions(**NO_SPEC))
+    off = resample_capture(ds, ResampleOptions(censor=False, **NO_SPEC))
+    assert off.censored is None and on.censored.shape == on.observed.shape
+    assert on.stats["noise_sigma_median"] == pytest.approx(sigma, rel=0.1)  # from the clipped background
+    rows = np.flatnonzero(on.observed.any(1))
+    Ft, has = _truth_F(sphere, field, truth, np.arange(len(good)), rows)
+    cols = np.flatnonzero(has)
+    tru = Ft[:, cols]
+    obs = on.observed[np.ix_(rows, cols)]
+    assert np.array_equal(obs, off.observed[np.ix_(rows, cols)])
+    # one sample's noise in R_d units, sigma pi wb / (vpr F_t,o F_t,i P): bounds over the transmittances
+    s_lo = (sigma * np.pi * WB / (VPR * POWER)).min()
+    s_hi = s_lo / 0.6
+    d = np.linalg.norm(sphere.vertices[rows][:, None] - sphere.vertices[cols][None], axis=2)
+    below = obs[..., None] & (tru < 0.02 * s_lo)  # per channel
+    above = (obs & (d > 3.0))[..., None] & (tru > 10 * s_hi)
+    assert below.sum() > 1000 and above.sum() > 1000
+    got_on, got_off = on.F[np.ix_(rows, cols)], off.F[np.ix_(rows, cols)]
+    # the plain mean reads the rectified noise: measured median 52x the truth, mean 0.53 s_lo
+    assert np.median(got_off[below] / tru[below]) > 30 and got_off[below].mean() > 0.1 * s_lo
+    # censored: zeros (measured: all of them); an entry is flagged when all three channels are
+    assert np.mean(got_on[below] == 0) > 0.99
+    assert np.array_equal(on.censored, on.observed & (on.F == 0).all(axis=2))
+    assert on.censored.any()
+    # above the noise nothing changes, and the means are unbiased (measured: median |error| 1.1 %, mean 0.3 %)
+    assert np.all(got_on[above] > 0) and np.array_equal(got_on[above], got_off[above])
+    rel = got_on[above] / tru[above] - 1
+    assert np.median(np.abs(rel)) < 0.02 and abs(np.mean(rel)) < 0.01
+    # hole filling holds the censored entries at its floor: far below the noise (not NaN, not the noise;
+    # measured p99 8e-5 s_lo)
+    filled = fill_holes(on.F, on.observed, on.lit, sphere, weight=on.weight).F[np.ix_(rows, cols)]
+    assert np.all(np.isfinite(filled))
+    assert np.percentile(filled[below], 99) < 0.02 * s_lo
+    # the far field's flux (observed entries beyond 12 mm, where most of the truth is below the noise here):
+    # censored, no noise is added and what is above the threshold is kept (measured 0.13 of the truth, the
+    # truth above 3 sigmas 0.12); the plain mean adds the rectified noise (measured 1.7x the truth)
+    far = (obs & (d > 12.0))[..., None] & np.ones(3, bool)
+    flux = lambda F, m=far: float(F[m].sum())
+    strong = far & (tru > 3.0 * s_hi)
+    assert 0.9 * flux(tru, strong) < flux(filled) < 1.05 * flux(tru)
+    assert flux(got_off) > 1.5 * flux(tru)
+
+
+def test_noise_sigma_from_clipped_and_symmetric_backgrounds():
+    from disco_core.process.sampling import estimate_sigma
+
+    rng = np.random.default_rng(0)
+    n = rng.normal(0.0, 0.01, (16, 40, 50)).astype(np.float32)
+    bg = np.arange(0, 2000, 3)
+    assert estimate_sigma(n, bg) == pytest.approx(0.01, rel=0.03)
+    assert estimate_sigma(np.maximum(n, 0), bg) == pytest.approx(0.01, rel=0.03)  # the camera clips at 0
+    assert estimate_sigma(n, bg[:10]) == 0.0
 
 
 def test_glints_are_rejected_near_the_spot(tmp_path, sphere, field):
