@@ -37,8 +37,11 @@ from .relight import relight_vertices
 
 #: "near" filled entries of F: within this distance (mm) of the column's vertex
 FILLED_NEAR_MM = 10.0
-#: floor of F before the log, relative to each column's true peak
-F_LOG_FLOOR_REL = 1e-12
+#: floor of F before the log, relative to each column's true peak: the camera's 120 dB. Entries
+#: below it are below what a DISCO rig can measure (they are censored, then floored, in processing)
+#: and carry no relit energy (< 0.1 % on the demo cow); where truth and model are both under it,
+#: they agree
+F_LOG_FLOOR_REL = 1e-6
 
 
 def image_metrics(model, truth, mask) -> dict:
@@ -71,8 +74,9 @@ def score_F(model: Model, material_field, columns: int = 256, seed: int = 0) -> 
 
     Keys: ``F.observed_fraction`` (all of F), ``F.lit_fraction``, ``F.n_columns``,
     ``F.log_rmse_observed``, ``F.log_rmse_filled``, ``F.log_rmse_filled_near`` (filled entries
-    within ``FILLED_NEAR_MM`` of the column vertex), ``F.log_rmse_all`` (natural log; None where a
-    set is empty) and the entry counts ``F.n_observed``, ``F.n_filled``, ``F.n_filled_near``.
+    within ``FILLED_NEAR_MM`` of the column vertex), ``F.log_rmse_all`` (natural log, both sides
+    floored at ``F_LOG_FLOOR_REL`` of the column's true peak; None where a set is empty) and the
+    entry counts ``F.n_observed``, ``F.n_filled``, ``F.n_filled_near``.
     """
     N = model.mesh.n_vertices
     rng = np.random.default_rng(seed)
