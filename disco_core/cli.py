@@ -65,6 +65,8 @@ def _cmd_process(a) -> int:
         opts.fill.iterations = a.iterations
     opts.resample.hit_source = a.hit_source
     opts.resample.censor = not a.no_censor
+    opts.resample.sampling = a.sampling
+    opts.mass_correction = not a.no_mass_correction
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
     return 0
@@ -91,7 +93,7 @@ def _cmd_demo(a) -> int:
     from .report.demo import run_demo
 
     report = run_demo(Path(a.out), scene_path=Path(a.scene) if a.scene else None, progress=_Progress(a.quiet))
-    keys = [k for k in report if k.startswith(("F.", "relight.")) and k.endswith(("fraction", "rel_rmse", "filled"))]
+    keys = [k for k in report if k.startswith(("F.", "relight.")) and k.endswith(("fraction", "rel_rmse", "_filled", "_observed"))]
     for k in sorted(keys):
         print(f"{k:40s} {report[k]:.4g}")
     print(f"{'stages.total':40s} {report['stages']['total']:.1f} s")
@@ -134,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--hit-source", choices=["peak", "projector"], default="projector",
                    help="hit point from the projector ray (default; the peak then only checks it) or from the "
                         "camera's sub-pixel peak (paper)")
+    s.add_argument("--sampling", choices=["hat", "bilinear"], default="hat",
+                   help="R_d samples at the vertices: hat-function projection of the pixels (default; conserves "
+                        "the exitant flux) or the paper's bilinear look-up at the vertex")
+    s.add_argument("--no-mass-correction", action="store_true",
+                   help="keep hat-sampled rows as fan averages (skip the consistent-mass step)")
     s.add_argument("--no-censor", action="store_true",
                    help="average every sample, also below the noise (paper); default: such entries are observed as 0")
     s.add_argument("--f-dtype", choices=["float32", "float16"], default="float32")

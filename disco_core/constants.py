@@ -82,3 +82,6 @@ CLIPPED_ZERO_FRACTION = 0.25
 DETECT_SIGMA = 3.0
 #: with the projector's hits, the back-projected peak only checks consistency: this many hit tolerances
 PROJECTOR_CHECK_FACTOR = 2.0
+#: hat-function sampling (§6.1 departure): a vertex is sampled in a view only where the pixels that see its
+#: triangle fan (non-grazing) cover at least this fraction of its hat-function integral A_r
+HAT_MIN_COVERAGE = 0.5

@@ -2,7 +2,8 @@
 
 Stages (each a plain function of its own module; this file only strings them together):
 §5 per-view precompute and §6.1 resampling (:mod:`.resample`) -> §6.2 hole filling
-(:mod:`.holefill`) -> the bundle (:mod:`disco_core.model.bundle`).
+(:mod:`.holefill`) -> for hat-sampled rows, nodal values through the consistent mass matrix
+(:mod:`.mass`) -> the bundle (:mod:`disco_core.model.bundle`).
 
 Checkpointing: the resampled matrix is written to ``<bundle>.work/`` when resampling ends; a rerun
 with ``resume=True`` whose capture manifest is unchanged skips straight to hole filling.
@@ -24,6 +25,7 @@ from ..capture.dataset import CaptureDataset
 from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json
 from ..model.bundle import Model, write_bundle
 from .holefill import FillOptions, fill_holes
+from .mass import delump_rows
 from .resample import ResampleOptions, Resampled, resample_capture
 
 #: how many columns of F before filling are kept in the bundle for the paper's Figure 4
@@ -36,10 +38,15 @@ class ProcessOptions:
     fill: FillOptions = field(default_factory=FillOptions)
     f_dtype: str = "float32"
     resume: bool = True
+    #: turn hat-projected rows into Galerkin nodal values (:mod:`.mass`); only for ``sampling="hat"``
+    mass_correction: bool = True
 
 
-def _capture_fingerprint(ds: CaptureDataset) -> str:
-    return hashlib.sha256((ds.root / "manifest.json").read_bytes()).hexdigest()
+def _capture_fingerprint(ds: CaptureDataset, resample: ResampleOptions | None = None) -> str:
+    """The capture manifest and the resampling options: a checkpoint is reused only for both."""
+    h = hashlib.sha256((ds.root / "manifest.json").read_bytes())
+    h.update(json.dumps(_jsonable(asdict(resample or ResampleOptions())), sort_keys=True).encode())
+    return h.hexdigest()
 
 
 def _diagnostic_columns(res: Resampled) -> np.ndarray:
@@ -85,7 +92,7 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     t0 = time.perf_counter()
     ds = CaptureDataset(capture)
     mesh = ds.mesh
-    fp = _capture_fingerprint(ds)
+    fp = _capture_fingerprint(ds, options.resample)
     work = out.with_name(out.name + ".work")
     stages: dict[str, float] = {}
 
@@ -105,6 +112,12 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     filled = fill_holes(res.F, res.observed, res.lit, mesh, weight=res.weight, options=options.fill,
                         progress=(lambda i, n: progress("fill", i, n)) if progress else None)
     stages["hole_fill"] = time.perf_counter() - t
+    F = filled.F
+    mass_stats = {}
+    if options.mass_correction and options.resample.sampling == "hat":
+        t = time.perf_counter()
+        F, mass_stats = delump_rows(F, mesh)
+        stages["mass_correction"] = time.perf_counter() - t
 
     t = time.perf_counter()
     stats = {
@@ -113,14 +126,15 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
         "lit_fraction": float(np.mean(res.lit)),
         "resample": res.stats,
         "fill": filled.stats,
+        "mass_correction": mass_stats,
     }
     meta = {
         "name": out.stem,
-        "provenance": {"capture": str(Path(capture).resolve()), "capture_manifest_sha256": fp,
+        "provenance": {"capture": str(Path(capture).resolve()), "capture_manifest_sha256": hashlib.sha256((ds.root / "manifest.json").read_bytes()).hexdigest(),
                        "disco_version": __version__, "options": _jsonable(asdict(options))},
         "statistics": stats,
     }
-    model = Model(mesh=mesh, F=filled.F, observed=res.observed, lit=res.lit, confidence=res.row_confidence,
+    model = Model(mesh=mesh, F=F, observed=res.observed, lit=res.lit, confidence=res.row_confidence,
                   eta=ds.manifest.eta, meta=meta,
                   diagnostics={"columns_before": columns_before, "columns_observed": observed_before,
                                "columns_index": cols.astype(np.int64)})

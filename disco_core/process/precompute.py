@@ -98,6 +98,7 @@ class ViewPrecompute:
     pred_specular: np.ndarray  # (k,) bool mirror direction within specular_reject_deg of the camera
     pred_split: np.ndarray  # (k,) bool the beam's footprint leaves the hit's surface (partial miss or a
     #                        ring ray landing on another part of the object)
+    hat: object = None  # a :class:`.sampling.HatProjection` when the samples are hat projections (else None)
 
     @property
     def n_usable(self) -> int:

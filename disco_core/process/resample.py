@@ -19,9 +19,10 @@ the number of frames):
    noise, F 5-20 mm off the spot p99 error 2.5-5 % against 16-28 % (the peak's hit errors reach
    ~1.5 mm at grazing views; ``test_resample``). A real rig whose projector calibration is worse than
    its cameras' should use ``"peak"``;
-3. **samples**: every usable vertex's value, interpolated from its four-pixel stencil (one gather per
-   batch, ``(b, n)``), turned into R_d by inverting Eq. 1 — outside the beam the foreshortening is
-   omitted (§3.2)::
+3. **samples**: every usable vertex's value — by default (``sampling="hat"``) the hat-function
+   projection of the pixels that see its triangle fan (one sparse product per batch, :mod:`.sampling`),
+   with ``"bilinear"`` the paper's look-up from its four-pixel stencil (one gather per batch) — ``(b, n)``,
+   turned into R_d by inverting Eq. 1 — outside the beam the foreshortening is omitted (§3.2)::
 
        R_d(x_s, x_r) = pi * value / (value_per_radiance * F_t,o(r) * F_t,i(s) * P_c) * white_balance_c
 
@@ -38,6 +39,16 @@ the number of frames):
    (still observed; ``Resampled.censored`` marks entries censored in all channels), see below.
 
 Departures from the paper, and why (numbers: ``tests/core/test_resample.py`` and the report):
+
+- **hat-function sampling** (``sampling="hat"``, default; ``"bilinear"`` is §6.1's "look-up of the
+  bi-linearly interpolated image intensity at each vertex location"). F is a Galerkin model with linear
+  elements: its out-vertex value is the hat projection of the exitant radiosity, not its value at x_r,
+  and the two differ by tens of percent near the spot, where it is sharply peaked; the projection
+  conserves each column's exitant flux (sphere test: 0.2 % median error against 31 % with the point
+  look-up). Measured on the demo cow (full_scale 2): relit smooth / spot_flank / back rel. RMSE 0.108 /
+  0.068 / 0.320 against 0.163 / 0.118 / 0.331, mean ratios 0.97 / 0.99 / 1.22 against 0.89 / 0.92 /
+  1.20, observed fraction 30 % against 23 %, at the same speed. ``interpolation`` applies to the
+  bilinear look-up only;
 
 - **log-space interpolation** (``interpolation="log"``, default; ``"linear"`` is the paper's
   bilinear intensity): R_d falls off exponentially, and bilinear interpolation of the intensity over
@@ -102,7 +113,8 @@ from ..geometry.mesh import interpolated_normals
 from ..geometry.raycast import first_hits
 from .accumulate import GlobalAccumulator, ViewAccumulator
 from .precompute import ViewPrecompute, incidence, precompute_view
-from .sampling import colour_context, estimate_noise, estimate_sigma, interpolate_stencils, search_window
+from .sampling import (colour_context, estimate_noise, estimate_sigma, hat_samples, hat_saturated, hat_view,
+                       interpolate_stencils, search_window)
 from .stream import prefetch, view_frames
 from .spots import detect_spots
 
@@ -124,7 +136,7 @@ class ResampleOptions:
     spot_ring_px: int = SPOT_RING_PX  # radius of the background ring (pixels)
     noise_floor: float | None = None  # frame units; None: estimated per view and colour (background pixels);
     #                                  given, it is also the read noise sigma that censoring uses
-    interpolation: str = "log"  # "linear" (paper: bilinear intensity) or "log" (bilinear in log space)
+    interpolation: str = "log"  # bilinear look-up: "linear" (paper: intensity) or "log" (in log space)
     saturation_value: float | None = None  # frame value of clipped pixels (None: manifest's, if any)
     hit_tolerance_mm: float = HIT_TOLERANCE_MM  # camera-derived hit vs projector-predicted hit
     hit_source: str = "projector"  # "projector" (calibrated ray; measured more accurate) or "peak" (paper)
@@ -138,6 +150,7 @@ class ResampleOptions:
     censor: bool = True  # entries below detect_sigma noise sigmas are observed as 0 (False: the paper's plain mean)
     detect_sigma: float = DETECT_SIGMA  # ... in units of the entry's noise (see censor_statistic)
     censor_statistic: str = "sample"  # "sample": the samples' mean sigma; "mean": the standard error of the mean
+    sampling: str = "hat"  # "hat": hat-function projection of the pixels; "bilinear": point look-up (paper)
 
     def check_tolerance(self) -> float:
         """The tolerance (mm) of the check of the back-projected peak against the projector's hit."""
@@ -153,6 +166,8 @@ class ResampleOptions:
             raise InputError(f"interpolation {self.interpolation!r}", "ResampleOptions", "use 'linear' or 'log'")
         if self.hit_source not in ("peak", "projector"):
             raise InputError(f"hit_source {self.hit_source!r}", "ResampleOptions", "use 'peak' or 'projector'")
+        if self.sampling not in ("hat", "bilinear"):
+            raise InputError(f"sampling {self.sampling!r}", "ResampleOptions", "use 'hat' or 'bilinear'")
         if self.censor_statistic not in ("sample", "mean"):
             raise InputError(f"censor_statistic {self.censor_statistic!r}", "ResampleOptions", "use 'sample' or 'mean'")
         if not (self.detect_sigma >= 0 and math.isfinite(self.detect_sigma)):
@@ -268,6 +283,8 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     for view in ds.views:
         t0 = time.perf_counter()
         pre = precompute_view(ds, view, mesh, eta, options, beam_radius_mm=beam_r)
+        if options.sampling == "hat":
+            pre = hat_view(pre, mesh, view.camera, eta, options.min_cos_view)
         row_conf = np.maximum(row_conf, pre.conf)
         st.t["precompute_s"] += time.perf_counter() - t0
         if pre.n_usable == 0:
@@ -392,12 +409,17 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     st.c["frames_accepted"] += int(a_idx.size)
     a = a_idx.size
 
-    # samples: bilinear look-up at the usable vertices (one gather for the batch), Eq. 1 inverted
+    # samples: bilinear look-up at the usable vertices (one gather for the batch) or their hat projections
+    # (one sparse product), Eq. 1 inverted: (a, n) conf_v * R_d * F_t,i * P_c
     n = pre.n_usable
-    g = np.take(frames.reshape(b, -1), stencil, axis=1).reshape(b, 4, n)  # corner-major (measured fastest)
-    if a < b:
-        g = g[a_idx]
-    vals = interpolate_stencils(g, w4, gain, options.interpolation, floor)  # (a, n): conf_v * R_d * F_t,i * P_c
+    flat = frames.reshape(b, -1)
+    if pre.hat is not None:
+        vals, g = hat_samples(flat[a_idx] if a < b else flat, pre.hat, gain)
+    else:
+        g = np.take(flat, stencil, axis=1).reshape(b, 4, n)  # corner-major (measured fastest)
+        if a < b:
+            g = g[a_idx]
+        vals = interpolate_stencils(g, w4, gain, options.interpolation, floor)
     conf_v = pre.conf[pre.idx]
     mask = None
     # per-sample rejections only in the frames that need them
@@ -420,7 +442,7 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
             st.c["specular_frames"] += int(spec.sum())
         if need_sat.any():
             rs = np.flatnonzero(need_sat)
-            sx = (g[rs].max(axis=1) >= sat) & mask[rs]
+            sx = (hat_saturated(g[rs], pre.hat, sat) if pre.hat is not None else g[rs].max(axis=1) >= sat) & mask[rs]
             st.c["samples_rejected_saturated"] += int(sx.sum())
             mask[rs] &= ~sx
         if mask.all():

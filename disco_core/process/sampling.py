@@ -12,12 +12,31 @@ of a noisy value is biased, the value is not). Each pixel's own F_t,o is divided
 Noise: :func:`estimate_noise` (the background's RMS) sets the spot and log-interpolation thresholds;
 :func:`estimate_sigma` (the read noise's sigma, corrected for a camera that clips at 0) is what
 censoring compares the samples with (:mod:`.resample`).
+
+**Hat-function sampling** (``ResampleOptions.sampling = "hat"``, :func:`hat_view`, :func:`hat_samples`;
+a departure from the paper's point look-up, which stays selectable as ``"bilinear"``). F is a Galerkin
+model with linear elements: the value the out-vertex r needs is the hat-function projection (lumped
+mass) of the exitant radiosity, ``int hat_r B dA / int hat_r dA`` over the visible surface, not the
+value at x_r. Near the spot, where B is sharply peaked, the two differ by tens of percent; far from it
+they agree. The projection conserves the exitant flux (``sum_r A_r F[r, k]`` = the column's total), and
+it is cheap: per view a sparse ``H (n, P)`` over the P object pixels, pixel p (camera ray hit: face,
+barycentrics b) contributing ``b_j(p) a_p / F_t,o(p)`` to the three vertices j of its face, ``a_p`` its
+footprint on the surface (``cos^3(alpha) t^2 / (f_x f_y cos theta_o)``), rows normalised by
+``sum_p b_j(p) a_p``; per batch one sparse-dense product. Pixels seen under grazing angles are left out
+(their F_t,o vanishes); a vertex is sampled only where the remaining pixels cover at least
+``HAT_MIN_COVERAGE`` of its ``A_r``. No log-space interpolation here: the projection is linear in B.
 """
 from __future__ import annotations
 
-import numpy as np
+from dataclasses import dataclass, replace
 
-from ..constants import CLIPPED_ZERO_FRACTION, LOG_INTERP_SNR
+import numpy as np
+import scipy.sparse as sp
+
+from ..constants import CLIPPED_ZERO_FRACTION, HAT_MIN_COVERAGE, LOG_INTERP_SNR
+from ..geometry.mesh import Mesh, interpolated_normals
+from ..geometry.raycast import first_hits
+from ..optics.fresnel import fresnel_transmittance
 from .precompute import ViewPrecompute
 
 _INV_LN2 = np.float32(1.0 / np.log(2.0))
@@ -30,6 +49,9 @@ def colour_context(pre: ViewPrecompute, ci: int, vpr: float, wb, power, noise_fl
     ``noise_row (n,) float64`` = ``gain * sum_j w_j / F_t,o,j``: a pixel noise of 1 (frame units) as a
     sample's sigma in R_d units, times conf_view, before the spot's ``F_t,i * P_c``."""
     gain = (np.pi / vpr * wb[ci]) * pre.conf[pre.idx]
+    if pre.hat is not None:  # hat projection: H's rows already hold w / F_t,o
+        return dict(pre=pre, ci=ci, w4=None, gain=gain.astype(np.float32), power=float(power[ci]),
+                    floor=noise_floor, noise_row=gain * pre.hat.noise)
     wft = (pre.stencil_w / pre.stencil_ft).T  # (4, n)
     w4 = (np.ascontiguousarray(pre.stencil_w.T, dtype=np.float32), np.ascontiguousarray(wft, np.float32),
           np.einsum("nj,nj->n", pre.stencil_w, -np.log(pre.stencil_ft)).astype(np.float32))
@@ -105,3 +127,75 @@ def interpolate_stencils(g: np.ndarray, w4: tuple, gain: np.ndarray, mode: str, 
         np.copyto(lin, s, where=ok)
     lin *= gain
     return lin
+
+
+@dataclass
+class HatProjection:
+    """One view's hat-function projection (module docstring): ``pix (P,) int64`` flat indices of the
+    object pixels used, ``H (n, P)`` CSR float32 (rows: the view's sampled vertices ``pre.idx``; entries
+    ``b_j a_p / F_t,o(p)`` over ``sum_p b_j a_p``), ``noise (n,) float64`` its row sums (a pixel noise of 1
+    as the sample's, the rectification bias adds linearly), ``coverage (n,)`` the covered fraction of A_r."""
+
+    pix: np.ndarray
+    H: sp.csr_matrix
+    noise: np.ndarray
+    coverage: np.ndarray
+
+
+def hat_view(pre: ViewPrecompute, mesh: Mesh, cam, eta: float, min_cos_view: float,
+             min_coverage: float = HAT_MIN_COVERAGE) -> ViewPrecompute:
+    """``pre`` with hat-function sampling: ``hat`` set, ``idx``/``usable``/``conf`` re-chosen.
+
+    A vertex is sampled when it is visible and not grazing (as for the point look-up; the stencil check
+    is not needed: every pixel goes to the vertices of the face it sees) and non-grazing pixels cover
+    ``min_coverage`` of its hat integral ``A_r`` (``mesh.vertex_areas``). The stencil arrays are emptied.
+    """
+    W, H = int(cam.width), int(cam.height)
+    N = mesh.n_vertices
+    o, d = cam.all_pixel_rays()
+    hit, face, pt, bary = first_hits(mesh, o, d)
+    p = np.flatnonzero(hit)
+    nrm = interpolated_normals(mesh, face[p], bary[p])
+    cos_o = np.clip(-np.einsum("ij,ij->i", d[p], nrm), 0.0, 1.0)
+    keep = cos_o >= min_cos_view
+    p, cos_o, fp, bp = p[keep], cos_o[keep], face[p][keep], bary[p][keep]
+    t = np.linalg.norm(pt[p] - cam.center, axis=1)
+    cos_a = np.abs(d[p] @ np.asarray(cam.R, float)[2])  # to the optical axis
+    a_p = cos_a ** 3 * t * t / (float(cam.K[0, 0]) * float(cam.K[1, 1]) * cos_o)  # footprint, mm^2
+    ft = np.maximum(fresnel_transmittance(cos_o, eta), 1e-6)
+    wj = bp * a_p[:, None]  # (P, 3)
+    cover = np.bincount(mesh.faces[fp].ravel(), wj.ravel(), N)
+    A = np.maximum(mesh.vertex_areas, 1e-300)
+    good = pre.visible & (pre.cos_view >= min_cos_view) & (cover >= min_coverage * A)
+    idx = np.flatnonzero(good).astype(np.int64)
+    row = np.full(N, -1, np.int64)
+    row[idx] = np.arange(idx.size)
+    r = row[mesh.faces[fp]].ravel()  # (P * 3,)
+    col = np.repeat(np.arange(p.size), 3)
+    val = (wj / ft[:, None]).ravel() / np.maximum(cover[mesh.faces[fp]].ravel(), 1e-300)
+    m = (r >= 0) & (val > 0)
+    Hm = sp.csr_matrix((val[m].astype(np.float32), (r[m], col[m])), shape=(idx.size, p.size))
+    used = np.flatnonzero(np.diff(Hm.tocsc().indptr) > 0)  # pixels that feed a sampled vertex
+    Hm = Hm[:, used].tocsr()
+    Hm.sort_indices()
+    hat = HatProjection(pix=p[used].astype(np.int64), H=Hm, noise=np.asarray(Hm.sum(axis=1), np.float64).ravel(),
+                        coverage=(cover / A)[idx])
+    conf = np.where(good, pre.cos_view, 0.0).astype(np.float32)
+    z4 = np.zeros((idx.size, 4))
+    return replace(pre, usable=good, conf=conf, idx=idx, stencil=z4.astype(np.int64),
+                   stencil_w=z4.astype(np.float32), stencil_ft=z4 + 1.0, hat=hat)
+
+
+def hat_samples(frames_flat: np.ndarray, hat: HatProjection, gain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(vals (a, n) float32, pixels (a, P) float32)``: the hat projections of ``frames_flat (a, H*W)``
+    times ``gain (n,)`` (one sparse-dense product), and the frames' values at ``hat.pix``."""
+    x = np.take(frames_flat, hat.pix, axis=1)  # (a, P)
+    vals = np.asarray((hat.H @ x.T).T, dtype=np.float32)
+    vals *= gain
+    return vals, x
+
+
+def hat_saturated(x: np.ndarray, hat: HatProjection, sat: float) -> np.ndarray:
+    """``(a, n) bool``: some pixel of the vertex's projection is clipped (``x (a, P) >= sat``)."""
+    s = (x >= sat).astype(np.float32)
+    return np.asarray((hat.H @ s.T).T) > 0

@@ -3,7 +3,9 @@
 Synthetic captures are rendered here from a known :class:`MaterialField`: a sphere, one camera, a
 projector aimed at known surface points; every pixel's value is Eq. 1 evaluated at the pixel's own
 surface point. F must reproduce the truth: the confidence- and barycentric-weighted mean of the
-true R_d(x_s, x_r) over the spots s whose triangle holds vertex k.
+true R_d(x_s, x_r) over the spots s whose triangle holds vertex k. These tests pin the paper's point
+look-up (``sampling="bilinear"``), whose truth is the value at x_r; the default hat projection is tested
+against its own truth (the hat average over the fan) in ``test_hat_sampling``.
 """
 from __future__ import annotations
 
@@ -159,7 +161,8 @@ def capture(tmp_path_factory, sphere, field, scene_targets):
 @pytest.fixture(scope="module")
 def resampled(capture):
     root, _, _ = capture
-    return resample_capture(CaptureDataset(root), ResampleOptions(batch=16, specular_reject_deg=0.0))
+    return resample_capture(CaptureDataset(root), ResampleOptions(sampling="bilinear", batch=16,
+                                                                  specular_reject_deg=0.0))
 
 
 def test_recovers_true_rd_far_from_the_spot(capture, resampled, sphere, field):
@@ -213,7 +216,8 @@ def test_hits_rejections_and_stats(capture, resampled):
 
 def test_hidden_spots_used_when_asked(capture, sphere, field):
     root, truth, kinds = capture
-    res = resample_capture(CaptureDataset(root), ResampleOptions(use_hidden_spots=True, **NO_SPEC))
+    res = resample_capture(CaptureDataset(root), ResampleOptions(sampling="bilinear", use_hidden_spots=True,
+                                                                 **NO_SPEC))
     hid = np.flatnonzero(kinds == "hidden")
     assert res.stats["hidden_used"] == 3 * len(hid)
     hv = np.unique(sphere.faces[truth["face"][hid]])
@@ -251,7 +255,8 @@ def test_single_spot_barycentrics_and_confidences(tmp_path, sphere, field, where
         target = V[sphere.faces[f]].mean(0)
         expect = {int(j): 1.0 / 3.0 for j in sphere.faces[f]}
     truth = render_capture(tmp_path / "c", sphere, field, target[None])
-    res = resample_capture(CaptureDataset(tmp_path / "c"), ResampleOptions(hit_source="projector", **NO_SPEC))
+    res = resample_capture(CaptureDataset(tmp_path / "c"), ResampleOptions(sampling="bilinear", hit_source="projector",
+                                                                           **NO_SPEC))
     assert res.stats["frames_accepted"] == 3
     assert sorted(np.flatnonzero(res.lit).tolist()) == sorted(expect)
     from disco_core.process.precompute import precompute_view
@@ -273,7 +278,8 @@ def test_noise_keeps_f_finite_non_negative_and_unbiased(tmp_path, sphere, field,
     good = np.flatnonzero(kinds == "good")
     sigma = 2e-5
     truth = render_capture(tmp_path / "n", sphere, field, pts[good], noise=sigma, seed=3)
-    res = resample_capture(CaptureDataset(tmp_path / "n"), ResampleOptions(noise_floor=sigma, **NO_SPEC))
+    res = resample_capture(CaptureDataset(tmp_path / "n"), ResampleOptions(sampling="bilinear", noise_floor=sigma,
+                                                                           **NO_SPEC))
     assert np.all(np.isfinite(res.F)) and np.all(res.F >= 0)
     assert res.stats["frames_accepted"] == 3 * len(good)
     rows = np.flatnonzero(res.observed.any(1))
@@ -303,8 +309,8 @@ def test_clipped_read_noise_is_censored_not_averaged(tmp_path, sphere, field, sc
     sigma = 2e-3  # frame units
     truth = render_capture(tmp_path / "c", sphere, field, pts[good], noise=sigma, seed=4, clip=True)
     ds = CaptureDataset(tmp_path / "c")
-    on = resample_capture(ds, ResampleOptions(**NO_SPEC))
-    off = resample_capture(ds, ResampleOptions(censor=False, **NO_SPEC))
+    on = resample_capture(ds, ResampleOptions(sampling="bilinear", **NO_SPEC))
+    off = resample_capture(ds, ResampleOptions(sampling="bilinear", censor=False, **NO_SPEC))
     assert off.censored is None and on.censored.shape == on.observed.shape
     assert on.stats["noise_sigma_median"] == pytest.approx(sigma, rel=0.1)  # from the clipped background
     rows = np.flatnonzero(on.observed.any(1))
@@ -370,8 +376,8 @@ def test_glints_are_rejected_near_the_spot(tmp_path, sphere, field):
     rows_near = np.flatnonzero(np.linalg.norm(sphere.vertices - x, axis=1) < 2.5)
     out = {}
     for deg in (25.0, 0.0):
-        res = resample_capture(CaptureDataset(tmp_path / "g"), ResampleOptions(specular_reject_deg=deg,
-                                                                               specular_radius_mm=4.0))
+        res = resample_capture(CaptureDataset(tmp_path / "g"),
+                               ResampleOptions(sampling="bilinear", specular_reject_deg=deg, specular_radius_mm=4.0))
         rows = np.flatnonzero(res.observed.any(1))
         Ft, has = _truth_F(sphere, field, truth, np.arange(2), rows)
         obs = res.observed[np.ix_(rows, np.flatnonzero(has))]
@@ -390,7 +396,8 @@ def test_glints_are_rejected_near_the_spot(tmp_path, sphere, field):
 
 def test_batching_and_memory_mapping_do_not_change_f(capture, resampled, tmp_path):
     root, _, _ = capture
-    res = resample_capture(CaptureDataset(root), ResampleOptions(batch=256, **NO_SPEC), workdir=tmp_path / "work")
+    res = resample_capture(CaptureDataset(root), ResampleOptions(sampling="bilinear", batch=256, **NO_SPEC),
+                           workdir=tmp_path / "work")
     assert (tmp_path / "work" / "F.npy").is_file()
     assert np.allclose(res.F, resampled.F, rtol=1e-5, atol=0)
     assert np.allclose(res.weight, resampled.weight, rtol=1e-5, atol=0)
@@ -403,9 +410,10 @@ def test_bench_and_options(capture):
     assert b["frames"] == b["stats"]["frames_read"]
     assert b["ratio"] > 0 and b["decode_fps"] > 0
     with pytest.raises(Exception, match="hit_source"):
-        resample_capture(CaptureDataset(root), ResampleOptions(hit_source="oracle"))
+        resample_capture(CaptureDataset(root), ResampleOptions(sampling="bilinear", hit_source="oracle"))
     calls = []
-    resample_capture(CaptureDataset(root), ResampleOptions(batch=32), progress=lambda i, n: calls.append((i, n)))
+    resample_capture(CaptureDataset(root), ResampleOptions(sampling="bilinear", batch=32),
+                     progress=lambda i, n: calls.append((i, n)))
     assert calls[-1][0] == calls[-1][1] == b["frames"]
     m = json.loads((root / "manifest.json").read_text())
     assert m["white_balance"] == WB.tolist()
@@ -473,7 +481,7 @@ def test_simulated_capture_matches_the_material_field(tmp_path):
     seen = visible_from(mesh, hits, view.camera.center, normals=nrm) & (cos_i > np.cos(np.radians(80)))
     truth = {"point": hits, "face": faces, "bary": bary, "cos_i": cos_i}
     for source, p90_max, p99_max in (("peak", 0.05, 0.5), ("projector", 0.03, 0.08)):
-        res = resample_capture(ds, ResampleOptions(hit_source=source))
+        res = resample_capture(ds, ResampleOptions(sampling="bilinear", hit_source=source))
         assert res.stats["frames_read"] == 3 * len(hits)
         assert res.stats["frames_accepted"] > 0.85 * 3 * seen.sum()
         rows, cols = np.flatnonzero(res.observed.any(1)), np.flatnonzero(res.lit)

@@ -1,0 +1,98 @@
+"""End to end through the CLI: simulate -> process -> evaluate, scored against the ground truth
+under a camera and lights the capture never used."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from disco_core.cli import main
+from disco_core.model.bundle import load_bundle
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+@pytest.fixture(scope="module")
+def pebble(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pebble")
+    trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(d / "pebble.ply")
+    shutil.copy(DATA / "pebble_scene.toml", d / "scene.toml")
+    assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
+    assert main(["--quiet", "process", str(d / "capture"), "--out", str(d / "pebble.disco")]) == 0
+    assert main(["--quiet", "evaluate", str(d / "pebble.disco"), "--scene", str(d / "scene.toml"),
+                 "--out", str(d / "eval")]) == 0
+    return d
+
+
+def test_truth_is_kept_apart_from_the_capture(pebble):
+    assert (pebble / "capture.truth").is_dir()
+    assert not any(p.name.startswith("laser_hits") for p in (pebble / "capture").rglob("*"))
+
+
+def test_recovered_model_matches_ground_truth(pebble):
+    m = json.loads((pebble / "eval" / "metrics.json").read_text())
+    # holes are really filled: part of F was never measured
+    assert 0.05 < m["F.observed_fraction"] < 0.8
+    # relit under held-out lights, from a held-out camera, against the continuous ground truth
+    # (a perfect F scores ~0.04 here: Gouraud interpolation of per-pixel heterogeneity)
+    assert m["relight.smooth.rel_rmse"] < 0.10
+    assert m["relight.side.rel_rmse"] < 0.10
+    assert 0.93 < m["relight.smooth.mean_ratio"] < 1.07
+    for f in ("relight_smooth.png", "figure4_column.png"):
+        assert (pebble / "eval" / f).stat().st_size > 1000
+
+
+def test_F_entries_and_column_energy_against_truth(pebble):
+    from disco_core.simulate.scene import load_scene
+    from disco_core.simulate.truth_throughput import truth_F
+
+    scene = load_scene(pebble / "scene.toml")
+    model = load_bundle(pebble / "pebble.disco")
+    cols = np.arange(0, model.mesh.n_vertices, 10)
+    Ft = truth_F(model.mesh, scene.material, cols)
+    F = np.asarray(model.F[:, cols], np.float64) * model.F_scale
+    A = model.mesh.vertex_areas[:, None, None]
+    energy = (A * F).sum(0) / (A * Ft).sum(0)  # exitant flux per column and channel
+    assert 0.9 < np.median(energy) < 1.1
+    d = np.linalg.norm(model.mesh.vertices[:, None] - model.mesh.vertices[cols][None], axis=-1)
+    far = (d > 8) & (d < 15) & np.asarray(model.observed)[:, cols]
+    err = np.abs(np.log(np.maximum(F[far], 1e-12)) - np.log(Ft[far]))
+    assert far.sum() > 1000 and np.median(err) < 0.35
+
+
+def test_bundle_is_valid_and_finite(pebble, capsys):
+    model = load_bundle(pebble / "pebble.disco")
+    assert np.all(np.isfinite(model.F)) and float(np.min(model.F)) >= 0
+    assert np.allclose(model.F, np.swapaxes(model.F, 0, 1), rtol=1e-4, atol=1e-12)  # reciprocity
+    assert main(["validate", str(pebble / "pebble.disco")]) == 0
+    assert main(["validate", str(pebble / "capture")]) == 0
+    assert "frames" in capsys.readouterr().out
+
+
+def test_process_resumes_from_checkpoint(pebble, tmp_path):
+    from disco_core.process.pipeline import process_capture
+
+    out = tmp_path / "again.disco"
+    first = process_capture(pebble / "capture", out, progress=None)
+    assert "resample" in first["stages"]
+    # leave a checkpoint behind, as an interrupted run would
+    from disco_core.capture.dataset import CaptureDataset
+    from disco_core.process.pipeline import _capture_fingerprint, _save_checkpoint
+    from disco_core.process.resample import resample_capture
+
+    ds = CaptureDataset(pebble / "capture")
+    _save_checkpoint(out.with_name(out.name + ".work"), _capture_fingerprint(ds), resample_capture(ds))
+    second = process_capture(pebble / "capture", out)
+    assert "resample" not in second["stages"] and second["resample"].get("resumed")
+    a, b = load_bundle(tmp_path / "again.disco"), load_bundle(pebble / "pebble.disco")
+    assert np.allclose(np.asarray(a.F), np.asarray(b.F))
+
+
+def test_cli_reports_bad_input_with_exit_code_2(tmp_path, capsys):
+    assert main(["process", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.disco")]) == 2
+    err = capsys.readouterr().err
+    assert "capture folder not found" in err and str(tmp_path / "nothing") in err
