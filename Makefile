@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo bench clean venv
+.PHONY: test test-numpy126 demo bench clean venv
 
 venv: $(STAMP)
 
@@ -17,6 +17,17 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the numpy Blender ships (4.2-5.0) and the bpy 5.0.1 wheel pins: every part must work on it too
+VENV126 := .venv-numpy126
+$(VENV126)/.installed: pyproject.toml
+	test -x $(VENV126)/bin/python || $(PYTHON) -m venv $(VENV126)
+	$(VENV126)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV126)/bin/python -m pip install --quiet "numpy==1.26.4" -e ".[test]"
+	touch $(VENV126)/.installed
+
+test-numpy126: $(VENV126)/.installed
+	$(VENV126)/bin/python -m pytest -q -p no:cacheprovider
 
 demo: $(STAMP)
 	$(VENV)/bin/disco demo --out demo_out
