@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..constants import ETA_DEFAULT
-from ..optics.dipole import Material, dipole_constants, dipole_rd_disk
+from ..optics.dipole import Material, dipole_rd, dipole_rd_disk
 
 
 @dataclass(frozen=True)
@@ -146,11 +146,7 @@ class MaterialField:
         r2 = np.maximum(r2, 0.0)[..., None]
         ss = 0.5 * (pi.sigma_s_prime[:, None, :] + po.sigma_s_prime[None, :, :])
         sa = 0.5 * (pi.sigma_a[:, None, :] + po.sigma_a[None, :, :])
-        alpha, s_tr, z_r, z_v = dipole_constants(ss, sa, self.eta)
-        d_r = np.sqrt(r2 + z_r * z_r)
-        d_v = np.sqrt(r2 + z_v * z_v)
-        rd = alpha / (4 * np.pi) * (z_r * (1 + s_tr * d_r) * np.exp(-s_tr * d_r) / d_r**3
-                                    + z_v * (1 + s_tr * d_v) * np.exp(-s_tr * d_v) / d_v**3)
+        rd = dipole_rd(np.sqrt(r2), ss, sa, self.eta)
         rd *= pi.tau[:, None, :] * po.tau[None, :, :]
         if self.cracks:
             rd *= self.crack_factor(xi, xo)[..., None]
@@ -164,11 +160,7 @@ class MaterialField:
         r2 = np.sum((xi - xo) ** 2, axis=1)[:, None]
         ss = 0.5 * (pi.sigma_s_prime + po.sigma_s_prime)
         sa = 0.5 * (pi.sigma_a + po.sigma_a)
-        alpha, s_tr, z_r, z_v = dipole_constants(ss, sa, self.eta)
-        d_r = np.sqrt(r2 + z_r * z_r)
-        d_v = np.sqrt(r2 + z_v * z_v)
-        rd = alpha / (4 * np.pi) * (z_r * (1 + s_tr * d_r) * np.exp(-s_tr * d_r) / d_r**3
-                                    + z_v * (1 + s_tr * d_v) * np.exp(-s_tr * d_v) / d_v**3)
+        rd = dipole_rd(np.sqrt(r2), ss, sa, self.eta)
         rd *= pi.tau * po.tau
         for c in self.cracks:
             si = (xi - c.point) @ c.normal
