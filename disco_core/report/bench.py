@@ -106,6 +106,9 @@ def bench_resampling(out: Path) -> list[dict]:
     from ..process.resample import bench_resampling as _bench
 
     r = _bench(CaptureDataset(_demo_capture(out)))
+    st = r.pop("stats", {})
+    r.update({"paper_fps": 50.0, "frames_accepted": st.get("frames_accepted"),
+              "hit_error_p95_mm": st.get("hit_error_p95_mm")})
     return [r]
 
 
