@@ -30,6 +30,8 @@ from .resample import ResampleOptions, Resampled, resample_capture
 
 #: how many columns of F before filling are kept in the bundle for the paper's Figure 4
 N_DIAGNOSTIC_COLUMNS = 8
+#: the resampled arrays a checkpoint holds (``censored`` is optional)
+_CHECKPOINT_ARRAYS = ("F", "weight", "observed", "lit", "row_confidence", "censored")
 
 
 @dataclass
@@ -68,8 +70,9 @@ def _diagnostic_columns(res: Resampled) -> np.ndarray:
 
 def _save_checkpoint(work: Path, fp: str, res: Resampled) -> None:
     work.mkdir(parents=True, exist_ok=True)
-    for name in ("F", "weight", "observed", "lit", "row_confidence"):
-        atomic_save_npy(work / f"{name}.npy", getattr(res, name))
+    for name in _CHECKPOINT_ARRAYS:
+        if getattr(res, name) is not None:
+            atomic_save_npy(work / f"{name}.npy", getattr(res, name))
     atomic_write_json(work / "checkpoint.json", {"capture": fp, "stage": "resampled", "stats": res.stats})
 
 
@@ -80,7 +83,9 @@ def _load_checkpoint(work: Path, fp: str) -> Resampled | None:
     meta = read_json(meta_p)
     if meta.get("capture") != fp or meta.get("stage") != "resampled":
         return None
-    arrs = {n: load_npy(work / f"{n}.npy") for n in ("F", "weight", "observed", "lit", "row_confidence")}
+    arrs = {n: load_npy(work / f"{n}.npy") for n in _CHECKPOINT_ARRAYS if (work / f"{n}.npy").is_file()}
+    if len(arrs) < len(_CHECKPOINT_ARRAYS) - 1:  # only the optional censored mask may be absent
+        return None
     return Resampled(stats={**meta.get("stats", {}), "resumed": True}, **arrs)
 
 
@@ -130,7 +135,8 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     }
     meta = {
         "name": out.stem,
-        "provenance": {"capture": str(Path(capture).resolve()), "capture_manifest_sha256": hashlib.sha256((ds.root / "manifest.json").read_bytes()).hexdigest(),
+        "provenance": {"capture": str(Path(capture).resolve()),
+                       "capture_manifest_sha256": hashlib.sha256((ds.root / "manifest.json").read_bytes()).hexdigest(),
                        "disco_version": __version__, "options": _jsonable(asdict(options))},
         "statistics": stats,
     }
