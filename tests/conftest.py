@@ -9,6 +9,18 @@ import pytest
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
 
 
+def grid_plane(size: float = 80.0, n: int = 21, name: str = "plane"):
+    """A flat square mesh in z = 0, ``size`` mm wide, ``n`` x ``n`` vertices (two triangles per cell)."""
+    from disco_core.geometry.mesh import make_mesh
+
+    g = np.linspace(-size / 2, size / 2, n)
+    xx, yy = np.meshgrid(g, g)
+    v = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(n * n)])
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    return make_mesh(v, np.r_[np.column_stack([a, b, d]), np.column_stack([a, d, c])], name)
+
+
 @pytest.fixture
 def sphere_mesh():
     """Icosphere of radius 15 mm, 162 vertices."""

@@ -9,15 +9,11 @@ from disco_core.errors import DiscoError, InputError
 from disco_core.geometry.mesh import make_mesh
 from disco_core.render.lights import inside_mesh, irradiance, irradiance_and_cosine, load_lights, smoothstep
 from disco_core.simulate.scene import LightSpec
+from conftest import grid_plane
 
 
 def plane_mesh(size=200.0, n=5):
-    g = np.linspace(-size / 2, size / 2, n)
-    xx, yy = np.meshgrid(g, g)
-    v = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(n * n)])
-    i = np.arange(n * n).reshape(n, n)
-    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
-    return make_mesh(v, np.r_[np.column_stack([a, b, d]), np.column_stack([a, d, c])], "plane")
+    return grid_plane(size, n)
 
 
 def sphere(radius=10.0, center=(0, 0, 0), sub=3):

@@ -17,16 +17,9 @@ from disco_core.simulate.scene import LightSpec
 from disco_core.simulate.truth_render import crack_factor, dipole_kernel, subdivision_bary, surface_samples, truth_image
 from disco_core.simulate.truth_throughput import triangle_rule, truth_F
 
+from conftest import grid_plane
+
 MARBLE = Material.named("marble")
-
-
-def grid_plane(size=80.0, n=21):
-    g = np.linspace(-size / 2, size / 2, n)
-    xx, yy = np.meshgrid(g, g)
-    v = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(n * n)])
-    i = np.arange(n * n).reshape(n, n)
-    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
-    return make_mesh(v, np.r_[np.column_stack([a, b, d]), np.column_stack([a, d, c])], "plane")
 
 
 def icosphere(sub=3, radius=12.0):
