@@ -12,6 +12,15 @@ Layout (schema in ``docs/formats.md``)::
       confidence.npy    (N,) float32 — summed confidence of the measurements per vertex (row)
       diagnostics/columns_before.npy, columns_index.npy — a few columns before filling (Figure 4)
 
+Schema 2 adds the rest of the hierarchical model of §3.1 (all optional: a bundle without them is the
+global term alone, exactly as schema 1, which still loads)::
+
+      atlas/*.npy       the texture atlas (:class:`disco_core.geometry.atlas.Atlas` as plain arrays)
+      T_rho.npy         (S, S, 3) float32 detail texture of §6.3 (1 = no modulation, gutters filled)
+      kernel_params.npy (S, S, 8) float32 the §7 fall-off per texel (layout: :mod:`.kernels`)
+      kernel_flags.npy  (S, S) uint8 why each kernel is what it is (:mod:`.kernels` FLAG_*)
+      correction.npy    (S, S, 3) float32 the §7.1 multiplicative correction C (measured = m / C)
+
 ``F`` is written last-but-one and ``model.json`` last, both atomically: a bundle with a
 ``model.json`` is complete.
 """
@@ -29,7 +38,12 @@ from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json, sa
 from ..geometry.mesh import Mesh, load_mesh
 
 FORMAT = "disco-model"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: schema versions this code reads (1: global term only)
+READABLE_VERSIONS = (1, 2)
+#: the optional texture files of schema 2: name -> (dtype, trailing shape after (S, S))
+TEXTURES = {"T_rho": (np.float32, (3,)), "kernel_params": (np.float32, (8,)),
+            "kernel_flags": (np.uint8, ()), "correction": (np.float32, (3,))}
 F_DTYPES = {"float32": np.float32, "float16": np.float16}
 #: float16 cannot hold values below this (subnormal limit) or above 65504; F is stored scaled
 F16_MAX = 65504.0
@@ -48,6 +62,18 @@ class Model:
     F_scale: float = 1.0
     meta: dict = field(default_factory=dict)
     diagnostics: dict = field(default_factory=dict)
+    atlas: object | None = None  # disco_core.geometry.atlas.Atlas
+    T_rho: np.ndarray | None = None  # (S, S, 3) float32
+    kernel_params: np.ndarray | None = None  # (S, S, 8) float32
+    kernel_flags: np.ndarray | None = None  # (S, S) uint8
+    correction: np.ndarray | None = None  # (S, S, 3) float32
+    kernel_size: int = 0  # odd kernel width in texels; 0 = no local term
+
+    @property
+    def has_local(self) -> bool:
+        """The model carries the local term (atlas, kernels and correction)."""
+        return (self.atlas is not None and self.kernel_size > 0 and self.kernel_params is not None
+                and self.correction is not None)
 
     def F_column(self, k: int) -> np.ndarray:
         """(N, 3) float32 column k in mm^-2."""
@@ -77,6 +103,7 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     atomic_save_npy(path / "confidence.npy", np.asarray(model.confidence, np.float32))
     for k, v in model.diagnostics.items():
         atomic_save_npy(path / "diagnostics" / f"{k}.npy", np.asarray(v))
+    local = _write_local(path, model)
     atomic_save_npy(path / "F.npy", (F / scale).astype(F_DTYPES[f_dtype]))
     meta = dict(model.meta)
     meta.update({
@@ -87,6 +114,7 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
         "files": {"mesh": "mesh.ply", "observed": "observed.npy", "lit": "lit.npy",
                   "confidence": "confidence.npy",
                   "diagnostics": sorted(f"diagnostics/{k}.npy" for k in model.diagnostics)},
+        "local": local,
         "disco_version": __version__,
         "created": meta.get("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")),
     })
@@ -101,7 +129,7 @@ def load_bundle(path: str | Path, mmap: bool = True) -> Model:
     meta = read_json(path / "model.json")
     if meta.get("format") != FORMAT:
         raise SchemaError(f"format is {meta.get('format')!r}, expected {FORMAT!r}", where)
-    if meta.get("schema_version") != SCHEMA_VERSION:
+    if meta.get("schema_version") not in READABLE_VERSIONS:
         raise SchemaError(f"unknown schema_version {meta.get('schema_version')!r} (this disco reads "
                           f"{SCHEMA_VERSION})", where, "upgrade disco or re-run `disco process`")
     try:
@@ -125,4 +153,63 @@ def load_bundle(path: str | Path, mmap: bool = True) -> Model:
         p = safe_join(path, rel, where)
         if p.is_file():
             diags[p.stem] = load_npy(p)
-    return Model(mesh, F, observed, lit, conf, float(meta["eta"]), float(fmeta.get("scale", 1.0)), meta, diags)
+    model = Model(mesh, F, observed, lit, conf, float(meta["eta"]), float(fmeta.get("scale", 1.0)), meta, diags)
+    _read_local(path, meta.get("local"), model, where)
+    return model
+
+
+def _write_local(path: Path, model: Model) -> dict | None:
+    """Write the schema-2 atlas and textures; returns the ``local`` section of ``model.json``."""
+    if model.atlas is None:
+        return None
+    arrays = model.atlas.to_arrays()
+    (path / "atlas").mkdir(exist_ok=True)
+    for k, v in arrays.items():
+        atomic_save_npy(path / "atlas" / f"{k}.npy", np.asarray(v))
+    S = int(model.atlas.size)
+    files = {}
+    for name, (dtype, tail) in TEXTURES.items():
+        v = getattr(model, name)
+        if v is None:
+            continue
+        v = np.asarray(v)
+        if v.shape != (S, S) + tail:
+            raise SchemaError(f"{name} has shape {v.shape}, expected {(S, S) + tail}", str(path),
+                              "textures must match the atlas size")
+        if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
+            raise SchemaError(f"{name} holds NaN or Inf", str(path), "mask invalid texels before writing")
+        atomic_save_npy(path / f"{name}.npy", v.astype(dtype))
+        files[name] = f"{name}.npy"
+    return {"atlas_size": S, "atlas_files": sorted(f"atlas/{k}.npy" for k in arrays),
+            "kernel_size": int(model.kernel_size), "files": files,
+            "kernel_layout": "[alpha1, alpha2, c1_RGB, c2_RGB], m(d) = c1 e^(alpha1 d) + c2 e^(alpha2 d), mm",
+            "correction": "measured = m(d) / C"}
+
+
+def _read_local(path: Path, local: dict | None, model: Model, where: str) -> None:
+    """Fill the schema-2 fields of ``model`` from the ``local`` section (nothing for schema 1)."""
+    if not local:
+        return
+    from ..geometry.atlas import Atlas
+
+    try:
+        S = int(local["atlas_size"])
+        arrays = {Path(rel).stem: load_npy(safe_join(path, rel, where)) for rel in local["atlas_files"]}
+        files = local.get("files", {})
+        ksize = int(local.get("kernel_size", 0))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SchemaError(f"bad 'local' section: {exc}", where, "re-run `disco process`") from exc
+    model.atlas = Atlas.from_arrays(arrays)
+    if int(model.atlas.size) != S:
+        raise SchemaError(f"atlas size {model.atlas.size} but model.json says {S}", where)
+    for name, (dtype, tail) in TEXTURES.items():
+        if name not in files:
+            continue
+        v = load_npy(safe_join(path, files[name], where))
+        if v.shape != (S, S) + tail or v.dtype != dtype:
+            raise SchemaError(f"{name} has shape {v.shape} / {v.dtype}, expected {(S, S) + tail} / "
+                              f"{np.dtype(dtype)}", where, "re-run `disco process`")
+        setattr(model, name, v)
+    if ksize < 0 or (ksize and ksize % 2 == 0):
+        raise SchemaError(f"kernel_size {ksize} must be 0 or odd", where)
+    model.kernel_size = ksize
