@@ -85,3 +85,115 @@ PROJECTOR_CHECK_FACTOR = 2.0
 #: hat-function sampling (§6.1 departure): a vertex is sampled in a view only where the pixels that see its
 #: triangle fan (non-grazing) cover at least this fraction of its hat-function integral A_r
 HAT_MIN_COVERAGE = 0.5
+
+# --- local term: the fit of m(d) per laser spot and the correction texture C (paper §7.1) ----------
+#: the paper's split distances (mm): far part fitted on d > xi1, near part on d < xi2 (Figure 8's values)
+LOCAL_XI1_MM = 3.0
+LOCAL_XI2_MM = 1.0
+#: a sample counts as signal where it exceeds this many noise sigmas (per channel)
+LOCAL_SIGNAL_SIGMA = 3.0
+#: the standard deviation (log units) of the multiplicative surface detail the fit must average over:
+#: the error model of every weighted step is var(v) = (LOCAL_DETAIL_LOG * m)^2 + sigma^2
+LOCAL_DETAIL_LOG = 0.2
+#: the far (log-space) fit needs this many signal points with d > xi1 ...
+LOCAL_MIN_FAR_POINTS = 3
+#: ... and at least this fraction of the valid samples with d > xi1 (3-sigma noise peaks are ~0.4 % of them) ...
+LOCAL_MIN_FAR_FRACTION = 0.25
+#: ... spread over at least this weighted standard deviation of d (mm)
+LOCAL_MIN_D_SPREAD_MM = 0.25
+#: the near fit needs this many signal points with d < xi2
+LOCAL_MIN_NEAR_POINTS = 3
+#: a near exponent must be resolved: at least LOCAL_MIN_NEAR_POINTS samples within this many decay lengths
+LOCAL_NEAR_SUPPORT = 2.0
+#: |alpha| bounds (mm^-1): the far part must decay at least this fast (else: no far signal) ...
+LOCAL_ALPHA_MIN = 0.01
+#: ... and no exponent is steeper than this (a 20 um decay length: below any texel)
+LOCAL_ALPHA_MAX = 50.0
+#: candidate near exponents searched between LOCAL_MERGE_RATIO * |alpha1| and LOCAL_ALPHA_MAX (log-spaced)
+LOCAL_ALPHA2_GRID = 48
+#: |alpha2| / |alpha1| below this: the two exponentials are merged into one
+LOCAL_MERGE_RATIO = 1.25
+#: the near exponential is kept only where it lowers the weighted squared error by this many residual
+#: variances (an F-test-like criterion for its 4 parameters; chi^2_4 has its 99.7 % point near 16)
+LOCAL_NEAR_MIN_CHI2 = 16.0
+#: the far exponent used when neither the spot nor a prior gives one (mm^-1): about the dipole's log slope
+#: of Jensen's marble between 3 and 8 mm (-0.56 to -0.69 by channel; the paper's example material)
+LOCAL_ALPHA1_DEFAULT = -0.65
+#: the automatic prior (median over the call's good spots) needs at least this many of them
+LOCAL_PRIOR_MIN_SPOTS = 8
+#: reweighting passes of the final colour fit (weights from the model, not the noisy data)
+LOCAL_IRLS_ITERATIONS = 2
+#: Levenberg-Marquardt steps of the joint refinement after the paper's staged fit (0: the paper's fit alone)
+LOCAL_REFINE_ITERATIONS = 10
+#: correction texture: data and fit are floored at this many noise sigmas before the ratio m / v ...
+LOCAL_C_FLOOR_SIGMA = 2.0
+#: ... a sample's weight is halved where the fit is this many noise sigmas (weight q / (1 + q), q = (snr/this)^2)
+LOCAL_C_SNR_HALF = 5.0
+#: ... without a noise estimate, sigma is taken as this fraction of the spot's fitted peak (per channel)
+LOCAL_C_NOISE_REL = 1e-3
+
+# --- baselines (disco_core.render.dipole_fit, disco_core.render.mc_sampling) ---
+#: the homogeneous-dipole fit uses F entries above this times the median observed diagonal (per
+#: channel): on the demo rig entries under ~2e-5 mm^-2 are at the camera's noise floor
+DIPOLE_FIT_MIN_REL = 3e-4
+
+# --- texture atlas (§7: border, bounded stretch; disco_core.geometry.atlas) ----------------------------
+#: xatlas ChartOptions.max_cost values tried in turn until the L-infinity stretch meets the bound
+#: (2.0 is xatlas's default; lower values give smaller, flatter charts)
+ATLAS_MAX_COSTS = (2.0, 1.0, 0.5, 0.25, 0.125)
+#: barycentric tolerance of the texel-centre-in-triangle test (centres on shared edges go to one face)
+ATLAS_BARY_EPS = 1e-9
+#: most (triangle, texel) candidate pairs tested at once by the rasteriser (bounded temporaries)
+ATLAS_RASTER_BATCH = 2_000_000
+#: the straightest-path walk that finds a gutter texel's surface point stops after this many triangles
+ATLAS_WALK_MAX_STEPS = 200
+
+# --- real rig: device control (disco_core.rig, paper §4) ---
+#: pyserial read timeout of one poll inside a read with a deadline (s): a read overshoots its timeout by at most this
+RIG_READ_POLL_S = 0.01
+#: a received line longer than this (bytes) without an end of line is garbage (both protocols stay far below)
+RIG_MAX_LINE_BYTES = 256
+#: default reply timeout of one command (s)
+RIG_REPLY_TIMEOUT_S = 1.0
+#: default re-sends of an idempotent command after a timeout / garbled reply / disconnect
+RIG_RETRIES = 3
+#: status polling interval while waiting for the turntable or the galvo (s)
+RIG_POLL_S = 0.02
+#: an idle turntable must be within this (degrees) of its commanded angle (GRBL reports 3 decimals)
+TURNTABLE_POSITION_TOL_DEG = 0.01
+#: optical deflection limit of the galvanometer scanner (degrees, each axis), the protocol default
+GALVO_LIMIT_DEG = 20.0
+#: deflections are sent with this many decimals (degrees): 1e-6 deg, far below a 16-bit DAC step
+GALVO_DECIMALS = 6
+
+# --- second pass: local-term samples and the detail texture T_rho (paper §6.3, §7; disco_core.process) ---
+#: T_rho: a frame's weight is confidence x min(SNR, this) (one bright frame cannot outweigh all others)
+DETAIL_SNR_CAP = 100.0
+#: T_rho is renormalised until it samples to 1 within this at every atlas vertex ...
+DETAIL_NORM_TOL = 1e-4
+#: ... in at most this many rounds
+DETAIL_NORM_ITERATIONS = 8
+#: kernel parameters are interpolated as ln c (§7.2); c is floored at this fraction of the spot's largest c
+#: (a spot without a near part, c2 = 0, stays finite in log)
+LOCAL_C_FLOOR_REL = 1e-6
+
+# --- full relighting: the local term's operator (render/local.py) ---
+#: the kernels' radial window is 1 up to this fraction of rho1 (the box's inscribed radius), then a
+#: smoothstep down to 0 at rho1: the near part the kernels carry and that is taken out of F
+LOCAL_WINDOW_INNER = 0.5
+#: a kernel entry farther than this many (kernel radius + 1) texel sizes (3D) is not a neighbour (a
+#: direct hit on another chart through a too-narrow gutter) and is dropped
+LOCAL_MAX_REACH = 4.0
+#: ... then polished so the renderer's bilinear look-up at every atlas vertex is 1: least squares regularised
+#: towards no change with this weight (relative to a look-up's unit weight) ...
+DETAIL_POLISH_LAMBDA = 3e-3
+#: ... per-vertex polish factors kept within [1 / this, this]
+DETAIL_POLISH_MAX = 2.0
+#: fixed-point iterations of the seam operator (gutter values = bilinear reconstruction at their exact
+#: surface point, whose taps may be gutter texels again); the error shrinks geometrically, ~1e-4 by 12
+ATLAS_SEAM_ITERATIONS = 12
+#: seam-operator weights below this are dropped (rows are renormalised)
+ATLAS_SEAM_PRUNE = 1e-4
+#: Monte Carlo exit sampling: this fraction of the global term's samples is drawn uniformly by area
+#: ("defensive" importance sampling: every point with a positive response has a positive density)
+MC_DEFENSIVE = 1e-3
