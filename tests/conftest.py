@@ -9,6 +9,17 @@ import pytest
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
 
 
+def pytest_addoption(parser):
+    """``--device PATH``: real rig devices for tests/core/test_rig_real.py (skipped when none is named)."""
+    parser.addoption("--device", action="append", default=[], metavar="[KIND=]PATH",
+                     help="a real rig device to test: /dev/ttyUSB0, socket://host:port, or turntable=PATH / "
+                          "projector=PATH; repeat for several (a bare PATH is identified by probing)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "device: needs a real rig device named with --device")
+
+
 def grid_plane(size: float = 80.0, n: int = 21, name: str = "plane"):
     """A flat square mesh in z = 0, ``size`` mm wide, ``n`` x ``n`` vertices (two triangles per cell)."""
     from disco_core.geometry.mesh import make_mesh
