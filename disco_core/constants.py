@@ -172,14 +172,15 @@ DETAIL_SNR_CAP = 100.0
 #: T_rho is renormalised until it samples to 1 within this at every atlas vertex ...
 DETAIL_NORM_TOL = 1e-4
 #: ... in at most this many rounds
-DETAIL_NORM_ITERATIONS = 8
+DETAIL_NORM_ITERATIONS = 20
 #: kernel parameters are interpolated as ln c (§7.2); c is floored at this fraction of the spot's largest c
 #: (a spot without a near part, c2 = 0, stays finite in log)
 LOCAL_C_FLOOR_REL = 1e-6
 
 # --- full relighting: the local term's operator (render/local.py) ---
-#: the kernels' radial window is 1 up to this fraction of rho1 (the box's inscribed radius), then a
-#: smoothstep down to 0 at rho1: the near part the kernels carry and that is taken out of F
+#: the kernels' radial window is 1 up to this fraction of rho1 (the distance to the nearest texel outside
+#: the kernel's box), then a smoothstep down to 0 at rho1: the near part the kernels carry and that is
+#: taken out of F
 LOCAL_WINDOW_INNER = 0.5
 #: a kernel entry farther than this many (kernel radius + 1) texel sizes (3D) is not a neighbour (a
 #: direct hit on another chart through a too-narrow gutter) and is dropped
@@ -197,3 +198,64 @@ ATLAS_SEAM_PRUNE = 1e-4
 #: Monte Carlo exit sampling: this fraction of the global term's samples is drawn uniformly by area
 #: ("defensive" importance sampling: every point with a positive response has a positive density)
 MC_DEFENSIVE = 1e-3
+
+# --- calibration (disco_core.calibrate, paper §4.4) ---
+#: a board image needs at least this many ChArUco corners to enter the intrinsics fit
+CALIB_MIN_CORNERS = 8
+#: ... and is dropped (named) when its own reprojection RMS exceeds this many times the median
+CALIB_OUTLIER_FACTOR = 3.0
+
+# --- cameras and acquisition (disco_core.rig.cameras, disco_core.rig.acquire, paper §4, §4.2) ---
+#: a camera that delivers no frame within this many seconds raises CameraTimeout
+CAMERA_TIMEOUT_S = 10.0
+#: the folder camera takes a new EXR once its size stayed the same for this long (s) ...
+CAMERA_FOLDER_STABLE_S = 0.05
+#: ... looking for new files this often (s)
+CAMERA_FOLDER_POLL_S = 0.02
+#: on resume, the CRCs of this many last committed files are checked (all with --verify-all)
+ACQUIRE_VERIFY_LAST = 16
+#: device faults on one capture before the acquisition gives up (safe stop, resumable)
+ACQUIRE_MAX_ATTEMPTS = 5
+#: silhouette segmentation: threshold between the border's background and the object's 99th percentile
+SIL_THRESHOLD_REL = 0.002
+#: ... and silhouette components smaller than this many pixels are specks
+SIL_MIN_AREA_PX = 20
+#: silhouette rendering: samples per pixel side (coverage in steps of 1 / this^2)
+SIL_SUPERSAMPLE = 4
+#: registration: Gaussian blur widths (pixels) of the coarse-to-fine schedule
+SIL_BLUR_SCHEDULE_PX = (4.0, 2.0, 1.0, 0.5)
+#: ... finite-difference step of the numeric Jacobian (pixels of contour motion; at least blur / 4)
+SIL_FD_STEP_PX = 0.3
+
+# --- scan planning (disco_core.plan; the Blender extension's Scan plan panel) ---
+#: bytes per pixel of one laser frame by (storage, compression): the demo rig's measured bytes per frame
+#: (demo_scene.toml's [rig] comments, `disco bench exr`, 160 x 128 = 20480 pixels) / 20480. Compressed sizes
+#: depend on the content (noise defeats compression): an estimate for other frame sizes, not a bound
+PLAN_FRAME_BYTES_PER_PIXEL = {
+    ("half", "none"): 43.3e3 / 20480, ("half", "rle"): 37.3e3 / 20480, ("half", "zips"): 18.9e3 / 20480,
+    ("half", "zip"): 11.1e3 / 20480, ("half", "piz"): 10.1e3 / 20480,
+    ("float", "none"): 84.3e3 / 20480, ("float", "rle"): 58.9e3 / 20480, ("float", "zips"): 26.3e3 / 20480,
+    ("float", "zip"): 15.8e3 / 20480, ("float", "piz"): 41.3e3 / 20480,
+}
+#: the fully lit image of a view (RGB half/zips, capture.dataset.CaptureWriter.write_lit), bytes per pixel:
+#: 25.0 kB per 160 x 128 image measured in a virtual capture of the demo cow
+PLAN_LIT_BYTES_PER_PIXEL = 25.0e3 / 20480
+#: suggest_cameras: default number of candidate positions on the sphere around the object ...
+PLAN_CANDIDATES = 48
+#: ... between these elevations (degrees above the horizontal through the object's centre: the turntable
+#: plate blocks views from below)
+PLAN_CANDIDATE_ELEVATION_DEG = (0.0, 70.0)
+#: ... at this many bounding radii from the centre when the rig has no camera to copy the distance from
+PLAN_CANDIDATE_DISTANCE_RADII = 4.0
+#: the paper's HDR camera (§4.2: Silicon Vision Lars III, 768 x 496 pixels) for a rig without cameras
+PAPER_CAMERA_SIZE = (768, 496)
+#: its horizontal field of view (degrees) when nothing else is known (25 mm lens, 2/3" class sensor)
+PAPER_CAMERA_FOV_X_DEG = 24.0
+#: white balance / drift reference: the smallest half-size (pixels) of the window summed around a spot
+WB_WINDOW_PX = 4
+#: drift gauge across a camera move: lines fitted to this many reference revisits per colour on each side
+DRIFT_CONTINUITY_REFS = 4
+#: projector pose fit: soft-L1 loss scale (mm of hit-to-ray distance; ~3x a good back-projection's error)
+PROJ_LOSS_MM = 0.5
+#: ... and the fewest hit points it accepts
+PROJ_MIN_HITS = 12

@@ -13,8 +13,14 @@ columns. Writes into ``out_dir``:
 - ``figure4_column.png``: one F column before and after hole filling, when the bundle holds
   ``diagnostics/columns_before`` and ``columns_index``.
 
-Departure: only the global term is scored (the model's local kernels and detail texture are not
-rendered here, see render/relight). Pixels count when both renders hit the object.
+The model is rendered with :func:`~disco_core.render.relight.relight_full` (local + global term,
+T_rho; a global-only model renders as the backbone did) — :data:`USE_RELIGHT_FULL` switches back to
+the backbone's per-vertex relight. **Baselines** (issue #3 §5, :func:`baseline_images`), scored on
+the same pixels: the model's global term alone (``relight.<light>.global_only.*``) and the best
+homogeneous dipole material fitted to the model's F (:mod:`disco_core.render.dipole_fit`, rendered
+exactly by the truth renderer: ``relight.<light>.dipole.*``, parameters under ``dipole.*``), with
+``global_<light>.exr``, ``dipole_<light>.exr`` and ``baselines_<light>.png`` (truth | full | global
+only | dipole, and their error maps). Pixels count when every render hits the object.
 """
 from __future__ import annotations
 
@@ -26,12 +32,13 @@ from typing import Callable
 import numpy as np
 
 from ..constants import EPS_DIV
-from ..errors import SchemaError
+from ..errors import ProcessingError, SchemaError
 from ..fsutil import atomic_write_json
 from ..model.bundle import Model, load_bundle
 from ..simulate.scene import Scene
 from ..simulate.truth_render import TRUTH_SAMPLES, truth_image
 from ..simulate.truth_throughput import truth_F
+from . import relight as _relight
 from .image import camera_from_spec, render_model_image, write_exr_image
 from .relight import relight_vertices
 
@@ -42,6 +49,9 @@ FILLED_NEAR_MM = 10.0
 #: and carry no relit energy (< 0.1 % on the demo cow); where truth and model are both under it,
 #: they agree
 F_LOG_FLOOR_REL = 1e-6
+#: render the model with relight_full (local + global term) when the relight module has it; False:
+#: the backbone's per-vertex global term for the full model and the global-only baseline alike
+USE_RELIGHT_FULL = True
 
 
 def image_metrics(model, truth, mask) -> dict:
@@ -126,18 +136,125 @@ def _figure4(model: Model, out_dir: Path, where: str) -> Path | None:
                          model.F_column(k), miss[:, j], k)
 
 
+def model_images(model: Model, lights, camera, fresnel: bool = True, terms=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(images (n_lights, H, W, 3) float32, mask (H, W) bool)`` of the relit model.
+
+    ``terms``: None for the full model, ``("global",)`` for its global term alone (full F, T_rho), via
+    :func:`~disco_core.render.relight.relight_full`; with :data:`USE_RELIGHT_FULL` False (or a relight
+    module without it) both are the backbone's per-vertex global term."""
+    full = getattr(_relight, "relight_full", None) if USE_RELIGHT_FULL else None
+    if full is None:
+        return render_model_image(model, relight_vertices(model, lights, fresnel), camera, fresnel)
+    relit = full(model, lights, terms=_relight.TERMS if terms is None else terms, fresnel=fresnel)
+    return render_model_image(model, relit, camera, fresnel)
+
+
+def _has_local(model: Model) -> bool:
+    has = getattr(_relight, "has_local_term", None)
+    return bool(USE_RELIGHT_FULL and has is not None and has(model))
+
+
+def baseline_images(model: Model, lights, camera, fresnel: bool = True, n_samples: int = TRUTH_SAMPLES,
+                    seed: int = 0, full=None, fit=None):
+    """The baselines under ``lights`` from ``camera``: ``(images, masks, fit, seconds)``.
+
+    ``images["global_only"]``: the model's global term alone (the full render ``full = (images, mask)``
+    is reused when the model has no local term: then they are the same); ``images["dipole"]``: the
+    homogeneous dipole fitted to the model's F (:func:`~disco_core.render.dipole_fit.fit_dipole`),
+    rendered exactly (:func:`~disco_core.render.dipole_fit.relight_dipole`) — missing, with ``fit``
+    the ProcessingError's message, when F has nothing to fit. Pass the ``fit`` of an earlier call
+    (another camera) to reuse it. ``masks`` likewise; ``seconds`` per baseline (the dipole's
+    includes the fit)."""
+    from .dipole_fit import fit_dipole, relight_dipole
+
+    images, masks, sec = {}, {}, {}
+    t = time.perf_counter()
+    if full is not None and not _has_local(model):
+        images["global_only"], masks["global_only"] = full
+    else:
+        images["global_only"], masks["global_only"] = model_images(model, lights, camera, fresnel, ("global",))
+    sec["global_only"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if fit is None:
+        try:
+            fit = fit_dipole(model, seed=seed)
+        except ProcessingError as exc:  # an empty F: report why instead of a baseline
+            fit = str(exc)
+    if isinstance(fit, str):
+        return images, masks, fit, sec
+    images["dipole"], masks["dipole"] = relight_dipole(fit, model.mesh, lights, camera, fresnel, n_samples=n_samples)
+    sec["dipole"] = time.perf_counter() - t
+    return images, masks, fit, sec
+
+
+def baseline_metrics(name: str, truth, images: dict, mask, full_rel_rmse: float) -> dict:
+    """``relight.<name>.<baseline>.{rel_rmse, psnr_db, mean_ratio}`` and
+    ``relight.<name>.<baseline>_over_full`` (its rel. RMSE / the full model's) for one light."""
+    out = {}
+    for b, img in images.items():
+        m = image_metrics(img, truth, mask)
+        for k in ("rel_rmse", "psnr_db", "mean_ratio"):
+            out[f"relight.{name}.{b}.{k}"] = m[k]
+        out[f"relight.{name}.{b}_over_full"] = m["rel_rmse"] / max(full_rel_rmse, EPS_DIV)
+    return out
+
+
+def figure_baselines(path, truth, full, baselines: dict, mask, title: str = "") -> Path:
+    """Truth | full model | global only | dipole (one exposure, set by the truth) over their signed
+    relative error maps (one colour scale) and rel. RMSE; ``baselines``: name -> image."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..report.figures import relative_error_map, save_figure
+    from .image import exposure_for, tonemap
+
+    mask = np.asarray(mask, bool)
+    panels = [("full model", full)] + [(n.replace("_", " "), im) for n, im in baselines.items()]
+    ex = exposure_for(truth, mask)
+    errs = [relative_error_map(im, truth, mask) for _, im in panels]
+    v = float(np.clip(max((np.percentile(np.abs(e[mask]), 99) for e in errs), default=0.05) if mask.any() else 0.05,
+                      0.05, 1.0))
+    n = len(panels) + 1
+    fig, ax = plt.subplots(2, n, figsize=(3.1 * n, 6.0))
+    ax[0, 0].imshow(tonemap(truth, mask, ex)[0])
+    ax[0, 0].set_title("ground truth")
+    ax[1, 0].axis("off")
+    im = None
+    for i, ((label, img), err) in enumerate(zip(panels, errs), start=1):
+        rel = image_metrics(img, truth, mask)["rel_rmse"]
+        ax[0, i].imshow(tonemap(img, mask, ex)[0])
+        ax[0, i].set_title(f"{label}\nrel. RMSE {rel:.3f}", fontsize=9)
+        im = ax[1, i].imshow(np.ma.masked_array(err, ~mask), cmap="RdBu_r", vmin=-v, vmax=v)
+        ax[1, i].set_title("(render - truth) / truth", fontsize=8)
+    for a in ax.ravel():
+        a.set_xticks([])
+        a.set_yticks([])
+    if im is not None:
+        fig.colorbar(im, ax=ax[1, 1:].tolist(), fraction=0.03, pad=0.02)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
 def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
              progress: Callable[[str, int, int], None] | None = None, n_samples: int = TRUTH_SAMPLES,
-             figures: bool = True) -> dict:
+             figures: bool = True, baselines: bool = True) -> dict:
     """Relight the model at ``model_path`` and the truth under ``scene.eval_lights`` from
-    ``scene.eval_camera``; score F on ``columns`` random columns (seeded by ``scene.seed``).
+    ``scene.eval_camera`` (a light with its own ``[evaluate.lights.camera]`` from that camera:
+    ``scene.camera_for(name)``); score F on ``columns`` random columns (seeded by ``scene.seed``).
 
     Returns (and writes as ``out_dir/metrics.json``) a flat dict: ``relight.<light>.rel_rmse``,
     ``.psnr_db``, ``.mean_ratio``, ``.n_pixels`` per light; the ``F.*`` keys of :func:`score_F`;
     ``seconds`` (wall time), ``seconds_truth``, ``figures_dir``, ``n_samples`` and ``figure4`` (the
     Figure 4 file name, None without diagnostics). ``n_samples`` sets the truth renderer's surface
     samples; ``figures=False`` writes only the EXRs and metrics. ``progress(stage, i, n)`` is called
-    after each step (stages ``relight``, ``truth``, ``images``, ``F``).
+    after each step (stages ``relight``, ``truth``, ``baselines``, ``images``, ``F``).
+    ``baselines`` (default True) adds, per light, ``relight.<light>.global_only.*`` and
+    ``relight.<light>.dipole.*`` (``rel_rmse``, ``psnr_db``, ``mean_ratio``) and their ratios to the
+    full model's rel. RMSE (``..._over_full``), the fit's ``dipole.*`` keys and ``seconds_baselines``
+    (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -151,30 +268,62 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     model = load_bundle(model_path)
     lights = scene.eval_lights
     fresnel = scene.has("fresnel")
-    cam = camera_from_spec(scene.eval_camera)
-
-    B = relight_vertices(model, lights, fresnel)
-    img_m, mask_m = render_model_image(model, B, cam, fresnel)
-    step("relight", 1, 1)
-    t1 = time.perf_counter()
-    img_t, mask_t = truth_image(scene.mesh, scene.material, lights, cam, eta=scene.material.eta, fresnel=fresnel,
-                                n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
-    t_truth = time.perf_counter() - t1
-    mask = mask_m & mask_t
+    # a light with its own [evaluate.lights.camera] is scored from it (scene.camera_for): one pass per camera
+    groups: dict[int, list[int]] = {}
+    for i, l in enumerate(lights):
+        groups.setdefault(id(scene.camera_for(l.name)), []).append(i)
+    img_m, img_t, masks = [None] * len(lights), [None] * len(lights), [None] * len(lights)
+    base, fit, t_base, t_truth = {}, None, {}, 0.0
+    for ids in groups.values():  # loop over cameras (one or two)
+        ls = [lights[i] for i in ids]
+        cam = camera_from_spec(scene.camera_for(ls[0].name))
+        im_m, mask_m = model_images(model, ls, cam, fresnel)
+        step("relight", 1, 1)
+        t1 = time.perf_counter()
+        im_t, mask_t = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
+                                   n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
+        t_truth += time.perf_counter() - t1
+        mask = mask_m & mask_t
+        if baselines:
+            b_img, masks_b, fit, tb = baseline_images(model, ls, cam, fresnel, n_samples, scene.seed,
+                                                      full=(im_m, mask_m), fit=fit)  # one fit, all cameras
+            for mb in masks_b.values():
+                mask = mask & mb
+            for b, im in b_img.items():
+                base.setdefault(b, [None] * len(lights))
+                for j, i in enumerate(ids):
+                    base[b][i] = im[j]
+            for k, v in tb.items():
+                t_base[k] = t_base.get(k, 0.0) + v
+            step("baselines", 1, 1)
+        for j, i in enumerate(ids):
+            img_m[i], img_t[i], masks[i] = im_m[j], im_t[j], mask
 
     metrics: dict = {}
     for i, l in enumerate(lights):
+        mask = masks[i]
         for k, v in image_metrics(img_m[i], img_t[i], mask).items():
             metrics[f"relight.{l.name}.{k}"] = v
         name = _safe_name(l.name)
         write_exr_image(out_dir / f"truth_{name}.exr", img_t[i])
         write_exr_image(out_dir / f"model_{name}.exr", img_m[i])
+        bi = {b: im[i] for b, im in base.items()}
+        metrics.update(baseline_metrics(l.name, img_t[i], bi, mask, metrics[f"relight.{l.name}.rel_rmse"]))
+        for b, prefix in (("global_only", "global"), ("dipole", "dipole")):
+            if b in bi:
+                write_exr_image(out_dir / f"{prefix}_{name}.exr", bi[b])
         if figures:
             from ..report.figures import figure_relight
 
             figure_relight(out_dir / f"relight_{name}.png", img_t[i], img_m[i], mask,
                            title=f"{scene.name}: light '{l.name}' ({l.type}), held-out camera")
+            if bi:
+                figure_baselines(out_dir / f"baselines_{name}.png", img_t[i], img_m[i], bi, mask,
+                                 title=f"{scene.name}: light '{l.name}' — full model and baselines")
         step("images", i + 1, len(lights))
+    if baselines:
+        metrics.update(fit.metrics() if not isinstance(fit, str) else {"dipole.error": fit})
+        metrics["seconds_baselines"] = float(sum(t_base.values()))
     metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
     step("F", 1, 1)
     if figures:
@@ -186,4 +335,5 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     return metrics
 
 
-__all__ = ["evaluate", "image_metrics", "score_F", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL"]
+__all__ = ["evaluate", "image_metrics", "score_F", "model_images", "baseline_images", "baseline_metrics",
+           "figure_baselines", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "USE_RELIGHT_FULL"]

@@ -7,6 +7,11 @@ barycentric coordinates ``b`` in face ``(i, j, k)``:
 vertex normals (smooth shading, as the model's vertices carry the radiosity) and ``v`` the unit
 direction to the camera. Pixels that miss the object are 0 and False in the mask.
 
+A full model's :class:`~disco_core.render.relight.Relit` (paper §3.1, §8) renders per pixel as
+``L = Ft_o / pi * ((b . B_global[face]) * T_rho(uv) + local(uv))``: the atlas uv of the hit from
+``atlas.uv[atlas.uv_faces[face]]`` and the barycentrics, the textures sampled bilinearly and
+gutter-aware (:func:`~disco_core.geometry.atlas.sample_atlas`).
+
 PNG previews are tone-mapped: linear radiance times an exposure (by default the one that maps the
 ``percentile``-th percentile of the object pixels' brightest channel to 1), clipped, sRGB-encoded.
 Pass the same exposure to compare images side by side.
@@ -36,7 +41,7 @@ from ..geometry.frames import Camera, intrinsics, look_at
 from ..geometry.raycast import first_hits
 from ..model.bundle import Model
 from ..simulate.scene import CameraSpec, parse_camera_table
-from .relight import transmittance
+from .relight import Relit, transmittance
 
 #: default percentile of object pixels mapped to white in previews
 PREVIEW_PERCENTILE = 99.0
@@ -75,13 +80,18 @@ def render_model_image(model: Model, radiosity, camera: Camera, fresnel: bool = 
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Radiance image of the relit model.
 
-    ``radiosity (N, 3)`` -> ``image (H, W, 3) float32``; ``(n_lights, N, 3)`` ->
-    ``(n_lights, H, W, 3)`` (one ray cast for all lights). Also returns ``mask (H, W) bool``
-    (pixels on the object). Units mW mm^-2 sr^-1.
+    ``radiosity (N, 3)`` -> ``image (H, W, 3) float32``; ``(n_lights, N, 3)`` or a
+    :class:`~disco_core.render.relight.Relit` -> ``(n_lights, H, W, 3)`` (one ray cast for all
+    lights). Also returns ``mask (H, W) bool`` (pixels on the object). Units mW mm^-2 sr^-1.
     """
     mesh = model.mesh
+    relit = radiosity if isinstance(radiosity, Relit) else None
+    if relit is not None:
+        radiosity = relit.global_vertex
+        if relit.atlas is None:
+            relit = None
     B = np.asarray(radiosity, dtype=np.float64)
-    single = B.ndim == 2
+    single = B.ndim == 2 and relit is None
     if single:
         B = B[None]
     if B.ndim != 3 or B.shape[1:] != (mesh.n_vertices, 3):
@@ -96,12 +106,54 @@ def render_model_image(model: Model, radiosity, camera: Camera, fresnel: bool = 
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     cos = np.abs(np.einsum("ij,ij->i", n, d[idx]))
     ft = transmittance(cos, model.eta, fresnel)
-    Bp = np.einsum("hj,lhjc->lhc", b, B[:, fv, :])  # Gouraud interpolation, (n_lights, h, 3)
+    if relit is not None:
+        Bp = radiosity_at(model, relit, face[idx], b)
+    else:
+        Bp = np.einsum("hj,lhjc->lhc", b, B[:, fv, :])  # Gouraud interpolation, (n_lights, h, 3)
     img = np.zeros((B.shape[0], H * W, 3), IMAGE_DTYPE)
     img[:, idx] = Bp * (ft / np.pi)[None, :, None]
     img = finite_or_zero(img.reshape(B.shape[0], H, W, 3))
     mask = hit.reshape(H, W)
     return (img[0] if single else img), mask
+
+
+def _sampling(atlas, uv: np.ndarray):
+    """:func:`~disco_core.geometry.atlas.sampling_matrix` of ``uv`` (bilinear, gutter-aware), kept for
+    the last ``uv`` seen with this atlas: a fixed camera relit frame after frame builds it once."""
+    from ..geometry.atlas import sampling_matrix
+    from .lightmap import object_cache
+
+    cache = object_cache(atlas)
+    key = (uv.shape, hash(np.ascontiguousarray(uv).tobytes()))
+    if cache.get("sampling_key") != key:
+        cache["sampling"] = sampling_matrix(atlas, uv).astype(np.float32)
+        cache["sampling_key"] = key
+    return cache["sampling"]
+
+
+def radiosity_at(model: Model, relit: Relit, face, bary) -> np.ndarray:
+    """Radiosity (mW/mm^2) of a relit model at surface points ``face (P,)``, ``bary (P, 3)``:
+    ``(n_lights, P, 3) float64`` = Gouraud(global) x T_rho(uv) + local(uv) (textures bilinear,
+    gutter-aware, :func:`~disco_core.geometry.atlas.sampling_matrix`: the textures' chart texels are
+    read, finite by construction); Gouraud(global) alone for a Relit without atlas."""
+    face = np.asarray(face, np.int64)
+    bary = np.asarray(bary, np.float64)
+    fv = model.mesh.faces[face]
+    Bp = np.einsum("hj,lhjc->lhc", bary, np.asarray(relit.global_vertex, np.float64)[:, fv, :])
+    atlas = relit.atlas
+    if atlas is None or len(face) == 0:
+        return Bp
+    from ..geometry.atlas import surface_to_uv
+
+    S = int(atlas.size)
+    M = _sampling(atlas, surface_to_uv(atlas, face, bary))
+    if relit.T_rho is not None:
+        Bp = Bp * (M @ np.asarray(relit.T_rho, np.float32).reshape(S * S, 3))[None]
+    if relit.local_texels is not None:
+        nL = relit.local_texels.shape[0]
+        tex = np.ascontiguousarray(relit.local_texels.transpose(1, 2, 0, 3)).reshape(S * S, nL * 3)
+        Bp = Bp + (M @ tex).reshape(len(face), nL, 3).transpose(1, 0, 2)
+    return finite_or_zero(Bp)
 
 
 def exposure_for(image, mask=None, percentile: float = PREVIEW_PERCENTILE) -> float:
@@ -161,5 +213,5 @@ def write_exr_image(path: str | Path, image) -> Path:
     return Path(path)
 
 
-__all__ = ["camera_from_spec", "load_camera", "pixel_hits", "render_model_image", "exposure_for",
+__all__ = ["camera_from_spec", "load_camera", "pixel_hits", "render_model_image", "radiosity_at", "exposure_for",
            "srgb_encode", "tonemap", "write_png", "write_preview", "write_exr_image", "PREVIEW_PERCENTILE"]

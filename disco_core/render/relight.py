@@ -11,8 +11,14 @@ Eq. 1 discretised with the Galerkin convention of §6 (hat functions at the vert
 - exitant radiance ``L_r = Ft_o(cos_o, eta) B_r / pi`` towards a viewer (:func:`radiance_towards`;
   per pixel, with Gouraud interpolation, in :mod:`disco_core.render.image`).
 
-Departures: only the global term is evaluated — the local 7x7 kernels of §7 and the detail
-texture T_rho of §6.3 are not applied here, so radiosity is exactly linear between vertices.
+:func:`relight_vertices` evaluates the global term alone from per-vertex irradiance (the backbone;
+radiosity exactly linear between vertices). :func:`relight_full` is the hierarchical model of §3.1
+and §8 (Lensch et al. 2003): the light map on the atlas (:mod:`.lightmap`), the local term — the
+light map convolved with the spatially varying kernels (:mod:`.local`) — and the global term
+``F Phi`` of the light map's hat-projected vertex flux, Gouraud-interpolated and modulated by the
+detail texture T_rho when an image is made (:mod:`.image`). Where both terms are rendered the
+near part the kernels carry is taken out of F (``F - dF``, :class:`~.local.LocalOperator`), so no
+energy is counted twice; ``terms=("global",)`` is the global term alone with the full F.
 With ``fresnel=False`` both Fresnel factors are 1 (a scene simulated without the ``fresnel``
 effect is relit consistently).
 
@@ -20,6 +26,9 @@ F may be a read-only memory map (float16 or float32, multiplied by ``model.F_sca
 in blocks of rows, never converted whole.
 """
 from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,6 +40,10 @@ from .lights import irradiance_and_cosine
 
 #: rows of F read at a time (a float32 block of 256 x N x 3 is 9 MB for N = 3000)
 ROW_BLOCK = 256
+#: :func:`relight_full` keeps a channel-major float32 copy of F in memory up to this size (bytes)
+F_COPY_MAX_BYTES = 1 << 30
+#: the terms a full model renders
+TERMS = ("local", "global")
 
 
 def transmittance(cos, eta: float, fresnel: bool = True) -> np.ndarray:
@@ -97,4 +110,145 @@ def radiance_towards(model: Model, radiosity, viewpoint, fresnel: bool = True) -
     return finite_or_zero((B * ft[:, None] / np.pi).astype(MODEL_DTYPE))
 
 
-__all__ = ["transmittance", "incident_flux", "apply_F", "relight_vertices", "radiance_towards", "ROW_BLOCK"]
+def parse_terms(terms) -> tuple[str, ...]:
+    """``"local,global"``, ``("global",)``, ... -> a tuple in the order ``("local", "global")``.
+
+    Raises InputError for an unknown or empty term list."""
+    items = terms.split(",") if isinstance(terms, str) else list(terms)
+    got = {str(t).strip().lower() for t in items if str(t).strip()}
+    bad = sorted(got - set(TERMS))
+    if bad or not got:
+        raise InputError(f"terms {terms!r}: unknown {bad}" if bad else "no terms given",
+                         fix="use local, global or local,global")
+    return tuple(t for t in TERMS if t in got)
+
+
+def apply_F_fast(model: Model, phi) -> np.ndarray:
+    """``F Phi`` like :func:`apply_F`, from a channel-major float32 copy of F kept with the model (made on
+    first use when it needs at most ``F_COPY_MAX_BYTES``; otherwise :func:`apply_F` reads the map).
+    ``phi (n_lights, N, 3)`` -> ``(n_lights, N, 3) float64``."""
+    from .lightmap import object_cache
+
+    phi = np.asarray(phi, np.float64)
+    N = model.mesh.n_vertices
+    if N * N * 12 > F_COPY_MAX_BYTES or np.shape(model.F) != (N, N, 3) or phi.shape[1:] != (N, 3):
+        return apply_F(model.F, phi, model.F_scale)
+    cache = object_cache(model)
+    key = ("F_channels", id(model.F), float(model.F_scale))
+    if key not in cache:
+        for old in [k for k in cache if isinstance(k, tuple) and k and k[0] == "F_channels"]:
+            del cache[old]
+        Fc = np.empty((3, N, N), np.float32)
+        for r0 in range(0, N, ROW_BLOCK):  # blocks of rows of the memory map
+            blk = np.asarray(model.F[r0:r0 + ROW_BLOCK], np.float32) * np.float32(model.F_scale)
+            Fc[:, r0:r0 + len(blk)] = blk.transpose(2, 0, 1)
+        cache[key] = (model.F, finite_or_zero(Fc))  # F stays referenced: its id cannot be reused
+    Fc = cache[key][1]
+    B = np.empty(phi.shape)
+    for c in range(3):  # one BLAS product per channel, all lights at once
+        B[:, :, c] = (Fc[c] @ np.ascontiguousarray(phi[:, :, c].T, dtype=np.float32)).T
+    return finite_or_zero(B)
+
+
+@dataclass(eq=False)
+class Relit:
+    """A relit full model (:func:`relight_full`).
+
+    ``global_vertex (n_lights, N, 3) float32``: radiosity of the global term at the vertices (mW/mm^2),
+    before T_rho (zeros when ``"global"`` is not in ``terms``) — ``(F - dF) Phi`` when the local term
+    is rendered too (the kernels carry the near part), ``F Phi`` otherwise; ``local_texels (n_lights, S, S, 3)
+    float32 | None``: the local term's radiosity on the atlas, gutter texels filled from their links;
+    ``T_rho (S, S, 3) float32 | None`` (None: no modulation); ``terms``: what was rendered; ``atlas``
+    (None for a global-only model); ``names`` of the lights; ``seconds``: time per stage.
+    """
+
+    global_vertex: np.ndarray
+    local_texels: np.ndarray | None
+    T_rho: np.ndarray | None
+    terms: tuple[str, ...]
+    atlas: object | None = None
+    names: tuple[str, ...] = ()
+    seconds: dict = field(default_factory=dict)
+
+    @property
+    def n_lights(self) -> int:
+        return int(self.global_vertex.shape[0])
+
+    def summed(self) -> "Relit":
+        """All lights added up (light is additive): a Relit with one light."""
+        g = self.global_vertex.astype(np.float64).sum(axis=0, keepdims=True).astype(MODEL_DTYPE)
+        loc = None if self.local_texels is None else \
+            self.local_texels.astype(np.float64).sum(axis=0, keepdims=True).astype(MODEL_DTYPE)
+        return Relit(g, loc, self.T_rho, self.terms, self.atlas, ("+".join(self.names),), dict(self.seconds))
+
+
+def has_local_term(model: Model) -> bool:
+    """Does ``model`` carry an atlas and kernels (bundle v2 with kernel_size > 0)?"""
+    return (getattr(model, "atlas", None) is not None and getattr(model, "kernel_params", None) is not None
+            and int(getattr(model, "kernel_size", 0) or 0) > 0)
+
+
+def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split: str = "window",
+                 operator=None) -> Relit:
+    """Relight ``model`` under ``lights`` with the hierarchical model (see the module docstring).
+
+    ``terms``: ``("local", "global")`` (default), ``("global",)`` (the global term alone, full F, light-map
+    flux, T_rho) or ``("local",)``. A model without an atlas falls back to :func:`relight_vertices`
+    (``terms`` then reads ``("global",)``); one with an atlas but no kernels renders the global term
+    with T_rho. Asking for ``("local",)`` alone from a model without kernels raises InputError, as
+    does a bad light (e.g. one inside the object). ``split``: see :class:`~.local.LocalOperator`;
+    ``operator``: a prebuilt :class:`~.local.LocalOperator` of this model to use instead (e.g. with
+    closed-form kernels).
+    """
+    from .lightmap import fill_index, light_map
+    from .lights import light_names
+    from .local import LocalOperator
+
+    want = parse_terms(terms)
+    t0 = time.perf_counter()
+    no_local = operator is None and not has_local_term(model)
+    if getattr(model, "atlas", None) is None or ("local" in want and no_local):
+        if want == ("local",):
+            raise InputError("the model has no local term (no atlas or no kernels)",
+                             fix="render --terms global, or process with an atlas and a kernel size")
+        if getattr(model, "atlas", None) is None:
+            B = relight_vertices(model, lights, fresnel)
+            return Relit(B, None, None, ("global",), None, tuple(light_names(lights)),
+                         {"global": time.perf_counter() - t0})
+        want = ("global",)
+    atlas = model.atlas
+    sec = {}
+    lm = light_map(model, lights, fresnel)
+    sec["light_map"] = time.perf_counter() - t0
+    nL, N, S = lm.n_lights, model.mesh.n_vertices, int(atlas.size)
+    op = None
+    if "local" in want:
+        t = time.perf_counter()
+        op = operator if operator is not None else LocalOperator.build(model, split=split)
+        if op.n_chart != len(lm.texels):
+            raise InputError(f"the local operator has {op.n_chart} texels, the atlas {len(lm.texels)}",
+                             fix="build the operator from this model")
+        sec["local_build"] = time.perf_counter() - t
+    local = None
+    if op is not None:
+        t = time.perf_counter()
+        loc = op.apply(lm.flux)  # (nL, n_chart, 3)
+        src, dst = fill_index(atlas)
+        local = np.zeros((nL, S * S, 3), MODEL_DTYPE)
+        local[:, dst] = loc[:, src]
+        local = finite_or_zero(local.reshape(nL, S, S, 3))
+        sec["local"] = time.perf_counter() - t
+    B = np.zeros((nL, N, 3))
+    if "global" in want:
+        t = time.perf_counter()
+        B = apply_F_fast(model, lm.vertex_flux)
+        if op is not None:
+            B -= op.near_apply(lm.vertex_flux)
+        sec["global"] = time.perf_counter() - t
+    T = getattr(model, "T_rho", None)
+    T = None if T is None or "global" not in want else finite_or_zero(np.asarray(T, MODEL_DTYPE))
+    return Relit(finite_or_zero(B.astype(MODEL_DTYPE)), local, T, want, atlas, lm.names, sec)
+
+
+__all__ = ["transmittance", "incident_flux", "apply_F", "apply_F_fast", "relight_vertices", "radiance_towards",
+           "relight_full", "Relit", "parse_terms", "has_local_term", "TERMS", "ROW_BLOCK", "F_COPY_MAX_BYTES"]

@@ -8,6 +8,14 @@ scene's held-out camera at its own size and at twice its size. Measured for F st
 float16 (bundles written with :func:`~disco_core.model.bundle.write_bundle`), with the bundle size on disk
 and the float16 price in accuracy (its B and image against the float32 ones).
 
+:func:`bench_full_relight` times the hierarchical model of §3.1/§8 per frame (one light): the light
+map with shadows on the atlas (:func:`~disco_core.render.lightmap.light_map`), the local term (sparse
+kernels, :meth:`~disco_core.render.local.LocalOperator.apply`), the global term ``(F - dF) Phi``
+(:func:`~disco_core.render.relight.apply_F_fast`) and the image (ray cast, Gouraud x T_rho + local,
+bilinear atlas look-ups), for the cow with a 256^2 and a 512^2 atlas and 7x7 kernels, plus the
+one-off costs (atlas, operator build). Kernels are synthetic too (the far part of the synthetic F:
+``m(d) = w_c exp(-d / 5 mm) / (2 pi 25 mm^2)``) unless a measured model is given.
+
 Departure: F is SYNTHETIC — ``F[r, k, c] = w_c exp(-|x_r - x_k| / 5 mm) / (2 pi 25 mm^2)`` over all
 vertex pairs, a dense matrix of the size and value range of a measured one. The true hat-averaged F
 (:func:`~disco_core.simulate.truth_throughput.truth_F`) takes far too long to build for all columns
@@ -143,8 +151,118 @@ def bench_relight(scene=None, reps: int = 9, scales=(1, 2)) -> list[dict]:
             for step, unit in order]
 
 
+#: an edge projector on the cow's flank (the issue's ``shadow_edge`` light) when the scene has no projector
+BENCH_PROJECTOR = dict(name="edge", type="projector", position=[-90.0, -40.0, 70.0], target=[-10.0, -5.0, 25.0],
+                       up=[0.0, 0.0, 1.0], fov_deg=30.0, intensity=[3000.0, 3000.0, 3000.0], pattern="edge",
+                       pattern_params={"angle_deg": 0.0, "offset": 0.0})
+
+
+def synthetic_kernels(S: int, length_mm: float = SYNTH_LENGTH_MM, weights=SYNTH_WEIGHTS) -> np.ndarray:
+    """``(S, S, 8) float32`` kernel parameters of the synthetic F's own fall-off (one exponential)."""
+    p = np.zeros(8, np.float32)
+    p[0] = p[1] = -1.0 / length_mm
+    p[2:5] = np.asarray(weights, np.float32) / np.float32(2.0 * np.pi * length_mm**2)
+    return np.broadcast_to(p, (S, S, 8)).copy()
+
+
+def bench_full_relight(scene=None, sizes=(256, 512), kernel_size: int = 7, reps: int = 9, model=None,
+                       figures: Path | None = None) -> list[dict]:
+    """Full relighting per frame (ms) for each atlas size in ``sizes``: rows ``{"step", "unit",
+    "<S>x<S>", ...}``. ``model``: a measured model (its own atlas, kernels, F; ``sizes`` ignored).
+    Each light type of the scene's ``[[evaluate.lights]]`` (and an edge projector) gets a light-map row;
+    the per-frame rows use the projector. ``figures``: write ``lightmap_<S>.png`` (the projector's light
+    map) there. ~30 s on the demo cow (2 busy cores, both sizes)."""
+    from ..geometry.atlas import build_atlas
+    from ..model.bundle import Model
+    from ..simulate.scene import default_scene_path, load_scene, parse_light_table
+    from .image import camera_from_spec, render_model_image
+    from .lightmap import fill_index, light_map, light_map_figure
+    from .local import LocalOperator
+    from .relight import Relit, apply_F_fast
+
+    scene = load_scene(default_scene_path()) if scene is None else scene
+    mesh = scene.mesh
+    N = mesh.n_vertices
+    fresnel = scene.has("fresnel")
+    lights = {}
+    for l in scene.eval_lights:
+        lights.setdefault(l.type, l)
+    if "projector" not in lights:
+        lights["projector"] = parse_light_table(dict(BENCH_PROJECTOR), "bench projector")
+    cam = camera_from_spec(scene.eval_camera) if scene.eval_camera is not None else None
+    models = {}
+    if model is not None:
+        models[f"{model.atlas.size}x{model.atlas.size} (measured)"] = (model, float("nan"))
+    else:
+        F = synthetic_F(mesh)
+        for S in sizes:
+            t = time.perf_counter()
+            atlas = build_atlas(mesh, int(S))
+            t_atlas = time.perf_counter() - t
+            models[f"{S}x{S}"] = (Model(mesh, F, np.ones((N, N), bool), np.ones(N, bool), np.ones(N, np.float32),
+                                        scene.material.eta, atlas=atlas, kernel_params=synthetic_kernels(int(S)),
+                                        correction=np.ones((S, S, 3), np.float32),
+                                        T_rho=np.ones((S, S, 3), np.float32), kernel_size=kernel_size), t_atlas)
+    res: dict = {k: {} for k in models}
+    order: list[tuple[str, str]] = []
+
+    def put(col, step, unit, value):
+        if (step, unit) not in order:
+            order.append((step, unit))
+        res[col][(step, unit)] = value if isinstance(value, (int, np.integer)) else float(value)
+
+    for col, (m, t_atlas) in models.items():
+        S = int(m.atlas.size)
+        if np.isfinite(t_atlas):
+            put(col, "atlas (xatlas + texel maps, once)", "s", t_atlas)
+        put(col, "chart texels", "count", int(np.count_nonzero(m.atlas.chart_texel)))
+        t = time.perf_counter()
+        op = LocalOperator.build(m, kernel_size=kernel_size if model is None else None)
+        put(col, f"local operator build ({op.size}x{op.size} kernels, once)", "s", time.perf_counter() - t)
+        put(col, "local operator non-zeros per channel", "count", op.stats["nnz"])
+        apply_F_fast(m, np.zeros((1, N, 3)))  # the channel-major copy of F (once per model)
+        lm_ms = {}
+        for typ, l in lights.items():
+            sec, lm = _best(lambda l=l: light_map(m, [l], fresnel), reps)
+            put(col, f"light map + shadows ({typ})", "ms", 1e3 * sec)
+            lm_ms[typ] = 1e3 * sec
+        lm = light_map(m, [lights["projector"]], fresnel)
+        if figures is not None:
+            Path(figures).mkdir(parents=True, exist_ok=True)
+            light_map_figure(Path(figures) / f"lightmap_{S}.png", lm, m.atlas,
+                             title=f"light map of the {scene.name} under an edge projector ({S}x{S} atlas)")
+        src, dst = fill_index(m.atlas)
+
+        def local_step():
+            loc = op.apply(lm.flux)
+            tex = np.zeros((1, S * S, 3), np.float32)
+            tex[:, dst] = loc[:, src]
+            return tex.reshape(1, S, S, 3)
+
+        s_loc, tex = _best(local_step, reps)
+        put(col, "local term (kernels x light map, 3 sparse products)", "ms", 1e3 * s_loc)
+        s_glob, B = _best(lambda: apply_F_fast(m, lm.vertex_flux) - op.near_apply(lm.vertex_flux), reps)
+        put(col, "global term (F - dF) Phi", "ms", 1e3 * s_glob)
+        put(col, "local + global terms", "ms", 1e3 * (s_loc + s_glob))
+        total = lm_ms["projector"] + 1e3 * (s_loc + s_glob)
+        if cam is not None:
+            relit = Relit(B.astype(np.float32), tex, m.T_rho, ("local", "global"), m.atlas)
+            render_model_image(m, relit, cam, fresnel)  # BVH and nearest-chart map, once
+            s_img, _ = _best(lambda: render_model_image(m, relit, cam, fresnel), reps)
+            put(col, f"image {cam.width}x{cam.height} (Gouraud x T_rho + local)", "ms", 1e3 * s_img)
+            total += 1e3 * s_img
+        put(col, "total per frame (projector light)", "ms", total)
+    cols = list(models)
+    return [{"step": step, "unit": unit, **{c: res[c].get((step, unit), "-") for c in cols}} for step, unit in order]
+
+
+#: the table title for :func:`bench_full_relight` rows
+FULL_TITLE = ("Full relighting per frame (§8: light map, local kernels, global term, image; demo cow, 2930 vertices; "
+              "SYNTHETIC F and kernels, for timing; warm, best of 9)")
+
 #: the table title for :func:`bench_relight` rows (``disco bench relight``)
 TITLE = ("Relighting time per frame (demo cow, 2930 vertices; SYNTHETIC dense F = exp(-d/5 mm), for timing "
          "only; F memory-mapped; warm, best of 9)")
 
-__all__ = ["bench_relight", "synthetic_F", "TITLE", "SYNTH_LENGTH_MM", "SYNTH_WEIGHTS"]
+__all__ = ["bench_relight", "bench_full_relight", "synthetic_F", "synthetic_kernels", "TITLE", "FULL_TITLE",
+           "SYNTH_LENGTH_MM", "SYNTH_WEIGHTS", "BENCH_PROJECTOR"]

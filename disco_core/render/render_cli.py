@@ -1,22 +1,26 @@
 """``disco render``: relight a model bundle under lights from TOML files and write an image (paper §8).
 
     disco render cow.disco --light spot.toml [--light more.toml] --camera view.toml --out relit.exr
+                           [--terms local,global | global | local]
 
 :func:`render_bundle` loads the bundle with F memory-mapped (float32 or float16; F is read in
-blocks of rows, :func:`~disco_core.render.relight.apply_F`), reads every light of every light file
-(:func:`~disco_core.render.lights.load_lights`) and the camera file
-(:func:`~disco_core.render.image.load_camera`), relights the vertices (``B = F Phi`` per light,
-summed: light is additive), Gouraud-shades the image from the camera
-(:func:`~disco_core.render.image.render_model_image`) and writes
+blocks of rows), reads every light of every light file (:func:`~disco_core.render.lights.load_lights`)
+and the camera file (:func:`~disco_core.render.image.load_camera`), relights the model
+(:func:`~disco_core.render.relight.relight_full`: the light map on the atlas, the local kernels, the
+global term ``F Phi`` with T_rho — the terms asked for; a schema-1 bundle without atlas relights its
+vertices with F alone), sums the lights (light is additive), shades the image from the camera
+(:func:`~disco_core.render.image.render_model_image`: Gouraud global x T_rho + local, per pixel) and
+writes
 
 - ``OUT.exr``: float RGB radiance in mW mm^-2 sr^-1 (lossless, ZIPS), atomically;
 - ``OUT.png`` beside it: an sRGB preview with the exposure that maps the 99th percentile of the
   object's brightest channel to white.
 
-Departure from the paper: only the global term (F) is rendered; the local 7x7 kernels of §7 and the
-detail texture of §6.3 are not in this model version, so ``terms`` other than ``"global"`` are refused.
-The Fresnel factors of Eq. 1 apply (a real surface); ``fresnel=False`` drops them, for a model of a
-scene simulated without the ``fresnel`` effect.
+``terms``: ``"local,global"`` (default; the paper's Figure 10/11 full model), ``"global"`` (the global
+term alone, with T_rho) or ``"local"`` (the kernels alone). Asking for the local term from a bundle
+without one is refused; the default then renders the global term. The Fresnel factors of Eq. 1
+apply (a real surface); ``fresnel=False`` drops them, for a model of a scene simulated without the
+``fresnel`` effect.
 """
 from __future__ import annotations
 
@@ -29,28 +33,29 @@ from ..errors import DiscoError, InputError
 from ..model.bundle import load_bundle
 from .image import load_camera, render_model_image, write_exr_image, write_preview
 from .lights import check_lights, load_lights
-from .relight import relight_vertices
+from .relight import has_local_term, parse_terms, relight_full
 
-#: the terms this model version can render
-SUPPORTED_TERMS = ("global",)
-
-
-def _check_terms(terms: str) -> str:
-    t = str(terms).strip().lower()
-    if t not in SUPPORTED_TERMS:
-        raise InputError(f"--terms {terms!r}: local/detail terms (paper §6.3, §7) are not in this model yet",
-                         fix="render the global term: --terms global")
-    return t
+#: the values of ``--terms``
+SUPPORTED_TERMS = ("local,global", "global", "local")
 
 
-def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path, terms: str = "global",
+def _check_terms(terms) -> tuple[str, ...]:
+    """``--terms`` -> a tuple of ``("local", "global")``; InputError naming the flag for anything else."""
+    try:
+        return parse_terms(terms)
+    except InputError as exc:
+        raise InputError(f"--terms {terms!r}: {exc.what}", fix="use local,global, global or local") from exc
+
+
+def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path, terms: str = "local,global",
                   fresnel: bool = True) -> dict:
     """Relight the bundle at ``bundle`` under all lights of ``light_paths`` (summed) from the camera
     in ``camera_path``; write ``out`` (``.exr``, float RGB radiance) and ``out`` with ``.png``.
 
     Returns stats: ``seconds`` (wall time), ``pixels`` (width x height), ``object_pixels`` (pixels
-    on the object), ``width``, ``height``, ``lights`` (count), ``light_names``, ``terms``,
-    ``exposure`` (of the preview), ``F_dtype``, ``exr`` and ``png`` (paths as strings).
+    on the object), ``width``, ``height``, ``lights`` (count), ``light_names``, ``terms`` (rendered,
+    e.g. ``"local,global"``), ``seconds_relight`` (light map, local and global terms), ``exposure``
+    (of the preview), ``F_dtype``, ``exr`` and ``png`` (paths as strings).
     Raises ``InputError``/``SchemaError`` naming the file for a missing or bad bundle, light file,
     camera file or output path, a light inside the object, or a camera that sees none of it.
     """
@@ -73,8 +78,16 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
         except DiscoError as exc:  # a light that does not fit this object: name its file
             raise type(exc)(exc.what, f"{p} ({exc.where})" if exc.where else str(p), exc.fix) from exc
 
-    B = relight_vertices(model, lights, fresnel).astype(np.float64).sum(axis=0)  # (N, 3): light adds up
-    image, mask = render_model_image(model, B, camera, fresnel)
+    if terms == ("local",) and not has_local_term(model):
+        raise InputError(f"--terms local: the local term is not in this model (schema "
+                         f"{model.meta.get('schema_version')}, kernel size {model.kernel_size})", str(bundle),
+                         "render --terms global, or process with a kernel size (--kernel-size 7)")
+    t1 = time.perf_counter()
+    relit = relight_full(model, lights, terms, fresnel).summed()  # light adds up
+    t_relight = time.perf_counter() - t1
+    image, mask = render_model_image(model, relit, camera, fresnel)
+    image = image[0]
+    mask = np.asarray(mask)
     if not mask.any():
         raise InputError("the camera sees none of the object", str(camera_path),
                          "aim the camera's target at the object (mm, world frame)")
@@ -83,7 +96,8 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
     exposure = write_preview(png, image, mask)
     return {"seconds": time.perf_counter() - t0, "pixels": int(camera.width * camera.height),
             "object_pixels": int(mask.sum()), "width": int(camera.width), "height": int(camera.height),
-            "lights": len(lights), "light_names": [l.name for l in lights], "terms": terms,
+            "lights": len(lights), "light_names": [l.name for l in lights], "terms": ",".join(relit.terms),
+            "seconds_relight": t_relight,
             "exposure": float(exposure), "F_dtype": str(model.F.dtype), "exr": str(out), "png": str(png)}
 
 

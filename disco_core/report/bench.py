@@ -136,9 +136,10 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
         parts.append(table(bench_holefill(out, quick, figures),
                            "Hole filling: paper's explicit iteration vs direct solve"))
     if what in ("relight", "all"):
-        from ..render.relight_bench import TITLE, bench_relight
+        from ..render.relight_bench import FULL_TITLE, TITLE, bench_full_relight, bench_relight
 
         parts.append(table(bench_relight(), TITLE))
+        parts.append(table(bench_full_relight(figures=Path(figures) if figures is not None else out), FULL_TITLE))
     text = "\n".join(parts)
     atomic_write_bytes(out / f"bench_{what}.md", text.encode())
     return text

@@ -21,8 +21,11 @@ Schema (``docs/scene.md`` documents every key; :func:`load_scene` validates and 
                        the 120 dB floor), photons_at_full_scale
     [rig.drift]      amplitude (relative), period_s
     effects = ["fresnel", "beam_footprint", ...]   # only these are simulated
-    [[evaluate.lights]]  name, type = point|spot|directional, position/direction, target, power/irradiance,
-                         color, cone_deg, blend
+    [[evaluate.lights]]  name, type = point|spot|directional|projector, position/direction, target,
+                         intensity/irradiance, cone_deg, blend; projector: up, fov_deg, texture or
+                         pattern = "edge" (angle_deg, offset) | "checker" (cells), aspect
+    [evaluate.lights.camera]  optional per-light camera (keys of [evaluate.camera]): the light is
+                         scored from it instead of [evaluate.camera]
     [evaluate.camera]    position, target, width, height, fov_x_deg
 
 All positions are millimetres. The lab frame coincides with the world (turntable) frame at
@@ -78,13 +81,28 @@ class CameraModel:
         return self.value_at_full_scale / self.full_scale
 
 
+#: light types; ``projector`` is a slide projector (a spot light with a texture, paper Figure 10)
+LIGHT_TYPES = ("point", "spot", "directional", "projector")
+#: procedural slides of a projector and their parameters (defaults)
+SLIDE_PATTERNS = {"edge": {"angle_deg": 0.0, "offset": 0.0}, "checker": {"cells": 8}}
+
+
 @dataclass(frozen=True)
 class LightSpec:
-    """A light for relighting. ``type`` is ``point``, ``spot`` or ``directional``.
+    """A light for relighting. ``type`` is one of :data:`LIGHT_TYPES`.
 
-    point/spot: ``position`` (mm), ``intensity`` (mW/sr per channel); spot adds ``target``,
-    ``cone_deg`` (half angle) and ``blend`` (fraction of the cone that is soft). directional:
-    ``direction`` (unit, pointing *from* the light), ``irradiance`` (mW/mm^2 per channel).
+    point/spot/projector: ``position`` (mm), ``intensity`` in ``color`` (mW/sr per channel; for a
+    projector at slide value 1); spot adds ``target``, ``cone_deg`` (half angle) and ``blend``
+    (fraction of the cone that is soft). directional: ``direction`` (unit, pointing *from* the
+    light), ``irradiance`` in ``color`` (mW/mm^2 per channel).
+
+    projector (a slide projector, :mod:`disco_core.render.lights` documents the slide's
+    orientation): ``target`` (a point on the axis), ``up`` (world direction that is up on the slide,
+    default +Z; not parallel to the axis), ``fov_deg`` (full *horizontal* field of view; the
+    vertical one follows from the slide's aspect ratio), and one slide: ``texture`` (absolute path
+    of a PNG (sRGB) or EXR (linear) image; loaded once, then cached in ``_cache``) or ``pattern``
+    (a key of :data:`SLIDE_PATTERNS`) with ``pattern_params`` (``edge``: ``angle_deg``, ``offset``;
+    ``checker``: ``cells``; both: ``aspect`` = width / height, default 1).
     """
 
     name: str
@@ -95,6 +113,13 @@ class LightSpec:
     direction: np.ndarray | None = None
     cone_deg: float = 30.0
     blend: float = 0.1
+    up: np.ndarray | None = None
+    fov_deg: float = 30.0
+    texture: str | None = None
+    pattern: str | None = None
+    pattern_params: dict = field(default_factory=dict)
+    #: slide images loaded from ``texture`` (filled by :mod:`disco_core.render.lights`, not compared)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
 
 @dataclass
@@ -123,9 +148,16 @@ class Scene:
     frame_compression: str = "rle"
     seed: int = 0
     raw: dict = field(default_factory=dict)
+    #: per-light cameras (``[evaluate.lights.camera]``) by light name; other lights use ``eval_camera``
+    eval_light_cameras: dict = field(default_factory=dict)
 
     def has(self, effect: str) -> bool:
         return effect in self.effects
+
+    def camera_for(self, light_name: str) -> CameraSpec | None:
+        """The camera a held-out light is scored from: its own ``[evaluate.lights.camera]`` if it has
+        one, else ``[evaluate.camera]`` (None if neither)."""
+        return self.eval_light_cameras.get(light_name, self.eval_camera)
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -226,23 +258,78 @@ def parse_camera_table(d: dict, where: str, prefix: str = "camera.") -> CameraSp
     return _camera_spec(r)
 
 
-def _light(r: _Reader) -> LightSpec:
+def _light(r: _Reader, base_dir: Path | None = None) -> LightSpec:
     name = str(r.get("name"))
     typ = str(r.get("type"))
-    if typ not in ("point", "spot", "directional"):
-        raise SchemaError(f"{r.prefix}type {typ!r} unknown", r.where, "use point, spot or directional")
+    if typ not in LIGHT_TYPES:
+        raise SchemaError(f"{r.prefix}type {typ!r} unknown", r.where, f"use one of {', '.join(LIGHT_TYPES)}")
     if typ == "directional":
         return LightSpec(name, typ, r.vec("irradiance", default=[1.0, 1.0, 1.0]),
                          direction=_unit(r.vec("direction"), r.where, r.prefix + "direction"))
     pos = r.vec("position")
+    color = r.vec("intensity", default=[1.0, 1.0, 1.0])
+    if np.any(color < 0):
+        raise SchemaError(f"{r.prefix}intensity {color.tolist()} is negative", r.where, "use intensities >= 0 (mW/sr)")
+    if typ == "projector":
+        return _projector(r, name, pos, color, base_dir)
     tgt = r.vec("target") if typ == "spot" else None
-    return LightSpec(name, typ, r.vec("intensity", default=[1.0, 1.0, 1.0]), position=pos, target=tgt,
+    if tgt is not None and np.linalg.norm(tgt - pos) < 1e-9:
+        raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the spot at a point away from it")
+    return LightSpec(name, typ, color, position=pos, target=tgt,
                      cone_deg=r.num("cone_deg", 30.0, lo=0.1, hi=89.9), blend=r.num("blend", 0.1, lo=0, hi=1))
 
 
-def parse_light_table(d: dict, where: str) -> LightSpec:
-    """One light from a TOML table (also used by light files for ``disco render``)."""
-    return _light(_Reader(d, where))
+def _projector(r: _Reader, name: str, pos: np.ndarray, color: np.ndarray, base_dir: Path | None) -> LightSpec:
+    """A ``type = "projector"`` table (see :class:`LightSpec`); ``texture`` is resolved against ``base_dir``."""
+    tgt = r.vec("target")
+    axis = tgt - pos
+    if np.linalg.norm(axis) < 1e-9:
+        raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the projector at a point away from it")
+    up = _unit(r.vec("up", default=[0.0, 0.0, 1.0]), r.where, r.prefix + "up")
+    if np.linalg.norm(np.cross(axis / np.linalg.norm(axis), up)) < 1e-6:
+        raise SchemaError(f"{r.prefix}up {up.tolist()} is parallel to the projector's axis (target - position)",
+                          r.where, "give an 'up' direction across the axis, e.g. [0, 1, 0] for a projector "
+                          "looking straight down")
+    fov = r.num("fov_deg", 30.0, lo=0.1, hi=170.0)
+    has_tex, has_pat = "texture" in r.d, "pattern" in r.d
+    if has_tex == has_pat:
+        raise SchemaError(f"projector light {name!r} needs exactly one slide: 'texture' or 'pattern'", r.where,
+                          f"texture = \"slide.png\" (PNG or EXR), or pattern = one of {sorted(SLIDE_PATTERNS)}")
+    texture, pattern, params = None, None, {}
+    if has_tex:
+        tex = Path(str(r.get("texture")))
+        if tex.suffix.lower() not in (".png", ".exr"):
+            raise SchemaError(f"{r.prefix}texture {str(tex)!r} of light {name!r} is neither .png nor .exr", r.where)
+        if not tex.is_absolute():
+            tex = (base_dir if base_dir is not None else Path.cwd()) / tex
+        if not tex.is_file():
+            raise SchemaError(f"slide texture {str(tex)!r} of projector light {name!r} not found", r.where,
+                              "texture paths are relative to the file that names them")
+        texture = str(tex)
+        if "aspect" in r.d:
+            raise SchemaError(f"{r.prefix}aspect: a texture slide takes its aspect from the image", r.where)
+    else:
+        pattern = str(r.get("pattern"))
+        if pattern not in SLIDE_PATTERNS:
+            raise SchemaError(f"{r.prefix}pattern {pattern!r} unknown", r.where, f"use one of {sorted(SLIDE_PATTERNS)}")
+        dflt = SLIDE_PATTERNS[pattern]
+        if pattern == "edge":
+            params = {"angle_deg": r.num("angle_deg", dflt["angle_deg"], lo=-360.0, hi=360.0),
+                      "offset": r.num("offset", dflt["offset"], lo=-1.0, hi=1.0)}
+        else:
+            params = {"cells": int(r.num("cells", dflt["cells"], lo=1, hi=4096))}
+        params["aspect"] = r.num("aspect", 1.0, lo=0.01, hi=100.0)
+    return LightSpec(name, "projector", color, position=pos, target=tgt, up=up, fov_deg=fov, texture=texture,
+                     pattern=pattern, pattern_params=params)
+
+
+def parse_light_table(d: dict, where: str, base_dir: str | Path | None = None) -> LightSpec:
+    """One light from a TOML table (also used by light files for ``disco render``). ``base_dir``: the
+    folder a projector's relative ``texture`` path is resolved against (the TOML file's folder;
+    default: the working directory). Raises ``SchemaError`` naming ``where`` and the key."""
+    if not isinstance(d, dict):
+        raise SchemaError("a light must be a table", where)
+    return _light(_Reader(d, where), None if base_dir is None else Path(base_dir))
 
 
 def _resolve_mesh_path(p: str, scene_dir: Path, where: str) -> Path:
@@ -316,11 +403,13 @@ def load_scene(path: str | Path) -> Scene:
     if comp not in ("none", "rle", "zips", "zip", "piz"):
         raise SchemaError(f"rig.frame_compression {comp!r}", where, "use none, rle, zips, zip or piz")
     ev = top.table("evaluate")
-    lights = [_light(l) for l in ev.tables("lights")]
+    light_tables = ev.tables("lights")
+    lights = [_light(l, path.parent) for l in light_tables]
     names = [l.name for l in lights]
     if len(set(names)) != len(names):
         raise SchemaError(f"evaluate.lights names repeat: {names}", where)
     eval_cam = _camera_spec(ev.table("camera")) if "camera" in ev.d else None
+    light_cams = {l.name: _camera_spec(t.table("camera")) for l, t in zip(lights, light_tables) if "camera" in t.d}
     return Scene(
         path=path, name=str(top.get("name", path.stem)), notes=str(top.get("notes", "")), mesh=mesh,
         material=field_, turntable_deg=[float(a) for a in tt], camera=cam_t, cameras=cams,
@@ -331,7 +420,7 @@ def load_scene(path: str | Path) -> Scene:
         camera_model=camera_model, drift_amplitude=dr.num("amplitude", 0.0, lo=0, hi=0.9),
         drift_period_s=dr.num("period_s", 600.0, lo=1e-3), effects=tuple(effects), eval_lights=lights,
         eval_camera=eval_cam, frame_storage=storage, frame_compression=comp,
-        seed=int(top.num("seed", 0, lo=0, hi=2**63 - 1)), raw=raw)
+        seed=int(top.num("seed", 0, lo=0, hi=2**63 - 1)), raw=raw, eval_light_cameras=light_cams)
 
 
 def default_scene_path() -> Path:

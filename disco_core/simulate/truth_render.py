@@ -8,7 +8,7 @@ normals, as in the virtual rig; ``smooth_normals=False`` shades with the facets'
 on the demo cow's back light the two truths differ by 27 % RMS, mostly at grazing-lit pixels near
 the terminator, which is why rig, truth and model must agree on one)::
 
-    L(x_o) = Ft_o / pi * [ N(x_o) E(x_o) Ft_i(x_o)  +  sum_j Rs(x_j, x_o) E_j Ft_i(x_j) a_j ]
+    L(x_o) = Ft_o / pi * [ N(x_o)  +  sum_j Rs(x_j, x_o) E_j Ft_i(x_j) a_j ]
 
 over stratified, area-weighted surface samples ``x_j`` (each triangle regularly subdivided into
 ``m^2`` sub-triangles, ``m`` chosen per triangle so that all samples cover about the same area
@@ -21,19 +21,30 @@ evaluated at a *softened distance* ``r_s^2 = r^2 + rho^2 (1 - r^2/rho^2)^3 / 3``
 outside; monotone, C^2 at rho, at least rho/sqrt(3)), smooth enough for the sample quadrature;
 the near part adds back what the softening removed, which lives inside the disk of radius rho::
 
-    N(x_o) = ∫_{|x - x_o| < rho} (R_d(r) - R_d(r_s)) dA
-           = MaterialField.near_disk(x_o, rho) - ∫_0^rho R_d(r_s(r); p(x_o)) tau_o^2 2 pi r dr
+    N(x_o) = ∫_{|x - x_o| < rho} (R_d(r) - R_d(r_s)) E(x) Ft_i(x) dA
 
-(closed form minus a 32-point Gauss-Legendre radial integral). On a flat homogeneous slab under
-uniform light this reproduces the analytic total reflectance to ~0.3 % (tested).
+evaluated by :mod:`disco_core.simulate.truth_near`: by default (``near_field="quadrature"``) on a
+polar grid on the tangent plane (8 rings x 16 angles, Gauss-Legendre in the kernel's cumulative
+variable) whose points are moved onto the surface and lit with shadows, so a shadow edge inside
+the disk stays sharp; ``near_field="flat"`` is the backbone issue's rule ``E(x) = E(x_o)``, with
+``∫ (R_d(r) - R_d(r_s)) dA`` in closed form (``MaterialField.near_disk`` minus a 32-point
+Gauss-Legendre radial integral), which blurs an edge over rho. On a flat homogeneous slab under
+uniform light both reproduce the analytic total reflectance to ~0.3 % (tested).
 
-Approximation (documented departure): the near part assumes a *locally flat, locally homogeneous*
-neighbourhood with the irradiance of ``x_o`` — true to O(rho / curvature radius), O(rho x gradient
-of the coefficients), and exact for irradiance that is linear across the disk. Where it is not —
-the terminator and shadow edges sharper than rho — the near part is blurred over rho: measured on
-the demo cow's back light (20k samples, rho = 1.2 mm) the brightest, grazing-lit pixels are off
-by ~5 % against a 500k-sample, rho = 0.2 mm reference, other pixels by ~0.5 %. Pass more samples
-(and a smaller rho follows) where that matters. The tests compare two sample densities.
+**Sharp light in the far sum.** A sample's E is a point value; where a shadow, slide or frustum
+edge crosses its cell the whole cell lands on one side. :func:`refine_at_edges` finds such cells
+(the light at 9 points of each cell differs by more than 10 % of the light's brightest) and splits
+each into its lit and unlit part, found on ``edge_refine^2`` = 64 points, each part a sample at its
+own centroid (on the demo cow 300-900 of 20.7k cells per light). Against the analytic profile of
+a lit half-plane on a slab (tested) the rendered profile is within 1.4 % of the lit plateau (RMS
+0.35 %), the flat near part with unsplit samples off by 13-18 % at the edge.
+
+Approximations (documented departures): the near part's kernel assumes a *locally flat, locally
+homogeneous* neighbourhood (distances in the tangent plane, the coefficients of ``x_o``) — true to
+O(rho / curvature radius) and O(rho x gradient of the coefficients); the light itself is sampled
+on the surface. Measured on the demo cow (docs/rendering.md: 1200 random pixels per light against
+an 80k-sample reference with finer edge splitting) the default truth is within ~0.5 % RMS for
+every held-out light, ``shadow_edge`` included (the flat near part: 1.9 % RMS, 12 % at the edge).
 
 Cost: the R_d block of a chunk of pixels against all samples is computed once and applied to all
 lights at once (a matrix product over the sample axis), in float32 (the sums in float64 are not
@@ -54,15 +65,22 @@ from ..errors import InputError
 from ..geometry.frames import Camera
 from ..geometry.mesh import Mesh, interpolated_normals
 from ..geometry.raycast import first_hits
-from ..optics.dipole import dipole_constants, dipole_rd
-from ..optics.fresnel import fresnel_transmittance
+from ..optics.dipole import dipole_constants
 from ..render.lights import check_lights, irradiance_and_cosine
 from .material_field import MaterialField, PointParams
+from .truth_near import NEAR_FIELD_MODES, NEAR_GRID, near_term, softened_r2
+from .truth_near import near_field as near_field_part
+from .truth_near import ft as _ft
 
 #: default number of surface samples for truth images (the demo cow: ~20k samples, ~0.4 mm^2 each)
 TRUTH_SAMPLES = 20000
 #: default near radius in sample spacings
 NEAR_RADIUS_SPACINGS = 2.0
+#: default edge refinement: a surface sample whose cell a sharp light edge crosses is resampled at q^2
+#: points and split into its lit and unlit parts (:func:`refine_at_edges`)
+EDGE_REFINE = 8
+#: ... where the entering light of the cell's parts differs by more than this fraction of the light's brightest
+SPLIT_CONTRAST = 0.1
 #: pixel rows x samples per block of the R_d kernel (float32: ~8 MB per temporary)
 KERNEL_BLOCK = 2_000_000
 
@@ -70,13 +88,16 @@ KERNEL_BLOCK = 2_000_000
 @dataclass
 class SurfaceSamples:
     """Area-weighted surface samples: ``points (S, 3)``, ``normals (S, 3)`` (face normals),
-    ``weights (S,)`` mm^2, ``face (S,)`` int64, ``bary (S, 3)`` in the face."""
+    ``weights (S,)`` mm^2, ``face (S,)`` int64, ``bary (S, 3)`` in the face, ``level (S,)`` int64
+    the subdivision level of the sample's face (the sample is the centroid of one of its face's
+    ``level^2`` sub-triangles; None when unknown, which turns off :func:`refine_at_edges`)."""
 
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
     face: np.ndarray
     bary: np.ndarray
+    level: np.ndarray | None = None
 
     @property
     def spacing_mm(self) -> float:
@@ -98,7 +119,7 @@ def face_samples(mesh: Mesh, faces, levels) -> SurfaceSamples:
     """Samples on ``faces (f,)`` with per-face subdivision ``levels (f,)`` (each face: level^2 points)."""
     faces = np.asarray(faces, np.int64)
     levels = np.broadcast_to(np.asarray(levels, np.int64), faces.shape)
-    pts, nrm, w, fc, bc = [], [], [], [], []
+    pts, nrm, w, fc, bc, lv = [], [], [], [], [], []
     for m in np.unique(levels):  # a few distinct levels, vectorised over faces
         f = faces[levels == m]
         b = subdivision_bary(int(m))  # (q, 3)
@@ -108,11 +129,12 @@ def face_samples(mesh: Mesh, faces, levels) -> SurfaceSamples:
         w.append(np.repeat(mesh.face_areas[f] / (m * m), len(b)))
         fc.append(np.repeat(f, len(b)))
         bc.append(np.tile(b, (len(f), 1)))
+        lv.append(np.full(len(f) * len(b), m, np.int64))
     if not pts:
         z = np.zeros((0, 3))
-        return SurfaceSamples(z, z, np.zeros(0), np.zeros(0, np.int64), z)
+        return SurfaceSamples(z, z, np.zeros(0), np.zeros(0, np.int64), z, np.zeros(0, np.int64))
     return SurfaceSamples(np.concatenate(pts), np.concatenate(nrm), np.concatenate(w),
-                          np.concatenate(fc), np.concatenate(bc))
+                          np.concatenate(fc), np.concatenate(bc), np.concatenate(lv))
 
 
 def surface_samples(mesh: Mesh, n_samples: int = TRUTH_SAMPLES, smooth_normals: bool = True) -> SurfaceSamples:
@@ -126,6 +148,90 @@ def surface_samples(mesh: Mesh, n_samples: int = TRUTH_SAMPLES, smooth_normals: 
     if smooth_normals:
         s.normals = interpolated_normals(mesh, s.face, s.bary)
     return s
+
+
+def sub_cells(samples: SurfaceSamples, q: int) -> np.ndarray:
+    """``(S, q^2, 3)`` barycentrics (in each sample's face) of the centroids of the ``q^2`` equal parts
+    of each sample's sub-triangle (the level ``level * q`` subdivision nests inside level ``level``)."""
+    if samples.level is None:
+        raise InputError("surface samples without subdivision levels", fix="make them with surface_samples()")
+    m = samples.level.astype(np.float64)[:, None]
+    xy = samples.bary[:, 1:] * m  # (S, 2) in units of 1/m: the cell's lower corner + (1/3, 1/3) or (2/3, 2/3)
+    ij = np.floor(xy + 1e-9)
+    up = (xy - ij).sum(axis=1) < 1.0
+    c0 = np.where(up[:, None], ij, ij + [1.0, 0.0])
+    c1 = np.where(up[:, None], ij + [1.0, 0.0], ij + [0.0, 1.0])
+    c2 = np.where(up[:, None], ij + [0.0, 1.0], ij + [1.0, 1.0])
+    corners = np.stack([c0, c1, c2], axis=1) / m[:, :, None]  # (S, 3 corners, 2)
+    b12 = np.einsum("qj,sjk->sqk", subdivision_bary(int(q)), corners)
+    return np.concatenate([1.0 - b12.sum(axis=2, keepdims=True), b12], axis=2)
+
+
+def _entering(mesh: Mesh, samples: SurfaceSamples, q: int, lights, eta: float, fresnel: bool, smooth_normals: bool):
+    """The ``q^2`` parts of each sample's cell: ``(bary (S q^2, 3), face, points, normals, e (nL, S, q^2, 3))``
+    with ``e`` the entering light ``E Ft_i`` at the parts' centroids."""
+    b = sub_cells(samples, q).reshape(-1, 3)
+    f = np.repeat(samples.face, q * q)
+    p = np.einsum("nj,njk->nk", b, mesh.vertices[mesh.faces[f]])
+    n = interpolated_normals(mesh, f, b) if smooth_normals else mesh.face_normals[f]
+    E, c = irradiance_and_cosine(mesh, p, n, lights)
+    e = (E * _ft(c, eta, fresnel)[..., None]).reshape(len(E), len(samples.points), q * q, 3)
+    return b, f, p, n, e
+
+
+def refine_at_edges(mesh: Mesh, samples: SurfaceSamples, e_in: np.ndarray, lights, eta: float, fresnel: bool,
+                    q: int = EDGE_REFINE, smooth_normals: bool = True) -> tuple[SurfaceSamples, np.ndarray, int]:
+    """Split each sample whose cell a sharp light edge crosses into its lit and its unlit part.
+
+    Point-sampling E at a centroid assigns a straddling cell wholly to one side; weighted by the
+    softened kernel near x_o that error limits the far sum at an edge (and a cell's *mean* E at its
+    centroid is biased, towards the lit side). Here ``e_in (n_lights, S, 3)`` (``E Ft_i`` at each
+    sample) is compared with the light at the 9 part centroids of each cell; a cell is split where,
+    for some light, they differ by more than :data:`SPLIT_CONTRAST` of that light's brightest
+    sample (a shadow, slide or frustum edge — not the smooth fall to the terminator). A split cell
+    is resampled at ``q^2`` part centroids, each part classed per light as bright or dark (above or
+    below the middle of the cell's range), and the parts of one class combination merge into one
+    sample at their mean position with their area and mean light: typically two samples, each
+    where its half of the cell really is. Returns ``(samples (level None: not refinable again),
+    e_in, n_split)``.
+    """
+    if q <= 1 or samples.level is None or len(samples.points) == 0 or len(e_in) == 0:
+        return samples, e_in, 0
+    nL = len(e_in)
+    e3 = _entering(mesh, samples, 3, lights, eta, fresnel, smooth_normals)[4]
+    scale = e_in.max(axis=(1, 2))[:, None, None]  # (nL, 1, 1): the light's brightest entering light
+    rng = np.maximum(e3.max(axis=2), e_in[:, :, None].max(axis=2)) - np.minimum(e3.min(axis=2), e_in)
+    split = np.any(rng > SPLIT_CONTRAST * scale, axis=(0, 2)) & bool(np.any(scale > 0))
+    if not split.any():
+        return samples, e_in, 0
+    cells = np.flatnonzero(split)
+    sub = SurfaceSamples(samples.points[cells], samples.normals[cells], samples.weights[cells], samples.face[cells],
+                         samples.bary[cells], samples.level[cells])
+    b, f, p, n, e = _entering(mesh, sub, q, lights, eta, fresnel, smooth_normals)  # e (nL, c, q^2, 3)
+    lum = e.sum(axis=3)  # (nL, c, q^2)
+    mid = 0.5 * (lum.max(axis=2, keepdims=True) + lum.min(axis=2, keepdims=True))
+    bright = (lum > mid).astype(np.int64)  # per light and part
+    key = np.zeros(lum.shape[1:], np.int64)
+    for l in range(nL):  # loop over lights: the class combination of each part
+        key |= bright[l] << (l % 40)
+    cell = np.repeat(np.arange(len(cells)), q * q)
+    groups, inv, counts = np.unique(cell * (1 << 40) + key.ravel(), return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    g_cell = groups >> 40
+    mean = lambda v: np.add.reduceat(v[np.argsort(inv, kind="stable")], np.r_[0, np.cumsum(counts)[:-1]]) / (
+        counts.reshape((-1,) + (1,) * (v.ndim - 1)))
+    g_bary = mean(b)
+    g_face = samples.face[cells][g_cell]
+    g_pts = np.einsum("gj,gjk->gk", g_bary, mesh.vertices[mesh.faces[g_face]])
+    g_nrm = interpolated_normals(mesh, g_face, g_bary) if smooth_normals else mesh.face_normals[g_face]
+    g_w = samples.weights[cells][g_cell] * counts / float(q * q)
+    g_e = mean(np.transpose(e, (1, 2, 0, 3)).reshape(len(cell), nL, 3))  # (G, nL, 3)
+    keep = ~split
+    out = SurfaceSamples(np.r_[samples.points[keep], g_pts], np.r_[samples.normals[keep], g_nrm],
+                         np.r_[samples.weights[keep], g_w], np.r_[samples.face[keep], g_face],
+                         np.r_[samples.bary[keep], g_bary], None)
+    e_new = np.concatenate([e_in[:, keep], np.transpose(g_e, (1, 0, 2))], axis=1)
+    return out, e_new, int(split.sum())
 
 
 # --------------------------------------------------------------------------------------- kernel
@@ -175,39 +281,6 @@ def crack_factor(field: MaterialField, xo, xi) -> np.ndarray:
                 blk = np.ix_(ia, ib)
                 f[blk] = np.where(hit, f[blk] * np.float32(c.transmission), f[blk])
     return f
-
-
-def softened_r2(r2, rho: float) -> np.ndarray:
-    """Squared softened distance ``r^2 + rho^2 (1 - r^2/rho^2)^3`` inside ``rho``, ``r^2`` outside.
-
-    C^2 at ``r = rho`` and never below ``0.78 rho``: the far kernel ``R_d(softened r)`` is smooth
-    (no kink for the quadrature), and it differs from ``R_d`` only inside the disk of radius rho.
-    """
-    r2 = np.asarray(r2, dtype=np.float64)
-    if rho <= 0:
-        return r2
-    t = np.maximum(1.0 - r2 / (rho * rho), 0.0)
-    return r2 + (rho * rho) * t * t * t / 3.0
-
-
-#: Gauss-Legendre order of the near term's radial integral
-_NEAR_GL = 32
-
-
-def near_term(field: MaterialField, xo, po: PointParams, rho: float) -> np.ndarray:
-    """``(n, 3)``: ``∫_{|x - x_o| < rho} (R_d(r) - R_d(softened r)) dA`` for a flat, homogeneous
-    neighbourhood with the coefficients of x_o — what the softened far kernel leaves out.
-
-    ``MaterialField.near_disk`` (closed form) minus the radial integral of the softened kernel
-    (Gauss-Legendre, the integrand is smooth on the scale of rho).
-    """
-    g, gw = np.polynomial.legendre.leggauss(_NEAR_GL)
-    r = 0.5 * rho * (g + 1.0)
-    w = 0.5 * rho * gw * 2.0 * np.pi * r  # (q,) mm^2
-    re = np.sqrt(softened_r2(r * r, rho))
-    rd = dipole_rd(re[None, :, None], po.sigma_s_prime[:, None, :], po.sigma_a[:, None, :], field.eta)  # (n, q, 3)
-    soft = np.einsum("nqc,q->nc", rd, w) * po.tau**2
-    return np.maximum(field.near_disk(xo, rho, po) - soft, 0.0)
 
 
 #: elements per sub-block of the dipole evaluation (fits the CPU's L2 cache in float32)
@@ -297,39 +370,43 @@ def dipole_kernel(field: MaterialField, xo, po: PointParams, xi, pi: PointParams
     return out
 
 
-def _ft(cos, eta: float, fresnel: bool) -> np.ndarray:
-    cos = np.asarray(cos, float)
-    if not fresnel:
-        return (cos > 0).astype(float)
-    return np.where(cos > 0, fresnel_transmittance(cos, eta), 0.0)
-
-
 # --------------------------------------------------------------------------------------- images
 
 def truth_radiance_at(mesh: Mesh, field: MaterialField, lights, points, normals, view_dirs, eta: float | None = None,
                       fresnel: bool = True, n_samples: int = TRUTH_SAMPLES, near_radius_mm: float | None = None,
                       samples: SurfaceSamples | None = None,
-                      progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+                      progress: Callable[[int, int], None] | None = None, near_field: str = "quadrature",
+                      near_grid: tuple[int, int] = NEAR_GRID, smooth_normals: bool = True,
+                      edge_refine: int = EDGE_REFINE) -> np.ndarray:
     """True exitant radiance at surface ``points (P, 3)`` with unit ``normals (P, 3)`` towards unit
-    ``view_dirs (P, 3)`` (from the point to the viewer): ``(n_lights, P, 3) float64`` mW mm^-2 sr^-1."""
+    ``view_dirs (P, 3)`` (from the point to the viewer): ``(n_lights, P, 3) float64`` mW mm^-2 sr^-1.
+
+    ``near_field``: ``"quadrature"`` (default: the near disk integrated with the true irradiance on
+    a ``near_grid`` = (rings, angles) polar grid, :mod:`.truth_near`) or ``"flat"`` (the disk lit
+    like x_o). ``edge_refine`` q: surface samples whose cell a light edge crosses are split into
+    their lit and unlit parts, found on q^2 points (:func:`refine_at_edges`; 1: off). ``smooth_normals``: shading normals of the near-field
+    grid points and split samples (interpolated, or the facets'; the given samples keep their own).
+    """
     eta = field.eta if eta is None else float(eta)
     lights = check_lights(mesh, lights)
+    if near_field not in NEAR_FIELD_MODES:
+        raise InputError(f"near_field = {near_field!r}", fix=f"use one of {NEAR_FIELD_MODES}")
     xo = np.asarray(points, float).reshape(-1, 3)
     no = np.asarray(normals, float).reshape(-1, 3)
-    S = surface_samples(mesh, n_samples) if samples is None else samples
+    S = surface_samples(mesh, n_samples, smooth_normals) if samples is None else samples
     rho = NEAR_RADIUS_SPACINGS * S.spacing_mm if near_radius_mm is None else float(near_radius_mm)
     if rho <= 0:
         raise InputError(f"near_radius_mm = {rho}, expected > 0")
     # light entering at the samples: E_j Ft_i(x_j) a_j tau_j, (3, S, n_lights) float32
     Es, cs = irradiance_and_cosine(mesh, S.points, S.normals, lights)
+    e_in = Es * _ft(cs, eta, fresnel)[..., None]
+    S, e_in, _ = refine_at_edges(mesh, S, e_in, lights, eta, fresnel, int(edge_refine), smooth_normals)
     pi_ = field.params(S.points)
-    w = Es * (_ft(cs, eta, fresnel) * S.weights[None, :])[..., None] * pi_.tau[None]  # (nL, S, 3)
+    w = e_in * S.weights[None, :, None] * pi_.tau[None]  # (nL, S, 3)
     W = np.ascontiguousarray(np.transpose(w, (2, 1, 0)), dtype=np.float32)
-    # light entering at the pixels' own points (near part)
-    Eo, co = irradiance_and_cosine(mesh, xo, no, lights)
+    # the near part: what the softened far kernel leaves out, inside rho of each pixel's point
     po = field.params(xo)
-    near = near_term(field, xo, po, rho)
-    B = near[None] * Eo * _ft(co, eta, fresnel)[..., None]  # (nL, P, 3)
+    B = near_field_part(mesh, field, lights, xo, no, po, rho, eta, fresnel, near_field, near_grid, smooth_normals)
     block = max(1, KERNEL_BLOCK // max(len(S.points), 1))
     n_blocks = (len(xo) + block - 1) // block
     for bi, a0 in enumerate(range(0, len(xo), block)):  # blocks of pixels; all samples and lights at once
@@ -345,16 +422,18 @@ def truth_radiance_at(mesh: Mesh, field: MaterialField, lights, points, normals,
 
 def truth_image(scene_mesh: Mesh, material_field: MaterialField, lights, camera: Camera, eta: float | None = None,
                 fresnel: bool = True, n_samples: int = TRUTH_SAMPLES, near_radius_mm: float | None = None,
-                progress: Callable[[int, int], None] | None = None, smooth_normals: bool = True
-                ) -> tuple[np.ndarray, np.ndarray]:
+                progress: Callable[[int, int], None] | None = None, smooth_normals: bool = True,
+                near_field: str = "quadrature", near_grid: tuple[int, int] = NEAR_GRID,
+                edge_refine: int = EDGE_REFINE) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth radiance images: ``(images (n_lights, H, W, 3) float32, mask (H, W) bool)``.
 
     ``eta`` (default: the field's) sets the Fresnel factors; ``fresnel=False`` sets them to 1.
     ``n_samples`` surface samples (about), ``near_radius_mm`` the split radius (default
-    ``NEAR_RADIUS_SPACINGS`` = 2 sample spacings). See the module docstring for the method and its
-    approximation. Normals (cosines, Fresnel factors, shadow-ray offsets) are the face normals — the
-    geometry the virtual rig captures with — or, with ``smooth_normals``, the interpolated vertex
-    normals the model is shaded with (a smooth object the mesh approximates).
+    ``NEAR_RADIUS_SPACINGS`` sample spacings); ``near_field``, ``near_grid`` and ``edge_refine``
+    as in :func:`truth_radiance_at`. See the module docstring for the
+    method and its approximation. Normals (cosines, Fresnel factors, shadow-ray offsets) are the
+    face normals — the geometry the virtual rig captures with — or, with ``smooth_normals``, the
+    interpolated vertex normals the model is shaded with (a smooth object the mesh approximates).
     """
     lights = check_lights(scene_mesh, lights)
     H, W = camera.height, camera.width
@@ -367,7 +446,8 @@ def truth_image(scene_mesh: Mesh, material_field: MaterialField, lights, camera:
                else scene_mesh.face_normals[face[idx]])
         S = surface_samples(scene_mesh, n_samples, smooth_normals)
         L = truth_radiance_at(scene_mesh, material_field, lights, point[idx], nrm, -d[idx], eta, fresnel,
-                              n_samples, near_radius_mm, samples=S, progress=progress)
+                              n_samples, near_radius_mm, samples=S, progress=progress, near_field=near_field,
+                              near_grid=near_grid, smooth_normals=smooth_normals, edge_refine=edge_refine)
         img[:, idx] = L
     return img.reshape(len(lights), H, W, 3), hit.reshape(H, W)
 
@@ -382,6 +462,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["SurfaceSamples", "subdivision_bary", "face_samples", "surface_samples", "dipole_kernel", "crack_factor",
-           "softened_r2", "near_term", "interpolated_normals", "truth_radiance_at", "truth_image", "TRUTH_SAMPLES",
-           "NEAR_RADIUS_SPACINGS", "KERNEL_BLOCK"]
+__all__ = ["SurfaceSamples", "subdivision_bary", "face_samples", "surface_samples", "sub_cells", "refine_at_edges",
+           "dipole_kernel", "crack_factor", "softened_r2", "near_term", "interpolated_normals", "truth_radiance_at",
+           "truth_image", "TRUTH_SAMPLES", "NEAR_RADIUS_SPACINGS", "NEAR_GRID", "EDGE_REFINE", "SPLIT_CONTRAST",
+           "NEAR_FIELD_MODES", "KERNEL_BLOCK"]

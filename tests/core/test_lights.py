@@ -1,4 +1,4 @@
-"""Irradiance of point, spot and directional lights against closed forms; shadows; light files."""
+"""Irradiance of point, spot, directional and projector lights against closed forms; shadows; light files."""
 from __future__ import annotations
 
 import numpy as np
@@ -167,3 +167,160 @@ def test_bad_light_files_name_the_file(tmp_path, text, what):
     assert "bad_lights.toml" in str(e.value)
     with pytest.raises(DiscoError, match="not found"):
         load_lights(tmp_path / "missing.toml")
+
+
+# ------------------------------------------------------------------------------------------ projector
+
+def projector(**kw):
+    base = dict(position=np.array([0.0, 0.0, 100.0]), target=np.zeros(3), up=np.array([0.0, 1.0, 0.0]), fov_deg=40.0,
+                pattern="edge", pattern_params={"angle_deg": 0.0, "offset": 0.0, "aspect": 1.0})
+    base.update(kw)
+    return LightSpec("proj", "projector", np.array([300.0, 200.0, 100.0]), **base)
+
+
+@pytest.mark.parametrize("angle, offset, aspect", [(0.0, 0.0, 1.0), (35.0, 0.2, 1.0), (-120.0, -0.3, 2.0)])
+def test_projector_edge_on_a_plane_is_exact(angle, offset, aspect):
+    """Straight down from h = 100 (up = +Y: slide u = world x, v = world y): E = I slide cos / d^2, the
+    edge u cos(a) + v sin(a) = offset exactly, nothing outside the frustum."""
+    mesh = plane_mesh()
+    h, fov = 100.0, 40.0
+    light = projector(pattern_params={"angle_deg": angle, "offset": offset, "aspect": aspect})
+    p, n = plane_points(4000, half=80.0, seed=3)
+    E = irradiance(mesh, p, n, light)[0]
+    t = h * np.tan(np.radians(fov / 2))  # half-width of the lit rectangle on the plane
+    u, v = p[:, 0] / t, p[:, 1] / t
+    a = np.radians(angle)
+    lit = (u * np.cos(a) + v * np.sin(a) > offset) & (np.abs(u) <= 1) & (np.abs(v) <= 1 / aspect)
+    d = np.linalg.norm(light.position - p, axis=1)
+    expected = (lit * h / d**3)[:, None] * light.color[None, :]
+    np.testing.assert_allclose(E, expected, rtol=1e-12, atol=0)
+    assert lit.sum() > 200 and (~lit).sum() > 200
+    # the edge is sharp: points 1 um either side of it
+    s = np.linspace(-0.7, 0.7, 15) / aspect
+    nrm, tan_ = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    on = (offset * nrm[None] + s[:, None] * tan_[None]) * t
+    eps = 1e-3 * nrm  # 1 um along the normal
+    for sign in (1, -1):
+        q = np.column_stack([on + sign * eps, np.zeros(len(s))])
+        Eq = irradiance(mesh, q, np.tile([0, 0, 1.0], (len(q), 1)), light)[0, :, 0]
+        assert np.all(Eq > 0) if sign > 0 else np.all(Eq == 0)
+
+
+def test_projector_checker_and_frustum():
+    mesh = plane_mesh()
+    light = projector(pattern="checker", pattern_params={"cells": 4, "aspect": 1.0})
+    t = 100.0 * np.tan(np.radians(20.0))
+    c = 2 * t / 4  # cell width on the plane
+    # cell centres: column i from the left (-x), row j from the top (+y); the upper-left one is lit
+    i, j = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
+    x = -t + (i.ravel() + 0.5) * c
+    y = t - (j.ravel() + 0.5) * c
+    p = np.column_stack([x, y, np.zeros(16)])
+    E = irradiance(mesh, p, np.tile([0, 0, 1.0], (16, 1)), light)[0, :, 1]
+    assert np.array_equal(E > 0, ((i + j).ravel() % 2) == 0)
+    out = np.array([[t * 1.01, 0, 0], [0, -t * 1.01, 0], [-t * 1.2, t * 0.5, 0]])
+    assert np.all(irradiance(mesh, out, np.tile([0, 0, 1.0], (3, 1)), light) == 0)
+    # behind the projector: nothing (a plane above it, facing down)
+    up = np.array([[0.0, 0.0, 150.0]])
+    assert np.all(irradiance(mesh, up, np.array([[0, 0, -1.0]]), light) == 0)
+
+
+def _write_png(path, rgb8):
+    from PIL import Image
+
+    Image.fromarray(np.asarray(rgb8, np.uint8), "RGB").save(path)
+
+
+def _srgb_to_linear(c8):
+    x = np.asarray(c8, float) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def test_projector_texture_orientation_png_and_exr(tmp_path):
+    """A projector at y = -100 looking along +Y at a wall (y = 0, facing it), up = +Z: the slide's first
+    row is the top (+z), its first column the left (-x, as seen from the projector: right = axis x up = +x)."""
+    from disco_core.capture.exr import write_rgb
+
+    v, f = trimesh.creation.box((200.0, 1.0, 200.0)).vertices, trimesh.creation.box((200.0, 1.0, 200.0)).faces
+    wall = make_mesh(v + [0, 0.5, 0], f, "wall")  # front face at y = 0, normal -Y
+    slide = np.zeros((2, 4, 3), np.uint8)
+    slide[0, 0] = [255, 0, 0]      # upper left: red
+    slide[0, 3] = [0, 255, 0]      # upper right: green
+    slide[1, 0] = [0, 0, 255]      # lower left: blue
+    slide[1, 3] = [255, 255, 255]  # lower right: white
+    slide[:, 1:3] = [128, 64, 32]
+    png = tmp_path / "slide.png"
+    _write_png(png, slide)
+    lin = _srgb_to_linear(slide)
+    exr = tmp_path / "slide.exr"
+    write_rgb(exr, lin.astype(np.float32), storage="float")
+    d, fov = 100.0, 60.0
+    t = d * np.tan(np.radians(fov / 2))  # half-width; aspect 2 -> half-height t / 2
+    # texel centres (row r, col c) on the wall: x = -t + (c + 0.5) 2t / 4, z = t/2 - (r + 0.5) t / 2
+    rr, cc = np.meshgrid(np.arange(2), np.arange(4), indexing="ij")
+    x = -t + (cc.ravel() + 0.5) * 2 * t / 4
+    z = t / 2 - (rr.ravel() + 0.5) * t / 2
+    p = np.column_stack([x, np.zeros(8), z])
+    n = np.tile([0.0, -1.0, 0.0], (8, 1))
+    dist = np.linalg.norm(p - [0, -d, 0], axis=1)
+    geo = (d / dist**3)[:, None]  # cos / d^2
+    for tex in (png, exr):
+        light = LightSpec("slide", "projector", np.array([50.0, 50.0, 50.0]), position=np.array([0.0, -d, 0.0]),
+                          target=np.zeros(3), up=np.array([0, 0, 1.0]), fov_deg=fov, texture=str(tex))
+        E = irradiance(wall, p, n, light)[0]
+        np.testing.assert_allclose(E, 50.0 * geo * lin.reshape(8, 3), rtol=2e-6, atol=1e-12)
+        assert "slide" in light._cache  # loaded once, kept on the spec
+        # bilinear between the two left texels of the top row
+        mid = np.array([[-t + 2 * t / 4, 0.0, t / 4]])
+        Em = irradiance(wall, mid, n[:1], light)[0, 0]
+        dm = np.linalg.norm(mid[0] - [0, -d, 0])
+        np.testing.assert_allclose(Em, 50.0 * d / dm**3 * 0.5 * (lin[0, 0] + lin[0, 1]), rtol=2e-6)
+
+
+def test_projector_light_files_and_errors(tmp_path):
+    sub = tmp_path / "lights"
+    sub.mkdir()
+    _write_png(sub / "slide.png", np.full((4, 4, 3), 200, np.uint8))
+    f = sub / "proj.toml"
+    f.write_text('[[lights]]\nname = "slide"\ntype = "projector"\nposition = [0, -100, 20]\ntarget = [0, 0, 20]\n'
+                 'fov_deg = 25\nintensity = [1, 2, 3]\ntexture = "slide.png"\n'
+                 '[[lights]]\nname = "edge"\ntype = "projector"\nposition = [0, 0, 100]\ntarget = [0, 0, 0]\n'
+                 'up = [0, 1, 0]\npattern = "edge"\nangle_deg = 30\noffset = 0.25\n')
+    a, b = load_lights(f)
+    assert a.type == "projector" and a.texture == str(sub / "slide.png") and a.fov_deg == 25
+    np.testing.assert_allclose(a.up, [0, 0, 1])  # the default
+    assert b.pattern == "edge" and b.pattern_params == {"angle_deg": 30.0, "offset": 0.25, "aspect": 1.0}
+    bad = [('texture = "missing.png"', "missing.png"),
+           ('pattern = "edge"\nup = [0, 1, 0]', "parallel"),
+           ('pattern = "stripes"', "stripes"),
+           ('pattern = "edge"\ntexture = "slide.png"', "exactly one"),
+           ('', "exactly one")]
+    for extra, what in bad:
+        g = sub / "bad.toml"
+        g.write_text(f'name = "p1"\ntype = "projector"\nposition = [0, -100, 20]\ntarget = [0, 0, 20]\n{extra}\n')
+        with pytest.raises(DiscoError, match=what) as e:
+            load_lights(g)
+        assert "bad.toml" in str(e.value)
+        if what == "missing.png":
+            assert "p1" in str(e.value)
+    # programmatic specs are checked too
+    mesh = plane_mesh()
+    p, n = plane_points(10)
+    with pytest.raises(InputError, match="parallel"):
+        irradiance(mesh, p, n, projector(up=np.array([0.0, 0.0, 1.0])))
+    with pytest.raises(InputError, match="gone.png"):
+        irradiance(mesh, p, n, projector(pattern=None, pattern_params={}, texture=str(tmp_path / "gone.png")))
+
+
+def test_projector_shadows_and_inside_rejected():
+    v1, f1 = sphere(4.0, (0, 0, 30.0))
+    plane = plane_mesh()
+    mesh = make_mesh(np.r_[plane.vertices, v1], np.r_[plane.faces, f1 + plane.n_vertices], "plane+ball")
+    light = projector(pattern_params={"angle_deg": 0.0, "offset": -1.0, "aspect": 1.0})  # all of the slide lit
+    p = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [20.0, 0.0, 0.0], [0.0, -20.0, 0.0]])
+    E = irradiance(mesh, p, np.tile([0, 0, 1.0], (4, 1)), light)[0, :, 0]
+    assert np.all(E[:2] == 0) and np.all(E[2:] > 0)  # under the ball: shadowed
+    v, f = sphere(10.0)
+    ball = make_mesh(v, f, "sphere")
+    with pytest.raises(InputError, match="inside the object"):
+        irradiance(ball, ball.vertices, ball.vertex_normals, projector(position=np.array([1.0, 0, 0])))

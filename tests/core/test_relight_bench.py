@@ -36,3 +36,19 @@ def test_synthetic_F_is_the_formula():
     want = np.exp(-d / 5.0) / (2 * np.pi * 25.0)
     np.testing.assert_allclose(F[:, :, 0], want, rtol=1e-6)
     np.testing.assert_allclose(F[:, :, 2], 0.25 * want, rtol=1e-6)
+
+
+def test_bench_full_relight_small_sphere(tmp_path):
+    from disco_core.render.relight_bench import bench_full_relight
+
+    tm = trimesh.creation.icosphere(2, radius=12.0)  # 162 vertices
+    mesh = make_mesh(tm.vertices + [0.0, 0.0, 28.0], tm.faces, "ico")
+    scene = dataclasses.replace(load_scene(default_scene_path()), mesh=mesh)
+    rows = bench_full_relight(scene, sizes=(64,), kernel_size=5, reps=1, figures=tmp_path)
+    by = {r["step"]: r["64x64"] for r in rows}
+    for step in ("light map + shadows (projector)", "local term (kernels x light map, 3 sparse products)",
+                 "global term (F - dF) Phi", "image 128x112 (Gouraud x T_rho + local)",
+                 "total per frame (projector light)"):
+        assert np.isfinite(by[step]) and by[step] > 0, step
+    assert by["local operator non-zeros per channel"] > 5 * by["chart texels"]  # 5x5 boxes: 9 texels inside w
+    assert (tmp_path / "lightmap_64.png").stat().st_size > 1000

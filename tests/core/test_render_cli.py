@@ -138,7 +138,7 @@ def test_bad_files_exit_2_naming_the_file(setup, capsys):
 def test_terms_and_output_name(setup, capsys):
     d, paths, _, _ = setup
     assert run(d, paths["float32"], "--terms", "local") == 2
-    assert "not in this model yet" in capsys.readouterr().err
+    assert "not in this model" in capsys.readouterr().err
     with pytest.raises(InputError, match="OpenEXR"):
         render_bundle(paths["float32"], [d / "spot.toml"], d / "view.toml", d / "relit.png")
 

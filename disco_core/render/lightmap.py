@@ -1,0 +1,216 @@
+"""The light map: irradiance on the texture atlas (paper §3.1 and §8, after Lensch et al. 2003).
+
+"The irradiance for all surface areas is collected in a texture atlas in the form of a diffuse light
+map" (§3.1); rendering "first render[s] an illumination map of the object" (§8). Here:
+
+- ``E (n_lights, S, S, 3)``: irradiance (mW/mm^2) at every CHART texel's surface point with its
+  interpolated normal (``atlas.point``, ``atlas.normal``), shadows included — one call of
+  :func:`~disco_core.render.lights.irradiance_and_cosine` on the chart texels only (gutter texels
+  stand for points of other charts and own no area; empty texels are 0);
+- ``flux (n_lights, n_chart, 3)``: the flux entering through each chart texel,
+  ``Phi_t = E_t * Ft_i(cos_t, eta) * area_t`` (mW; ``atlas.area`` sums to the mesh area);
+- ``vertex_flux (n_lights, N, 3)``: its hat projection onto the mesh vertices,
+  ``Phi_k = sum_t b_k(t) Phi_t`` with ``b(t)`` the texel's barycentrics in its face — the flux the
+  global term F multiplies (CONTRACTS3 §4). The projection matrix ``H (N x n_chart)`` is built once
+  per atlas and cached; it conserves flux (``sum_k Phi_k = sum_t Phi_t``) and, for smooth light,
+  ``Phi_k -> E_k Ft_i A_k`` of the vertex relight (:func:`~disco_core.render.relight.incident_flux`).
+
+Departure: the paper renders the light map on graphics hardware with shadow maps; here every chart
+texel casts one shadow ray (Embree), which is exact per texel but costs most of a frame at 512^2
+(~170k texels on the cow; see ``disco bench relight``).
+"""
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..dtypes import IMAGE_DTYPE, finite_or_zero
+from ..errors import InputError
+from .lights import irradiance_and_cosine, light_names
+from .relight import transmittance
+
+_CACHES: dict[int, tuple] = {}
+
+
+def object_cache(obj) -> dict:
+    """A dict that lives as long as ``obj`` (an atlas, a model): derived arrays are built once."""
+    key = id(obj)
+    ent = _CACHES.get(key)
+    if ent is None or ent[0]() is not obj:
+        ent = (weakref.ref(obj), {})
+        _CACHES[key] = ent
+        weakref.finalize(obj, _CACHES.pop, key, None)
+    return ent[1]
+
+
+def check_atlas(model) -> "object":
+    """``model.atlas`` after checking it matches ``model.mesh``; raises InputError when missing or bad."""
+    atlas = getattr(model, "atlas", None)
+    if atlas is None:
+        raise InputError("the model has no texture atlas (a v1, global-only bundle)",
+                         fix="re-run `disco process` with an atlas, or render --terms global")
+    S = int(atlas.size)
+    if atlas.face.shape != (S, S) or atlas.point.shape != (S, S, 3) or atlas.link.shape != (S, S):
+        raise InputError(f"atlas arrays do not match its size {S}", fix="rebuild the atlas")
+    if atlas.face.size and int(atlas.face.max(initial=-1)) >= model.mesh.n_faces:
+        raise InputError(f"atlas refers to face {int(atlas.face.max())} of a mesh with {model.mesh.n_faces} faces",
+                         fix="the atlas belongs to another mesh: rebuild it")
+    return atlas
+
+
+def chart_texels(atlas) -> np.ndarray:
+    """``(n_chart,) int64`` flat indices ``i * S + j`` of the chart texels, ascending (cached)."""
+    c = object_cache(atlas)
+    if "chart_ids" not in c:
+        ids = np.flatnonzero(np.asarray(atlas.chart_texel, bool).ravel() & (np.asarray(atlas.face).ravel() >= 0))
+        c["chart_ids"] = ids.astype(np.int64)
+    return c["chart_ids"]
+
+
+def chart_position(atlas) -> np.ndarray:
+    """``(S*S,) int64``: row of each texel in the chart-texel arrays (-1 for gutter/empty), cached."""
+    c = object_cache(atlas)
+    if "chart_pos" not in c:
+        ids = chart_texels(atlas)
+        pos = np.full(int(atlas.size) ** 2, -1, np.int64)
+        pos[ids] = np.arange(len(ids))
+        c["chart_pos"] = pos
+    return c["chart_pos"]
+
+
+def texel_geometry(atlas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(points (n_chart, 3) float64 mm, normals (n_chart, 3) float64 unit, area (n_chart,) float64 mm^2)``."""
+    c = object_cache(atlas)
+    if "geometry" not in c:
+        ids = chart_texels(atlas)
+        p = np.ascontiguousarray(np.asarray(atlas.point, np.float64).reshape(-1, 3)[ids])
+        n = np.asarray(atlas.normal, np.float64).reshape(-1, 3)[ids]
+        n = np.ascontiguousarray(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12))
+        a = np.maximum(np.asarray(atlas.area, np.float64).ravel()[ids], 0.0)
+        c["geometry"] = (p, n, a)
+    return c["geometry"]
+
+
+def hat_matrix(mesh, atlas) -> sp.csr_matrix:
+    """``H (N, n_chart) float32`` CSR: ``H[k, t] = b_k(t)``, the texel's barycentric weight of vertex k.
+
+    ``H @ phi`` is the hat projection of texel values onto the vertices; ``H.T @ B`` the Gouraud
+    interpolation of vertex values at the texels (the same barycentrics). Cached per (mesh, atlas).
+    """
+    c = object_cache(atlas)
+    key = ("hat", id(mesh))
+    if key not in c:
+        ids = chart_texels(atlas)
+        face = np.asarray(atlas.face).ravel()[ids].astype(np.int64)
+        b = np.asarray(atlas.bary, np.float64).reshape(-1, 3)[ids]
+        b = np.clip(np.where(np.isfinite(b), b, 0.0), 0.0, None)
+        b = b / np.maximum(b.sum(axis=1, keepdims=True), 1e-12)
+        rows = np.asarray(mesh.faces)[face].ravel()
+        cols = np.repeat(np.arange(len(ids)), 3)
+        H = sp.csr_matrix((b.ravel().astype(np.float32), (rows, cols)), shape=(mesh.n_vertices, len(ids)))
+        H.sum_duplicates()
+        c[key] = H
+    return c[key]
+
+
+def fill_index(atlas) -> tuple[np.ndarray, np.ndarray]:
+    """``(src, dst)`` int64: ``texture.flat[dst] = chart_values[src]`` fills every chart texel and every
+    gutter texel (from its link) of an atlas texture from values on the chart texels (cached)."""
+    c = object_cache(atlas)
+    if "fill" not in c:
+        link = np.asarray(atlas.link).ravel().astype(np.int64)
+        pos = chart_position(atlas)
+        row = np.where(link >= 0, pos[np.maximum(link, 0)], -1)
+        dst = np.flatnonzero(row >= 0)
+        c["fill"] = (row[dst], dst)
+    return c["fill"]
+
+
+@dataclass(frozen=True, eq=False)
+class LightMap:
+    """Irradiance on the atlas for ``n_lights`` lights (see the module docstring).
+
+    ``E (n_lights, S, S, 3) float32`` mW/mm^2 (0 off the charts), ``flux (n_lights, n_chart, 3)
+    float32`` mW per chart texel (order of :func:`chart_texels`), ``vertex_flux (n_lights, N, 3)
+    float64`` mW per vertex hat, ``texels (n_chart,) int64`` flat texel indices, ``names`` of the lights.
+    """
+
+    E: np.ndarray
+    flux: np.ndarray
+    vertex_flux: np.ndarray
+    texels: np.ndarray
+    names: tuple[str, ...]
+
+    @property
+    def n_lights(self) -> int:
+        return int(self.flux.shape[0])
+
+
+def light_map(model, lights, fresnel: bool = True) -> LightMap:
+    """The light map of ``lights`` (a LightSpec or a list) on ``model.atlas``; shadows by ray casting.
+
+    Raises ``InputError`` for a model without an atlas or a bad light (e.g. inside the object).
+    """
+    atlas = check_atlas(model)
+    mesh = model.mesh
+    S = int(atlas.size)
+    ids = chart_texels(atlas)
+    P, Nrm, area = texel_geometry(atlas)
+    E, cos = irradiance_and_cosine(mesh, P, Nrm, lights)  # (nL, n_chart, 3), (nL, n_chart)
+    nL = E.shape[0]
+    ft = transmittance(cos, model.eta, fresnel)
+    flux = finite_or_zero((E * (ft * area[None, :])[..., None]).astype(np.float32))
+    H = hat_matrix(mesh, atlas)
+    X = np.ascontiguousarray(flux.transpose(1, 0, 2).reshape(len(ids), nL * 3))
+    vflux = np.asarray(H @ X, np.float64).reshape(mesh.n_vertices, nL, 3).transpose(1, 0, 2)
+    Emap = np.zeros((nL, S * S, 3), IMAGE_DTYPE)
+    Emap[:, ids] = E
+    return LightMap(finite_or_zero(Emap.reshape(nL, S, S, 3)), flux, finite_or_zero(np.ascontiguousarray(vflux)),
+                    ids, tuple(light_names(lights)))
+
+
+def light_map_figure(path, lm: LightMap, atlas, light: int = 0, title: str | None = None):
+    """Write a PNG of light ``light``'s light map: irradiance (channel mean, sRGB-encoded, normalised
+    to its 99.5th percentile) on the chart texels, gutter texels dimmed, empty texels dark grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..fsutil import atomic_write_bytes
+    from .image import srgb_encode
+
+    if not 0 <= light < lm.n_lights:
+        raise InputError(f"light {light} out of range: the light map has {lm.n_lights}")
+    S = int(atlas.size)
+    e = lm.E[light].astype(np.float64).mean(axis=-1)
+    chart = np.asarray(atlas.chart_texel, bool)
+    ref = np.percentile(e[chart], 99.5) if chart.any() else 0.0
+    v = srgb_encode(e / ref if ref > 0 else e)
+    link = np.asarray(atlas.link).ravel()
+    gut = np.asarray(atlas.gutter_texel, bool).ravel() & (link >= 0)
+    flat = v.ravel().copy()
+    flat[gut] = 0.5 * flat[link[gut]]
+    rgb = np.repeat(flat.reshape(S, S)[..., None], 3, axis=2)
+    rgb[(np.asarray(atlas.link) < 0)] = (0.15, 0.15, 0.18)
+    fig, ax = plt.subplots(figsize=(6.4, 6.8), dpi=110)
+    ax.imshow(rgb, interpolation="nearest")
+    ax.set_title(title or f"light map: {lm.names[light]} ({S}x{S}, {len(lm.texels)} chart texels)", fontsize=10)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_xlabel("irradiance at chart texels (shadows by ray casting); gutter texels at half brightness",
+                  fontsize=8)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+__all__ = ["LightMap", "light_map", "light_map_figure", "chart_texels", "chart_position", "texel_geometry",
+           "hat_matrix", "check_atlas", "object_cache", "fill_index"]
