@@ -259,3 +259,14 @@ DRIFT_CONTINUITY_REFS = 4
 PROJ_LOSS_MM = 0.5
 #: ... and the fewest hit points it accepts
 PROJ_MIN_HITS = 12
+#: ... from a capture: hits whose surface faces the camera and the projector with at least this cosine
+PROJ_MIN_COS = 0.5
+#: Blender lights (render.blender_lights): a spot or model object whose axes' scales differ by more than this
+#: fraction is scaled non-uniformly (refused: Cycles would stretch a spot's cone into an ellipse)
+BLENDER_UNIFORM_SCALE_TOL = 1e-4
+#: ... a projector made in Blender gets a cone this many times its slide's frustum diagonal (the cone's hard
+#: edge stays clear of the slide's corners)
+BLENDER_PROJECTOR_CONE_MARGIN = 1.01
+#: Cycles comparison (render.cycles_twin): pixels count where every render's alpha is at least this (the
+#: silhouette's partly covered pixels are left out)
+COMPARE_MIN_ALPHA = 0.999

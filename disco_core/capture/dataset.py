@@ -203,37 +203,87 @@ class CaptureDataset:
                     raise FrameError("frame checksum differs from the journal (corrupt)", str(p))
 
 
+def ref_relpath(view: int, color: str, n: int) -> str:
+    """A reference-spot frame (drift monitoring): the ``n``-th revisit of ``color`` in ``view``."""
+    return f"frames/v{view:03d}/ref_{color}_{n:04d}.exr"
+
+
+def fsync_path(path: str | Path) -> None:
+    """Flush a file's data and its folder entry to disk (a committed file survives a power loss)."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+    try:
+        fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass                        # some file systems cannot fsync a folder; the data itself is synced
+    finally:
+        os.close(fd)
+
+
 @dataclass
 class CaptureWriter:
-    """Writes a dataset in acquisition order: manifest, mesh, grid, lit images, frames, journal."""
+    """Writes a dataset in acquisition order: manifest, mesh, grid, lit images, frames, journal.
+
+    ``durable=True`` (the acquisition runner): every file is fsynced before its journal line, and the
+    journal after it — the journal line is the commit record of its file. ``start_seq``: the next frame
+    ``seq`` when appending to an existing journal (resume).
+    """
 
     root: Path
     storage: str = "half"
     compression: str = "rle"
+    durable: bool = False
+    start_seq: int = 0
     _journal: object = field(default=None, repr=False)
     _seq: int = 0
 
     def __post_init__(self):
         self.root = Path(self.root)
         self.root.mkdir(parents=True, exist_ok=True)
+        self._seq = int(self.start_seq)
         self._journal = open(self.root / "journal.jsonl", "a", encoding="utf-8")
 
     def write_static(self, mesh: Mesh, laser_grid: np.ndarray) -> None:
         mesh.trimesh.export(self.root / "mesh.ply")
         atomic_save_npy(self.root / "laser_grid.npy", np.asarray(laser_grid, np.float64))
 
+    def _commit(self, rel: str, entry: dict) -> None:
+        if self.durable:
+            fsync_path(self.root / rel)
+        self._log({**entry, "file": rel, "crc32": frame_crc(self.root / rel)})
+        if self.durable:
+            self.sync()
+
     def write_lit(self, view: int, rgb: np.ndarray) -> str:
         rel = f"lit/v{view:03d}.exr"
         write_rgb(self.root / rel, rgb, "half", "zips")
-        self._log({"event": "lit", "view": view, "file": rel, "crc32": frame_crc(self.root / rel)})
+        self._commit(rel, {"event": "lit", "view": view})
         return rel
 
     def write_frame(self, view: int, color: str, laser: int, image: np.ndarray, t_s: float) -> None:
         rel = frame_relpath(view, color, laser)
         write_frame(self.root / rel, image, self.storage, self.compression)
-        self._log({"seq": self._seq, "view": view, "color": color, "laser": int(laser), "t_s": round(t_s, 4),
-                   "file": rel, "crc32": frame_crc(self.root / rel)})
+        self._commit(rel, {"seq": self._seq, "view": view, "color": color, "laser": int(laser), "t_s": round(t_s, 4)})
         self._seq += 1
+
+    def write_ref(self, view: int, color: str, n: int, laser: int, image: np.ndarray, t_s: float) -> str:
+        """A reference-spot frame: journal ``{"event": "ref", "view", "channel", "n", "laser", "t_s", ...}``."""
+        rel = ref_relpath(view, color, n)
+        write_frame(self.root / rel, image, self.storage, self.compression)
+        self._commit(rel, {"event": "ref", "view": view, "channel": color, "n": int(n), "laser": int(laser),
+                           "t_s": round(t_s, 4)})
+        return rel
+
+    def log_event(self, entry: dict) -> None:
+        """An entry without a file (acquisition sessions, device faults); synced when durable."""
+        self._log(entry)
+        if self.durable:
+            self.sync()
 
     def _log(self, entry: dict) -> None:
         self._journal.write(json.dumps(entry) + "\n")

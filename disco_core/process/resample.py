@@ -87,8 +87,14 @@ Departures from the paper, and why (numbers: ``tests/core/test_resample.py`` and
 - ``use_hidden_spots`` (off by default, better than the paper): when the spot is hidden from the
   camera but the calibrated projector ray hits the mesh, the frame's other pixels are still valid
   samples of R_d(x_s, .) and are used with the projector's hit;
+- **laser drift** (the paper's main colour artefact, §9.1): when the manifest holds a ``drift_correction``
+  (``disco calibrate drift``), each frame's samples are divided by its laser's relative power at the
+  frame's journal time (:class:`disco_core.calibrate.drift.FrameGains`, the one gain hook: ``frame_gain``);
 - ``exclude_radius_mm`` optionally drops samples next to the spot (inside the beam Eq. 1's
   inversion without foreshortening is wrong; the paper keeps them, and so does the default).
+
+The accepted spots (view, colour, laser, hit face / barycentrics / point, cos_i, F_t,i, sub-pixel peak) are
+returned as a table, ``Resampled.spots`` (:data:`SPOT_FIELDS`), for the second pass (:mod:`.local_term`).
 
 Output indexing (the project convention): ``F[r, k, c]`` = R_d from vertex k (light in) to vertex r
 (light out), mm^-2; ``weight``/``observed`` are ``(N, N)`` over the same indices.
@@ -104,6 +110,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 
+from ..calibrate.drift import FrameGains
 from ..capture.dataset import CaptureDataset
 from ..constants import (EPS_DIV, GRAZING_LIMIT_DEG, HIT_TOLERANCE_MM, LIT_MIN_BARY, SPECULAR_RADIUS_MM,
                          SPECULAR_REJECT_DEG, SPOT_RING_PX, SPOT_THRESHOLD, DETECT_SIGMA,
@@ -192,6 +199,39 @@ class Resampled:
     row_confidence: np.ndarray  # (N,) float32 best viewing confidence of vertex r over all views
     stats: dict = field(default_factory=dict)
     censored: np.ndarray | None = None  # (N, N) bool observed, below the noise in all channels (F = 0 there)
+    #: every accepted spot (one row per view, colour and laser position), for the second pass of
+    #: :mod:`.local_term` (§7.1) and :mod:`.detail` (§6.3): the arrays of :data:`SPOT_FIELDS`
+    spots: dict | None = None
+
+
+#: the table of accepted spots (``Resampled.spots``): name -> (dtype, trailing shape)
+SPOT_FIELDS = {
+    "view": (np.int32, ()),  # view index
+    "color": (np.int8, ()),  # colour index (0 r, 1 g, 2 b)
+    "laser": (np.int32, ()),  # laser-grid index
+    "face": (np.int32, ()),  # hit face
+    "bary": (np.float32, (3,)),  # barycentrics of the hit in that face
+    "point": (np.float64, (3,)),  # hit point (mm, world)
+    "cos_i": (np.float32, ()),  # cosine of incidence (the light confidence)
+    "ft_i": (np.float32, ()),  # Fresnel transmittance of the incident beam
+    "peak_uv": (np.float32, (2,)),  # sub-pixel peak in the image (column, row)
+    "peak_value": (np.float32, ()),  # frame value at the integer peak
+    "specular": (bool, ()),  # mirror direction near the camera: a glint may sit at the spot
+    "seen": (bool, ()),  # the spot itself is visible in the frame (False: a hidden spot, use_hidden_spots)
+}
+
+
+def empty_spots() -> dict:
+    """A spot table with no rows."""
+    return {k: np.zeros((0,) + shp, dt) for k, (dt, shp) in SPOT_FIELDS.items()}
+
+
+def concat_spots(parts: list[dict]) -> dict:
+    """One spot table from several (in order)."""
+    if not parts:
+        return empty_spots()
+    return {k: np.concatenate([np.asarray(p[k], dt).reshape((-1,) + shp) for p in parts])
+            for k, (dt, shp) in SPOT_FIELDS.items()}
 
 
 class _Stats:
@@ -208,6 +248,7 @@ class _Stats:
         self.err_max = 0.0
         self.noise: list[float] = []
         self.sigma: list[float] = []
+        self.spots: list[dict] = []  # accepted spots, one table per batch (Resampled.spots)
         self.t = dict(precompute_s=0.0, decode_s=0.0, process_s=0.0, finish_s=0.0)
 
     def add_errors(self, e: np.ndarray) -> None:
@@ -273,6 +314,7 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     if not np.all(power > 0):
         raise InputError(f"laser powers {power.tolist()} mW", str(ds.root / "manifest.json"), "must be positive")
     wb = np.asarray(man.white_balance, float)
+    drift_gain = FrameGains.from_dataset(ds)  # laser drift correction (1 / relative power per frame); None: constant
     sat = options.saturation_value if options.saturation_value is not None else _manifest_saturation(ds)
     st = _Stats()
     glob = GlobalAccumulator(N, workdir)
@@ -318,6 +360,7 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
                     st.sigma.append(sigma)
                     acc.noise_row[ci] = sigma * ctx["noise_row"]
                 _process_batch(ds, mesh, options, st, lasers, frames,
+                               frame_gain=None if drift_gain is None else drift_gain(view.index, ci, lasers),
                                **{k: v for k, v in ctx.items() if k not in ("sigma", "noise_row")})
                 st.t["process_s"] += time.perf_counter() - t2
                 done += len(lasers)
@@ -340,13 +383,15 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     if censored is not None:
         stats["censored_fraction"] = float(censored.sum() / max(int(observed.sum()), 1))  # of the observed
     return Resampled(F=F, weight=weight, observed=observed, lit=lit, row_confidence=row_conf, stats=stats,
-                     censored=censored)
+                     censored=censored, spots=concat_spots(st.spots))
 
 
 def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frames, *, pre: ViewPrecompute,
                    ci: int, w4: tuple, gain: np.ndarray, stencil: np.ndarray, power: float, sat,
-                   acc: ViewAccumulator, lit: np.ndarray, view, eta: float, floor: float, window: int) -> None:
-    """Spot, hit, samples and splatting for one batch ``frames (b, H, W)`` of laser positions ``lasers``."""
+                   acc: ViewAccumulator, lit: np.ndarray, view, eta: float, floor: float, window: int,
+                   frame_gain: np.ndarray | None = None) -> None:
+    """Spot, hit, samples and splatting for one batch ``frames (b, H, W)`` of laser positions ``lasers``;
+    ``frame_gain (b,)``: the drift correction of each frame (multiplies its samples), None for none."""
     b = len(lasers)
     st.c["frames_read"] += b
     k = np.searchsorted(pre.lasers, lasers)
@@ -408,6 +453,9 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     a_idx, fa, ba, pa, cos_i, ft_i, spec = (x[ok] for x in (a_idx, fa, ba, pa, cos_i, ft_i, spec))
     st.c["frames_accepted"] += int(a_idx.size)
     a = a_idx.size
+    st.spots.append(dict(view=np.full(a, pre.view), color=np.full(a, ci), laser=lasers[a_idx], face=fa, bary=ba,
+                         point=pa, cos_i=cos_i, ft_i=ft_i, peak_uv=spots.peak_uv[a_idx],
+                         peak_value=spots.peak_value[a_idx], specular=spec, seen=vis[a_idx]))
 
     # samples: bilinear look-up at the usable vertices (one gather for the batch) or their hat projections
     # (one sparse product), Eq. 1 inverted: (a, n) conf_v * R_d * F_t,i * P_c
@@ -457,6 +505,8 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     uniq, inv = np.unique(fv.ravel(), return_inverse=True)
     wj = cos_i[:, None] * ba  # (a, 3) conf_light * b_j
     wn = wj / (np.maximum(ft_i, EPS_DIV) * power)[:, None]  # ... / the spot's F_t,i * P_c
+    if frame_gain is not None:  # ... and / the laser's relative power when the frame was taken (drift)
+        wn *= frame_gain[a_idx][:, None]
     inv = inv.ravel()
     Wn = sp.csr_matrix((wn.ravel().astype(np.float32), (inv, np.repeat(np.arange(a), 3))), shape=(uniq.size, a))
     pos = acc.positions(uniq)

@@ -24,7 +24,9 @@ nothing and consumes no random numbers.
   ``floor`` up to ``2^10 floor``, relative steps of ``2^-10`` above (the "denormal" range is the longest
   exposure). Negative readings clip to 0.
 - ``laser_drift``: :func:`drift_factor` — ``P(t) = P (1 + a sin(2π t / T + φ_c))`` with a different,
-  seeded phase per laser.
+  seeded phase per laser; and, to monitor it (issue #4), revisits of a lab-fixed grey reference tile
+  (:class:`ReferenceTile`, :func:`reference_radiance`) every ``[rig.drift] reference_every`` laser frames
+  (``disco_core.calibrate.drift`` estimates and corrects the drift from them).
 - ``interreflection``: :class:`Interreflection` — one bounce, see its docstring for the approximation.
 """
 from __future__ import annotations
@@ -265,3 +267,129 @@ class Interreflection:
         n = len(self.points)
         return rd_weighted_sum(field, self.points[:, None, :], np.ones((n, 1)), self.params, points, params,
                                channels=channels)
+
+
+# ------------------------------------------------------------------------------------------------
+# Drift monitoring (issue #4, disco_core.calibrate.drift): a lab-fixed grey reference tile that the laser
+# revisits during the scan. Only simulated with ``laser_drift``; it adds frames, never changes the others.
+
+@dataclass
+class ReferenceTile:
+    """A small flat Lambertian tile fixed in the lab (it does not turn with the turntable): the laser's
+    reference spot. ``position``/``normal`` in the lab frame (mm), ``radius_mm``, spectrally flat
+    ``albedo``, and ``deflection (2,)`` radians of the galvo that aims the beam at its centre."""
+
+    position: np.ndarray
+    normal: np.ndarray
+    radius_mm: float
+    albedo: float
+    deflection: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"position": self.position.tolist(), "normal": self.normal.tolist(), "radius_mm": self.radius_mm,
+                "albedo": self.albedo, "deflection": self.deflection.tolist()}
+
+
+def reference_slots(k: int, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Order of one colour's captures with reference revisits every ``every`` laser frames: a reference
+    opens the colour, follows every ``every`` laser frames, and closes it (the order of
+    ``disco_core.rig.plan.ScanPlan.items``). Returns ``(slot of laser frame j (k,), slot of reference n
+    (m,))`` as int64 positions in the colour's sequence of ``k + m`` captures."""
+    j = np.arange(int(k))
+    n_open = -(-int(k) // int(every)) if k else 0
+    lasers = j + j // every + 1
+    refs = np.append(np.arange(n_open) * (every + 1), int(k) + n_open)
+    return lasers.astype(np.int64), refs.astype(np.int64)
+
+
+def place_reference_tile(mesh: Mesh, poses, proj_lab, beam_radius_mm: float, full_scale: float,
+                         power_mw: float, spec: dict | None = None) -> ReferenceTile:
+    """The reference tile: from ``spec`` (the scene's ``[rig.reference]``: ``position``, optional
+    ``normal``, ``radius_mm``, ``albedo``) or placed automatically on a ring around the turntable axis at
+    the height of the object's base, where every camera of ``poses`` (``rig.view_poses``) sees it inside
+    its frame and neither the cameras nor the projector are blocked by the object at any turntable angle.
+    The albedo makes the spot's peak radiance about 30 % of the camera's ``full_scale`` (a grey card of the
+    right shade) unless given. Raises ``InputError`` when no such place exists."""
+    from ..errors import InputError
+    from ..geometry.frames import rot_z
+
+    spec = dict(spec or {})
+    v = mesh.vertices
+    r_obj = float(np.linalg.norm(v[:, :2], axis=1).max())
+    views = [(np.radians(a), cam) for _, _, a, cam, _ in poses]
+    if "position" in spec:
+        cand = np.asarray(spec["position"], float).reshape(1, 3)
+    else:
+        ang = np.radians(np.arange(0.0, 360.0, 7.5))
+        rr = np.array([1.25, 1.5, 1.8]) * r_obj + 3.0
+        zz = v[:, 2].min() + np.array([0.0, 0.15, 0.3]) * float(np.ptp(v[:, 2]))
+        A, Rr, Z = np.meshgrid(ang, rr, zz, indexing="ij")
+        cand = np.column_stack([Rr.ravel() * np.cos(A.ravel()), Rr.ravel() * np.sin(A.ravel()), Z.ravel()])
+    cam_centres = np.array([rot_z(a) @ cam.center for a, cam in views])  # lab frame
+    toward = cam_centres.mean(0)[None, :] + proj_lab.position[None, :] - 2.0 * cand
+    normals = toward / np.linalg.norm(toward, axis=1, keepdims=True)
+    if "normal" in spec:
+        nn = np.asarray(spec["normal"], float)
+        normals = np.broadcast_to(nn / np.linalg.norm(nn), cand.shape).copy()
+    ok = np.ones(len(cand), bool)
+    score = np.full(len(cand), np.inf)
+    for a, cam in views:
+        Rinv = rot_z(-a)
+        pw = cand @ Rinv.T  # world frame of this view
+        uv, z = cam.project(pw)
+        m = 4.0
+        ok &= (z > 0) & (uv[:, 0] > m) & (uv[:, 0] < cam.width - 1 - m) & (uv[:, 1] > m) & (uv[:, 1] < cam.height - 1 - m)
+        for src in (cam.center, Rinv @ proj_lab.position):
+            d = pw - src
+            dist = np.linalg.norm(d, axis=1)
+            hit, _, hp, _ = first_hits(mesh, np.broadcast_to(src, d.shape), d / dist[:, None])
+            ok &= ~(hit & (np.linalg.norm(hp - src, axis=1) < dist - 1.0))
+        to_cam = cam.center - pw
+        cos = np.einsum("ij,ij->i", to_cam / np.linalg.norm(to_cam, axis=1, keepdims=True), normals @ Rinv.T)
+        score = np.minimum(score, cos)
+    ok &= score > 0.2
+    if not ok.any():
+        raise InputError("no place for the drift reference tile that every camera sees at every turntable angle",
+                         "scene [rig.reference]", "give [rig.reference] position = [x, y, z] (lab frame, mm)")
+    i = int(np.flatnonzero(ok)[np.argmax(score[ok])])
+    p, n = cand[i], normals[i]
+    defl = proj_lab.deflections_towards(p[None])[0]
+    cos_i = float(np.clip(np.dot(n, (proj_lab.position - p) / np.linalg.norm(proj_lab.position - p)), 0.05, 1.0))
+    peak = 2.0 * power_mw * cos_i / (np.pi * max(float(beam_radius_mm), 0.5) ** 2) / np.pi  # radiance per unit albedo at the peak
+    albedo = float(spec.get("albedo", min(0.95, 0.3 * full_scale / max(peak, 1e-12))))
+    return ReferenceTile(p, n, float(spec.get("radius_mm", 6.0)), albedo, defl)
+
+
+def reference_radiance(tile: ReferenceTile, mesh: Mesh, camera: Camera, proj_world, turntable_rad: float,
+                       beam_radius_mm: float) -> np.ndarray:
+    """``(H*W,) float64`` radiance per mW of laser power of the camera's view of the reference spot (one
+    ray per pixel centre, like the laser frames): Lambertian ``albedo / pi * E``, ``E`` the Gaussian beam's
+    irradiance (1/e² radius ``beam_radius_mm``, foreshortened) on the tile; the object occludes."""
+    from ..geometry.frames import rot_z
+
+    Rinv = rot_z(-turntable_rad)
+    p, n = Rinv @ tile.position, Rinv @ tile.normal
+    o, d = camera.all_pixel_rays()
+    den = d @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = ((p - o) @ n) / den
+    on = np.isfinite(lam) & (lam > 0) & (den < 0)
+    x = o + d * np.where(on, lam, 0.0)[:, None]
+    on &= np.linalg.norm(x - p, axis=1) <= tile.radius_mm
+    idx = np.flatnonzero(on)
+    L = np.zeros(len(d))
+    if idx.size == 0:
+        return L
+    hit, _, hp, _ = first_hits(mesh, o[idx], d[idx])
+    vis = ~(hit & (np.linalg.norm(hp - o[idx], axis=1) < lam[idx] - 0.05))
+    idx = idx[vis]
+    beam_radius_mm = max(float(beam_radius_mm), 0.5)  # the physical beam, also when beam_footprint is off
+    src = proj_world.position
+    axis = p - src
+    axis /= np.linalg.norm(axis)
+    rel = x[idx] - src
+    r_perp2 = np.einsum("ij,ij->i", rel, rel) - (rel @ axis) ** 2
+    cos_i = max(float(-(axis @ n)), 0.0)
+    E = 2.0 / (np.pi * beam_radius_mm ** 2) * np.exp(-2.0 * np.maximum(r_perp2, 0.0) / beam_radius_mm ** 2) * cos_i
+    L[idx] = tile.albedo / np.pi * E
+    return L

@@ -31,6 +31,10 @@ _TILE = 1 << 16
 LIT_LIGHT_OFFSET = 0.35
 #: the brightest lit-image pixel is about this fraction of full scale
 LIT_EXPOSURE = 0.4
+#: shading floor of the lit image (fraction of a frontal spot light): the object's own glow and the room's
+#: fill light, so that no visible object pixel is black (a shadowed or grazing part of a translucent
+#: object still shows; the silhouette registration needs every object pixel, issue #4)
+LIT_AMBIENT = 0.03
 
 
 def _crack_factor(field: MaterialField, xi: np.ndarray, xo: np.ndarray) -> np.ndarray | None:
@@ -133,7 +137,8 @@ def render_lit(mesh: Mesh, field: MaterialField, camera: Camera, hit: np.ndarray
     ``hit (H*W,) bool`` pixels that see the object, ``points, normals (n_hit, 3)`` their surface points
     and unit normals in world mm. Two point lights sit beside the camera (``LIT_LIGHT_OFFSET`` of its
     distance to the object to the left and right); shading is Lambertian with the albedo
-    ``R_total(x) tau(x)^2`` of the ground-truth material, shadows are cast.
+    ``R_total(x) tau(x)^2`` of the ground-truth material, shadows are cast, and never darker than
+    ``LIT_AMBIENT`` (glow and fill light).
     """
     img = np.zeros((camera.height * camera.width, 3), np.float32)
     if len(points) == 0:
@@ -153,6 +158,7 @@ def render_lit(mesh: Mesh, field: MaterialField, camera: Camera, hit: np.ndarray
         vis = np.zeros(len(points), bool)
         vis[lit] = unoccluded_towards(mesh, points[lit] + normals[lit] * RAY_OFFSET_MM, normals[lit], light)
         shade += np.where(vis, np.maximum(cos, 0.0), 0.0) * dist**2 / np.maximum(d2, 1e-12)
+    shade = np.maximum(shade, 2.0 * LIT_AMBIENT)  # the glow / fill-light floor
     val = LIT_EXPOSURE * value_at_full_scale * 0.5 * shade[:, None] * albedo / max(float(albedo.max()), 1e-12)
     img[hit] = val.astype(np.float32)
     return img.reshape(camera.height, camera.width, 3)

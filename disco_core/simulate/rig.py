@@ -23,6 +23,11 @@ Departures from the real rig, and why:
   lobe use the interpolated vertex normal at each hit (``geometry.mesh.interpolated_normals``), as the
   ground truth of :mod:`~disco_core.simulate.truth_render` and processing do.
 - The truth (hit points, faces, drift curves) goes to a sibling folder that processing never opens.
+- With ``laser_drift`` the scan also revisits a lab-fixed grey reference tile (placed automatically or by
+  ``[rig.reference]``) every ``[rig.drift] reference_every`` laser frames per colour, in the order of
+  ``disco_core.rig.plan`` (a reference opens each colour, follows every N frames, and closes it); these
+  reference frames take frame slots (later laser frames are later) and draw their noise from their own
+  stream, so the laser frames' noise is unchanged (issue #4; ``disco_core.calibrate.drift``).
 """
 from __future__ import annotations
 
@@ -164,25 +169,29 @@ def _pixels(scene: Scene, cam: Camera) -> _Pixels:
 
 # ------------------------------------------------------------------------------------------- schedule
 
-def _schedule(poses, n_lasers: list[int]) -> tuple[list[np.ndarray], float]:
-    """Timestamps: ``((3, k) laser frame times per view, end time)`` in seconds; the lit image of a
-    view takes one frame time before its first colour."""
+def _schedule(poses, n_lasers: list[int], every: int = 0) -> tuple[list[np.ndarray], float, list[np.ndarray]]:
+    """Timestamps: ``((3, k) laser frame times per view, end time, (3, m) reference frame times per view)``
+    in seconds; the lit image of a view takes one frame time before its first colour. ``every > 0``:
+    drift reference revisits (:func:`.effects.reference_slots`) take frame slots within each colour."""
     dt = 1.0 / ACQUISITION_FPS
     t = 0.0
-    frame_t = []
+    frame_t, ref_t = [], []
     prev_cam = None
     for (ci, _, _, _, _), k in zip(poses, n_lasers):
         if prev_cam is not None:
             t += SIM_CAMERA_MOVE_S if ci != prev_cam else SIM_TURNTABLE_MOVE_S
         prev_cam = ci
         t += dt
-        ft = np.empty((3, k))
+        slots, rslots = fx.reference_slots(k, every) if every > 0 and k > 0 else (np.arange(k), np.zeros(0, np.int64))
+        ft, rt = np.empty((3, k)), np.empty((3, len(rslots)))
         for c in range(3):
             t += SIM_LASER_WARMUP_S
-            ft[c] = t + dt * np.arange(k)
-            t += dt * k
+            ft[c] = t + dt * slots
+            rt[c] = t + dt * rslots
+            t += dt * (k + len(rslots))
         frame_t.append(ft)
-    return frame_t, t
+        ref_t.append(rt)
+    return frame_t, t, ref_t
 
 
 # ------------------------------------------------------------------------------------------- driver
@@ -239,17 +248,18 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
             h.ir_flux = ir.entering_flux(scene.material, h.sub_points, h.sub_entry, h.params)
         clock.lap("effects")
     n_lasers = [len(hits[ai].lasers) for _, ai, _, _, _ in poses]
-    frame_t, t_end = _schedule(poses, n_lasers)
     drift = [fx.DriftCurve(c, scene.drift_amplitude, scene.drift_period_s, float(ph))
              for c, ph in zip(CHANNELS, fx.drift_phases(scene.seed))] if scene.has("laser_drift") else None
+    tile, every = _reference_tile(scene, poses) if drift is not None else (None, 0)  # drift monitoring (issue #4)
+    frame_t, t_end, ref_t = _schedule(poses, n_lasers, every)
 
     writer = CaptureWriter(out, scene.frame_storage, scene.frame_compression)
     truth_out.mkdir(parents=True, exist_ok=True)
     views = [View(i, ci, deg, cam, proj, hits[ai].lasers, f"lit/v{i:03d}.exr")
              for i, (ci, ai, deg, cam, proj) in enumerate(poses)]
     writer.write_static(scene.mesh, grid)
-    writer.write_manifest(_manifest(scene, views))
-    _write_truth_static(scene, truth_out, drift, t_end)
+    writer.write_manifest(_manifest(scene, views, tile, every))
+    _write_truth_static(scene, truth_out, drift, t_end, tile)
     clock.lap("write")
 
     rng = np.random.default_rng(scene.seed)
@@ -270,10 +280,16 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
             power = np.outer(scene.laser_power_mw, np.ones(len(h.lasers)))
             if drift is not None:
                 power *= np.stack([d(t) for d, t in zip(drift, frame_t[vi])])
+            refs = _ReferenceFrames(scene, tile, every, cam, poses[vi], ref_t[vi], drift,
+                                    len(h.lasers)) if tile is not None else None
             for c, b0, frames, nd in _view_frames(scene, cam, h, pix, ir, power, rng, clock):
                 draws += nd
                 for j, f in enumerate(frames):
+                    if refs is not None:
+                        refs.write_due(writer, vi, c, b0 + j)
                     writer.write_frame(vi, CHANNELS[c], int(h.lasers[b0 + j]), f, float(frame_t[vi][c][b0 + j]))
+                if refs is not None and b0 + len(frames) == len(h.lasers):
+                    refs.write_due(writer, vi, c, len(h.lasers))
                 done += len(frames)
                 clock.lap("write")
                 if progress is not None:
@@ -341,8 +357,8 @@ def _view_frames(scene: Scene, cam: Camera, h: _LaserHits, pix: _Pixels, ir, pow
             yield c, b0, frames, nd
 
 
-def _manifest(scene: Scene, views: list[View]) -> dict:
-    return {
+def _manifest(scene: Scene, views: list[View], tile=None, every: int = 0) -> dict:
+    m = {
         "units": "mm", "mesh": "mesh.ply", "laser_grid": "laser_grid.npy",
         "lasers": [{"name": c, "wavelength_nm": float(w), "power_mw": float(p)}
                    for c, w, p in zip(CHANNELS, scene.laser_wavelength_nm, scene.laser_power_mw)],
@@ -353,9 +369,14 @@ def _manifest(scene: Scene, views: list[View]) -> dict:
         "frame_pattern": FRAME_PATTERN, "turntable_axis": [0.0, 0.0, 1.0], "effects": list(scene.effects),
         "provenance": {"scene": scene.name, "simulator": "disco_core.simulate.rig", "disco_version": __version__},
     }
+    if tile is not None:  # drift monitoring frames (docs/formats.md, "Reference frames")
+        m["reference"] = {"every": int(every), "target": "tile", "pattern": REF_PATTERN,
+                          "deflection": [float(x) for x in tile.deflection],
+                          "journal": 'entries {"event": "ref", "view", "channel", "n", "laser": -1, "t_s", "file", "crc32"}'}
+    return m
 
 
-def _write_truth_static(scene: Scene, truth: Path, drift, t_end: float) -> None:
+def _write_truth_static(scene: Scene, truth: Path, drift, t_end: float, tile=None) -> None:
     if scene.path.is_file():
         shutil.copyfile(scene.path, truth / scene.path.name)
     m = scene.camera_model
@@ -374,4 +395,53 @@ def _write_truth_static(scene: Scene, truth: Path, drift, t_end: float) -> None:
                          "t_s": np.round(ts, 4).tolist(),
                          "lasers": [{"name": d.name, "amplitude": d.amplitude, "period_s": d.period_s,
                                      "phase": d.phase, "factor": np.round(d(ts), 8).tolist()} for d in drift]}
+    if tile is not None:
+        info["reference_tile"] = tile.to_dict()
     atomic_write_json(truth / "truth.json", info)
+
+
+# ------------------------------------------------------------------------------------------- drift reference
+
+REF_PATTERN = "frames/v{view:03d}/ref_{color}_{n:04d}.exr"
+#: reference revisits every this many laser frames when the scene does not say ([rig.drift] reference_every)
+_REFERENCE_EVERY = 40
+
+
+def _reference_tile(scene: Scene, poses) -> tuple[fx.ReferenceTile, int]:
+    """The drift reference tile and the revisit interval of a ``laser_drift`` scene ([rig.reference],
+    [rig.drift] reference_every; read from the raw TOML, both optional)."""
+    rig = scene.raw.get("rig", {}) if isinstance(scene.raw, dict) else {}
+    spec = rig.get("reference") if isinstance(rig.get("reference"), dict) else None
+    every = rig.get("drift", {}).get("reference_every", _REFERENCE_EVERY) if isinstance(rig.get("drift"), dict) \
+        else _REFERENCE_EVERY
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise InputError(f"rig.drift.reference_every = {every!r}", str(scene.path), "give a whole number of frames >= 1")
+    tile = fx.place_reference_tile(scene.mesh, poses, lab_projector(scene), scene.beam_radius_mm,
+                                   scene.camera_model.full_scale, float(np.max(scene.laser_power_mw)), spec)
+    return tile, int(every)
+
+
+class _ReferenceFrames:
+    """Writes one view's reference frames in acquisition order (before laser frame ``j`` when due)."""
+
+    def __init__(self, scene: Scene, tile, every: int, cam: Camera, pose, times: np.ndarray, drift, k: int):
+        self.scene, self.every, self.times, self.drift, self.k = scene, every, times, drift, int(k)
+        self.base = fx.reference_radiance(tile, scene.mesh, cam, pose[4], np.radians(pose[2]), scene.beam_radius_mm)
+        self.shape = (cam.height, cam.width)
+        self.rng = np.random.default_rng([int(scene.seed) & 0xFFFFFFFF, 0x2EF, int(pose[0]), int(pose[1])])
+        self.next = [0, 0, 0]
+
+    def write_due(self, writer, view: int, c: int, j: int) -> None:
+        """Write the colour's references due before laser frame ``j`` (``j = k``: the closing one)."""
+        m = self.times.shape[1]
+        n = self.next[c]
+        while n < m and ((n < m - 1 and n * self.every <= j) or (n == m - 1 and j >= self.k)):
+            t = float(self.times[c, n])
+            L = self.base * self.scene.laser_power_mw[c] * float(self.drift[c](np.array([t]))[0])
+            L, _ = fx.apply_camera(L[None, :].copy(), self.scene.camera_model, self.scene.effects, self.rng)
+            img = (L * self.scene.camera_model.value_per_radiance).astype(np.float32).reshape(self.shape)
+            if self.scene.frame_storage == "half":
+                np.minimum(img, np.float32(65504.0), out=img)
+            writer.write_ref(view, CHANNELS[c], n, -1, img, t)
+            n += 1
+        self.next[c] = n

@@ -1,0 +1,159 @@
+"""``disco plan`` and ``disco acquire``: the scan plan and the acquisition runner on the command line
+(paper §4, Figure 3; the library is :mod:`.plan` and :mod:`.acquire`).
+
+    disco plan scene.toml --out plan.toml [--reference-every N]       # prints frames, time, disk
+    disco acquire plan.toml --rig rig.toml --out capture/ [--resume]
+    disco acquire plan.toml --simulate --out capture/ [--fault-p 0.01]  # dry run on the device simulators
+
+Progress is a tqdm bar with frames per second and the ETA (warm-ups and moves included); faults are
+printed as they happen; Ctrl-C stops safely (lasers off) and says how to resume.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+
+def _fmt_s(s: float) -> str:
+    s = max(0.0, float(s))
+    h, r = divmod(int(round(s)), 3600)
+    m, sec = divmod(r, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
+def _cmd_plan(a) -> int:
+    from ..simulate.scene import load_scene
+    from .plan import Pacing, plan_from_scene
+
+    pacing = Pacing(fps=a.fps) if a.fps else None
+    plan = plan_from_scene(load_scene(a.scene), reference_every=a.reference_every, pacing=pacing)
+    plan.write(a.out)
+    est = plan.estimate()
+    print(json.dumps({"plan": str(a.out), **est, "duration": _fmt_s(est["duration_s"])}, indent=2))
+    return 0
+
+
+class _Bar:
+    """tqdm progress with frames/s and ETA; fault messages printed above the bar."""
+
+    def __init__(self, quiet: bool):
+        self.quiet, self.bar = quiet, None
+
+    def __call__(self, p) -> None:
+        if self.quiet:
+            return
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=p.total, initial=p.done - 1, desc="acquire", unit="capture", file=sys.stderr,
+                            dynamic_ncols=True)
+        self.bar.set_postfix_str(f"{p.fps:.1f} frames/s, ETA {_fmt_s(p.eta_s)}, faults {p.faults}", refresh=False)
+        self.bar.update(p.done - self.bar.n)
+
+    def message(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.write(text, file=sys.stderr)
+        else:
+            print(text, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _prompt(enabled: bool, bar: _Bar):
+    def ask(msg: str) -> None:
+        if enabled and sys.stdin is not None and sys.stdin.isatty():
+            input(f"{msg} [Enter] ")
+        else:
+            bar.message(f"operator: {msg} (not waiting: no terminal or --no-prompt)")
+    return ask
+
+
+def _cmd_acquire(a) -> int:
+    from .acquire import AcquireOptions, AcquirePolicy, acquire
+    from .cameras import attach_simulators, detach_simulators, open_camera
+    from .devices import load_rig, open_rig
+    from .plan import load_plan
+
+    plan = load_plan(a.plan)
+    sims = None
+    tmp = None
+    if a.simulate:
+        from .simulators import FaultPlan, SimulatedRig
+
+        tmp = tempfile.TemporaryDirectory(prefix="disco-sim-")
+        fp = (lambda s: FaultPlan(p=a.fault_p, seed=s)) if a.fault_p else (lambda s: None)
+        sims = SimulatedRig(Path(tmp.name), "pty", turntable_plan=fp(a.seed), projector_plan=fp(a.seed + 1),
+                            seed=a.seed, time_scale=a.sim_time_scale).start()
+        attach_simulators(sims)
+        cfg = sims.config()
+        cfg.extra["camera"] = {"driver": "virtual"}
+        if a.rig:
+            cfg.extra.update({k: v for k, v in load_rig(a.rig).extra.items() if k == "acquisition"})
+    elif a.rig:
+        cfg = load_rig(a.rig)
+    else:
+        from ..errors import InputError
+
+        raise InputError("no rig given", "disco acquire", "pass --rig rig.toml (or --simulate for a dry run)")
+    bar = _Bar(a.quiet)
+    try:
+        camera = open_camera(cfg.extra.get("camera"), cfg, plan)
+        virtual = getattr(camera, "simulated", False)
+        scale = a.time_scale if a.time_scale is not None else (a.sim_time_scale if a.simulate else 1.0)
+        opts = AcquireOptions(resume=a.resume, policy=AcquirePolicy.from_table(cfg.extra.get("acquisition")),
+                              time_scale=scale, clock="plan" if virtual else "wall", verify_all=a.verify_all,
+                              progress=bar, prompt=None if virtual else _prompt(not a.no_prompt, bar),
+                              message=bar.message)
+        try:
+            stats = acquire(plan, open_rig(cfg), camera, a.out, opts)
+        except KeyboardInterrupt:
+            bar.close()
+            print(f"disco acquire: interrupted; lasers off; the journal is consistent. Resume with:\n"
+                  f"  disco acquire {a.plan} {'--simulate' if a.simulate else '--rig ' + str(a.rig)} --out {a.out} "
+                  f"--resume", file=sys.stderr)
+            return 130
+        bar.close()
+        if sims is not None:
+            stats["faults_injected"] = sims.faults_injected()
+        print(json.dumps(stats, indent=2, default=str))
+        return 0
+    finally:
+        bar.close()
+        if sims is not None:
+            detach_simulators(sims)
+            sims.stop()
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def add_parsers(sub) -> None:
+    """Register ``plan`` and ``acquire`` on the ``disco`` sub-parsers."""
+    s = sub.add_parser("plan", help="scene.toml -> scan plan (views, laser grid, pacing); prints frames, time, disk")
+    s.add_argument("scene")
+    s.add_argument("--out", required=True, help="plan TOML to write (its mesh is written beside it)")
+    s.add_argument("--reference-every", type=int, default=0,
+                   help="a reference-spot frame every N laser frames per colour (drift monitoring; 0 = off)")
+    s.add_argument("--fps", type=float, help="laser frames per second (default 15, the paper's)")
+    s.set_defaults(func=_cmd_plan)
+
+    s = sub.add_parser("acquire", help="run a scan plan on the rig -> capture dataset (resumable)")
+    s.add_argument("plan")
+    s.add_argument("--rig", help="rig.toml: devices, [camera], [acquisition] policy")
+    s.add_argument("--out", required=True, help="capture folder (new, or the one to --resume)")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted acquisition of this plan")
+    s.add_argument("--verify-all", action="store_true", help="on resume, check the CRC of every committed file")
+    s.add_argument("--no-prompt", action="store_true", help="never wait for the operator (camera moves, spotlights)")
+    s.add_argument("--time-scale", type=float, help="multiply the plan's waits (pacing, warm-up) by this")
+    s.add_argument("--simulate", action="store_true",
+                   help="dry run: start the device simulators and the virtual camera (the plan's scene)")
+    s.add_argument("--sim-time-scale", type=float, default=0.01, help="--simulate: simulated device time scale")
+    s.add_argument("--fault-p", type=float, default=0.0, help="--simulate: random fault probability per request")
+    s.add_argument("--seed", type=int, default=0, help="--simulate: seed of the simulators and faults")
+    s.set_defaults(func=_cmd_acquire)
+
+
+__all__ = ["add_parsers"]
