@@ -46,6 +46,10 @@ from ..geometry.mesh import Mesh, load_mesh
 from ..optics.dipole import JENSEN_2001, Material
 from .material_field import Crack, MaterialField, Patch, Veins
 
+#: the shipped data package, named relative to this one (inside the Blender extension the top package is
+#: ``bl_ext.<repository>.disco.disco_core``, not ``disco_core``)
+_DATA_PACKAGE = __package__.rsplit(".", 1)[0] + ".data"
+
 SCHEMA_VERSION = 1
 #: every effect the virtual rig knows; a scene lists the ones to simulate
 KNOWN_EFFECTS = ("fresnel", "beam_footprint", "specular", "shot_noise", "read_noise", "dynamic_range",
@@ -334,7 +338,7 @@ def parse_light_table(d: dict, where: str, base_dir: str | Path | None = None) -
 
 def _resolve_mesh_path(p: str, scene_dir: Path, where: str) -> Path:
     if p.startswith("package:"):
-        return Path(str(resources.files("disco_core.data").joinpath(p.split(":", 1)[1])))
+        return Path(str(resources.files(_DATA_PACKAGE).joinpath(p.split(":", 1)[1])))
     q = Path(p)
     return q if q.is_absolute() else (scene_dir / q)
 
@@ -425,4 +429,4 @@ def load_scene(path: str | Path) -> Scene:
 
 def default_scene_path() -> Path:
     """The demo scene shipped in the package (the "spot" cow)."""
-    return Path(str(resources.files("disco_core.data").joinpath("demo_scene.toml")))
+    return Path(str(resources.files(_DATA_PACKAGE).joinpath("demo_scene.toml")))
