@@ -505,13 +505,24 @@ def test_grbl_reset_while_idle_is_noticed_by_the_next_command(grbl):
     assert sim.physical_angle_deg() == pytest.approx(20.0, abs=1e-4)
 
 
+def _settled_x(sim, timeout_s: float = 5.0) -> float:
+    """The simulated galvo's x deflection (deg) once it has stopped moving (no timing assumption)."""
+    deadline = time.monotonic() + timeout_s
+    st = sim.physical_state()
+    while st["moving"] and time.monotonic() < deadline:
+        time.sleep(0.005)
+        st = sim.physical_state()
+    return st["x_deg"]
+
+
 def test_projector_device_side_checksum_rules(galvo):
     """Raw lines to the simulated device: an untagged line without CRC is a person's and is obeyed; a
     tagged line must carry its CRC (ERR 2 without a SEQ otherwise)."""
     from disco_core.rig.projector import decode_reply
     sim, pj = galvo()
     pj.t.write(b"DEFL 1.5 0\n")
-    assert decode_reply(pj.t.read_line(0.5)).kind == "OK" and sim.physical_state()["x_deg"] == 1.5
+    assert decode_reply(pj.t.read_line(0.5)).kind == "OK"
+    assert _settled_x(sim) == 1.5  # the galvo moves for a while after OK: compare where it comes to rest
     pj.t.write(b"DEFL 2.5 0 #7\n")                            # trailer lost on the way
     r = decode_reply(pj.t.read_line(0.5))
-    assert (r.kind, r.code, r.seq) == ("ERR", 2, None) and sim.physical_state()["x_deg"] == 1.5
+    assert (r.kind, r.code, r.seq) == ("ERR", 2, None) and _settled_x(sim) == 1.5
