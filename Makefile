@@ -1,10 +1,14 @@
-# disco — make targets. Everything runs in .venv, created on first use.
+# disco — make targets. Two environments, each created on first use:
+#   .venv      development (numpy 2.x): demo, bench, extension, test-numpy2
+#   .venv-bpy  bpy 5.0.1 from PyPI, which pins numpy 1.26.4 (the numpy Blender 4.2-5.0 ships): make test
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+BPY_VERSION := 5.0.1
+BLENDER_NUMPY := 1.26.4
 
-.PHONY: test test-numpy126 demo bench clean venv
+.PHONY: test test-numpy2 demo bench bench-accuracy bench-calibration extension clean venv soak
 
 venv: $(STAMP)
 
@@ -15,19 +19,27 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-test: $(STAMP)
-	$(PY) -m pytest -q
+# every test, core and Blender (tests/blender: headless bpy; DISCO_REQUIRE_BPY makes a missing bpy an
+# error instead of a skip), on the numpy Blender ships
+VENV_BPY := .venv-bpy
+$(VENV_BPY)/.installed: pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need Python 3.11 (set PYTHON=...)"; exit 1; }
+	test -x $(VENV_BPY)/bin/python || $(PYTHON) -m venv $(VENV_BPY)
+	$(VENV_BPY)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV_BPY)/bin/python -m pip install --quiet "bpy==$(BPY_VERSION)" "numpy==$(BLENDER_NUMPY)" -e ".[test]"
+	touch $(VENV_BPY)/.installed
 
-# the numpy Blender ships (4.2-5.0) and the bpy 5.0.1 wheel pins: every part must work on it too
-VENV126 := .venv-numpy126
-$(VENV126)/.installed: pyproject.toml
-	test -x $(VENV126)/bin/python || $(PYTHON) -m venv $(VENV126)
-	$(VENV126)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV126)/bin/python -m pip install --quiet "numpy==1.26.4" -e ".[test]"
-	touch $(VENV126)/.installed
+test: $(VENV_BPY)/.installed
+	DISCO_REQUIRE_BPY=1 $(VENV_BPY)/bin/python -m pytest -q
 
-test-numpy126: $(VENV126)/.installed
-	$(VENV126)/bin/python -m pytest -q -p no:cacheprovider
+# the core suite on numpy 2.x as well (the CLI and library run on either)
+test-numpy2: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider tests/core
+
+# the Blender extension: dist/disco-<version>-<platform>.zip for linux-x64, windows-x64, macos-arm64
+# (wheels cached in wheels/; see tools/build_extension.py)
+extension: $(STAMP)
+	$(PY) tools/build_extension.py
 
 demo: $(STAMP)
 	$(VENV)/bin/disco demo --out demo_out
@@ -35,5 +47,20 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/disco bench all --out bench_out
 
+# the accuracy-versus-time sweep (10-20 min); add --docs docs to regenerate docs/accuracy-vs-time.md
+bench-accuracy: $(STAMP)
+	$(VENV)/bin/disco bench accuracy --out bench_out/accuracy
+
+# calibration against known answers (~2-4 min): intrinsics, object pose, projector, laser drift; a table
+# with PASS/FAIL per line against the issue's limits (exit 1 on a FAIL)
+bench-calibration: $(STAMP)
+	$(VENV)/bin/disco bench calibration --out bench_out
+
+# the acquisition soak test, long version (~10 min): 200 simulated scans over ptys with random device
+# faults and host crashes, each resumed until complete and compared with a fault-free scan; the last line
+# is "soak: R runs, F faults injected, L frames lost, D frames duplicated, C corrupt"
+soak: $(STAMP)
+	$(PY) -m disco_core.rig.soak --runs 200
+
 clean:
-	rm -rf demo_out bench_out .pytest_cache
+	rm -rf demo_out bench_out .pytest_cache build dist

@@ -1,0 +1,465 @@
+"""Relight and Compare through the installed extension, on a small simulated and processed pebble (the
+smoke run's model: local term, T_rho, ground truth beside the capture).
+
+- the images and attributes the DISCO Translucency node reads equal disco_core's own relight of the
+  same lights;
+- Blender lights <-> disco lights: a round trip through real light objects (including a projector's
+  node tree), and Cycles renders of a white diffuse plane under a Blender spot and a textured spot
+  equal disco's irradiance (the spot's cone and blend, the slide's orientation, the units);
+- a small Cycles render of the relit object has the pixel statistics of disco_core's
+  render_model_image from the same camera; the twin has the fitted parameters; the measured model is
+  closer to the ground truth than the homogeneous twin;
+- errors become reports; the node's menu entry goes with the extension.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import bpy
+from mathutils import Matrix
+
+from disco_core.geometry.blender_frames import TurntableFrame
+from disco_core.geometry.frames import Camera, intrinsics, look_at
+from disco_core.geometry.mesh import make_mesh
+from disco_core.model.bundle import load_bundle
+from disco_core.render.blender_lights import blender_light, light_spec, model_frame, radiance_scale
+from disco_core.render.cycles_twin import twin_from_fit
+from disco_core.render.dipole_fit import fit_dipole
+from disco_core.render.image import render_model_image
+from disco_core.render.lights import irradiance, slide_uv
+from disco_core.render.relight import relight_full
+from disco_core.simulate.scene import LightSpec
+
+ROOT = Path(__file__).resolve().parents[2]
+MODULE = "bl_ext.user_default.disco"
+_spec = importlib.util.spec_from_file_location("blender_smoke", ROOT / "tools" / "blender_smoke.py")
+smoke = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(smoke)
+
+
+@pytest.fixture(scope="module")
+def pebble(tmp_path_factory) -> Path:
+    return smoke.build_pebble(tmp_path_factory.mktemp("pebble"))
+
+
+def slide(h=12, w=16, seed=4):
+    return np.random.default_rng(seed).random((h, w, 3))
+
+
+def lights():
+    proj = LightSpec("proj", "projector", np.array([900.0, 700.0, 500.0]), position=np.array([45.0, -40.0, 30.0]),
+                     target=np.array([0.0, 0.0, 0.0]), up=np.array([0.0, 0.0, 1.0]), fov_deg=28.0, texture="mem")
+    proj._cache["slide"] = slide()
+    return [LightSpec("spot", "spot", np.array([600.0, 500.0, 400.0]), position=np.array([-40.0, -50.0, 35.0]),
+                      target=np.array([0.0, 2.0, 0.0]), cone_deg=18.0, blend=0.25),
+            proj,
+            LightSpec("sun", "directional", np.array([0.02, 0.03, 0.02]), direction=np.array([0.2, 0.5, -0.84]))]
+
+
+def import_model(bundle, moved=True):
+    bpy.context.scene.unit_settings.scale_length = 1.0
+    assert bpy.ops.disco.import_model(directory=str(bundle)) == {"FINISHED"}
+    obj = bpy.context.view_layer.objects.active
+    if moved:  # wherever the artist puts it, lights are taken in its own millimetres
+        obj.matrix_world = Matrix.Translation((0.3, -0.1, 0.05)) @ Matrix.Rotation(0.7, 4, "Z") @ obj.matrix_world
+    return obj
+
+
+def add_lights(disco, obj, specs):
+    frame = model_frame(np.array(obj.matrix_world))
+    return [disco.disco_addon.lights_io.add_light(bpy.context, blender_light(s, frame)) for s in specs], frame
+
+
+def image_pixels(img):
+    w, h = img.size
+    a = np.empty(w * h * 4, np.float32)
+    img.pixels.foreach_get(a)
+    return a.reshape(h, w, 4)
+
+
+def test_the_node_reads_disco_cores_relight_of_the_same_lights(disco, pebble):
+    obj = import_model(pebble)
+    bpy.context.view_layer.objects.active = obj
+    specs = lights()
+    add_lights(disco, obj, specs)
+    assert bpy.ops.disco.relight() == {"FINISHED"}
+    model = load_bundle(pebble)
+    want = relight_full(model, specs).summed()
+    me = obj.data
+    g = np.empty(len(me.vertices) * 4, np.float32)
+    me.color_attributes["disco_global"].data.foreach_get("color", g)
+    g = g.reshape(-1, 4)
+    peak = float(want.global_vertex.max())
+    assert peak > 0 and np.all(g[:, 3] == 1.0)
+    np.testing.assert_allclose(g[:, :3], want.global_vertex[0], rtol=1e-3, atol=1e-5 * peak)
+    loc = image_pixels(bpy.data.images[f"{obj.name}.disco_local"])
+    lpeak = float(want.local_texels.max())
+    assert lpeak > 0
+    np.testing.assert_allclose(loc[..., :3], want.local_texels[0], rtol=1e-3, atol=1e-5 * lpeak)
+    # the material: the node, its images, IOR = eta and the radiance scale of a metre scene
+    mat = me.materials[0]
+    node = next(n for n in mat.node_tree.nodes if n.bl_idname == "DISCO_ShaderNodeTranslucency")
+    assert node.detail_image.name == f"{obj.name}.T_rho" and node.local_image.name == f"{obj.name}.disco_local"
+    assert node.inputs["IOR"].default_value == pytest.approx(model.eta)
+    assert node.inputs["Strength"].default_value == pytest.approx(1000.0)
+    assert node.node_tree.nodes["global"].attribute_name == "disco_global"
+    rec = obj["disco_relight"]
+    assert list(rec["types"]) == ["projector", "spot", "directional"] or sorted(rec["types"]) == \
+        ["directional", "projector", "spot"]
+    print(f"relight in Blender: {rec['seconds_relight']:.3f} s for {len(rec['lights'])} lights")
+
+
+def test_lights_round_trip_through_blender_objects(disco):
+    frame = TurntableFrame(np.array(Matrix.Translation((0.1, 0.2, -0.05)) @ Matrix.Rotation(-0.4, 4, "X")), 1000.0)
+    specs = lights() + [LightSpec("pt", "point", np.array([5.0, 6.0, 7.0]), position=np.array([10.0, 20.0, 90.0]))]
+    for s in specs:
+        obj = disco.disco_addon.lights_io.add_light(bpy.context, blender_light(s, frame))
+        back = light_spec(disco.disco_addon.lights_io.read_light(obj), frame)
+        assert back.type == s.type
+        np.testing.assert_allclose(back.color, s.color, rtol=1e-6)
+        if s.position is not None:
+            np.testing.assert_allclose(back.position, s.position, atol=1e-4)  # matrix_world is float32
+        if s.type in ("spot", "projector"):
+            a = (s.target - s.position) / np.linalg.norm(s.target - s.position)
+            b = (back.target - back.position) / np.linalg.norm(back.target - back.position)
+            np.testing.assert_allclose(b, a, atol=1e-6)
+        if s.type == "spot":
+            assert back.cone_deg == pytest.approx(s.cone_deg, rel=1e-6) and back.blend == pytest.approx(s.blend)
+        if s.type == "projector":
+            assert back.fov_deg == pytest.approx(s.fov_deg, rel=1e-5)
+            np.testing.assert_allclose(back._cache["slide"], s._cache["slide"], atol=1e-7)  # the float image
+            np.testing.assert_allclose(back.up @ np.array([0, 0, 1.0]) > 0, True)
+        if s.type == "directional":
+            np.testing.assert_allclose(back.direction, s.direction / np.linalg.norm(s.direction), atol=1e-6)
+
+
+def _white_plane():
+    me = bpy.data.meshes.new("plane")
+    me.from_pydata([(-0.1, -0.1, 0), (0.1, -0.1, 0), (0.1, 0.1, 0), (-0.1, 0.1, 0)], [], [(0, 1, 2, 3)])
+    obj = bpy.data.objects.new("plane", me)
+    bpy.context.scene.collection.objects.link(obj)
+    mat = bpy.data.materials.new("white")
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    nt.links.new(d.outputs[0], nt.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    me.materials.append(mat)
+    cam = bpy.data.cameras.new("top")
+    cam.type, cam.ortho_scale = "ORTHO", 0.2
+    co = bpy.data.objects.new("top", cam)
+    co.location = (0.0, 0.0, 0.5)
+    bpy.context.scene.collection.objects.link(co)
+    bpy.context.scene.camera = co
+    return obj
+
+
+@pytest.mark.parametrize("kind", ["spot", "projector"])
+def test_cycles_renders_blender_lights_as_disco_lights_them(disco, tmp_path, kind):
+    """A white diffuse plane (radiance = E / pi) under a Blender spot with a soft edge, or a projector
+    with a random slide: Cycles' pixels are disco's irradiance / pi x radiance_scale."""
+    _white_plane()
+    frame = TurntableFrame.identity(1000.0)
+    if kind == "spot":
+        spec = LightSpec("s", "spot", np.full(3, 3000.0), position=np.array([20.0, -10.0, 150.0]),
+                         target=np.array([0.0, 10.0, 0.0]), cone_deg=17.0, blend=0.4)
+    else:
+        spec = LightSpec("p", "projector", np.full(3, 3000.0), position=np.array([30.0, -60.0, 140.0]),
+                         target=np.array([0.0, 0.0, 0.0]), up=np.array([0.0, 1.0, 0.0]), fov_deg=40.0, texture="mem")
+        spec._cache["slide"] = slide(9, 12, 7)
+    disco.disco_addon.lights_io.add_light(bpy.context, blender_light(spec, frame))
+    n = 48
+    layers = disco.disco_addon.cycles_render.render_layers(bpy.context, tmp_path / "plane.exr", n, n, 4, {"plane"})
+    img = layers["Combined"][..., :3].astype(np.float64)
+    g = (np.arange(n) + 0.5) / n * 200.0 - 100.0  # pixel centres on the plane (mm), row 0 at the top
+    X, Y = np.meshgrid(g, -g)
+    pts = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1)
+    plane = make_mesh(np.array([[-100, -100, 0], [100, -100, 0], [100, 100, 0], [-100, 100, 0.0]]),
+                      np.array([[0, 1, 2], [0, 2, 3]]), "plane")
+    E = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)), [spec])[0].reshape(n, n, 3)
+    want = E / np.pi * radiance_scale(1000.0)
+    peak = want.max()
+    lit = want.max(-1) > 0.05 * peak
+    assert lit.sum() > 200 and (~lit).sum() > 100
+    if kind == "projector":  # Cycles' linear look-up with Clip fades to black over the slide's outer half texel,
+        # disco's clamps: compare inside the slide (the test of the orientation is the random slide itself)
+        uv, inside = slide_uv(spec, pts)
+        H, W = spec._cache["slide"].shape[:2]
+        core = inside & (np.abs(uv[:, 0]) < 1 - 2.0 / W) & (np.abs(uv[:, 1]) < (1 - 2.0 / H) * H / W)
+        lit &= core.reshape(n, n)
+        far = ~inside & ((np.abs(uv[:, 0]) > 1 + 2.0 / W) | (np.abs(uv[:, 1]) > (1 + 2.0 / H) * H / W))
+        assert far.sum() > 100 and np.abs(img[far.reshape(n, n)]).max() < 1e-3 * peak
+    np.testing.assert_allclose(np.median(img[lit] / want[lit]), 1.0, atol=0.01)
+    err = np.abs(img - want).max(-1)
+    assert np.percentile(err[lit], 97) < 0.03 * peak, np.percentile(err[lit], [50, 90, 97, 100]) / peak
+    if kind == "spot":
+        assert np.abs(img[want.max(-1) == 0]).max() < 0.02 * peak
+
+
+def test_cycles_twin_and_comparison(disco, pebble, tmp_path):
+    obj = import_model(pebble, moved=False)
+    specs = lights()[:2]
+    add_lights(disco, obj, specs)
+    n = 48
+    R, t = look_at(np.array([-55.0, -70.0, 30.0]), np.zeros(3))
+    cam = Camera(intrinsics(n, n, 30.0), R, t, n, n)
+    b = TurntableFrame.identity(1000.0).camera_to_blender(cam)
+    cd = bpy.data.cameras.new("view")
+    cd.lens, cd.sensor_width, cd.clip_start = b["lens_mm"], 36.0, 0.001
+    co = bpy.data.objects.new("view", cd)
+    bpy.context.scene.collection.objects.link(co)
+    co.matrix_world = Matrix(b["matrix_world"].tolist())
+    sc = bpy.context.scene
+    sc.camera, sc.render.resolution_x, sc.render.resolution_y = co, n, n
+    sc.render.engine, sc.render.filepath = "BLENDER_EEVEE", "//keep"
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.disco.relight() == {"FINISHED"}
+    assert bpy.ops.disco.build_twin() == {"FINISHED"}
+    twin = bpy.data.objects[f"{obj.name} twin"]
+    model = load_bundle(pebble)
+    p = twin_from_fit(fit_dipole(model), 1000.0)
+    assert twin.data == obj.data and twin.material_slots[0].link == "OBJECT"
+    bsdf = next(n for n in twin.material_slots[0].material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    assert bsdf.subsurface_method == "RANDOM_WALK" and bsdf.inputs["Subsurface Weight"].default_value == 1.0
+    np.testing.assert_allclose(bsdf.inputs["Subsurface Radius"].default_value, p.radius_mm, rtol=1e-5)
+    np.testing.assert_allclose(bsdf.inputs["Base Color"].default_value[:3], p.base_color, rtol=1e-5)
+    assert bsdf.inputs["Subsurface Scale"].default_value == pytest.approx(1e-3)
+    assert bsdf.inputs["IOR"].default_value == pytest.approx(model.eta)
+    before = np.array(twin.matrix_world)
+    out = tmp_path / "cmp"
+    assert bpy.ops.disco.compare(directory=str(out), resolution=n, samples=16) == {"FINISHED"}
+    rep = json.loads((out / "compare.json").read_text())
+    for f in ("relit.exr", "relit.png", "twin.exr", "twin.png", "truth.exr", "side_by_side.png"):
+        assert (out / f).is_file(), f
+    m = rep["metrics"]
+    # the Cycles render of the node against disco_core's own image of the same relight, made here
+    relit = relight_full(model, specs).summed()
+    img, mask = render_model_image(model, relit, cam)
+    from disco_core.render.blender_compare import read_layers
+
+    cy = read_layers(out / "relit_layers.exr")["Combined"]
+    both = mask & (cy[..., 3] >= 0.999)
+    assert both.sum() > 300
+    want = img[0][both] * 1000.0
+    assert cy[..., :3][both].mean() / want.mean() == pytest.approx(1.0, abs=0.01)
+    assert np.sqrt(np.mean((cy[..., :3][both] - want) ** 2)) < 0.03 * np.sqrt(np.mean(want**2))
+    assert m["relit_vs_disco"]["rel_rmse"] < 0.03
+    # against the ground truth: the measured model beats the homogeneous twin; the twin is the fitted dipole
+    assert m["relit_vs_truth"]["rel_rmse"] < 0.2 < m["twin_vs_truth"]["rel_rmse"]
+    assert 0.85 < m["twin_vs_dipole"]["mean_ratio"] < 1.15
+    print("compare:", {k: round(v["rel_rmse"], 3) for k, v in m.items()}, rep["info"]["seconds"])
+    # the scene is as it was
+    assert sc.render.engine == "BLENDER_EEVEE" and sc.render.filepath == "//keep"
+    assert not obj.hide_render and not twin.hide_render
+    np.testing.assert_allclose(np.array(twin.matrix_world), before)
+    assert obj["disco_compare"]["relit_vs_twin"]["rel_rmse"] == pytest.approx(m["relit_vs_twin"]["rel_rmse"])
+    # the panels show what was done
+    bpy.context.view_layer.objects.active = obj
+    texts = []
+    for panel in (disco.disco_addon.panels_relight.DISCO_PT_relight, disco.disco_addon.panels_relight.DISCO_PT_compare):
+        layout = _Layout(texts)
+        panel.draw(type("P", (), {"layout": layout})(), bpy.context)
+    joined = "\n".join(texts)
+    assert "1 projector, 1 spot" in joined and "local+global" in joined and "Twin 'pebble twin'" in joined
+    assert "relit vs truth" in joined and {"disco.relight", "disco.build_twin", "disco.compare"} <= set(layout.ops)
+
+
+class _Layout:
+    def __init__(self, texts):
+        self.texts, self.ops, self.enabled = texts, _Layout.ops, True
+
+    ops: list = []
+
+    def column(self, align=False):
+        return self
+
+    row = column
+
+    def separator(self):
+        pass
+
+    def label(self, text="", icon=""):
+        self.texts.append(text)
+
+    def prop(self, *a, **k):
+        pass
+
+    def operator(self, idname, **k):
+        self.ops.append(idname)
+        return type("Op", (), {})()
+
+
+def test_errors_become_reports(disco, pebble):
+    obj = import_model(pebble, moved=False)
+    with pytest.raises(RuntimeError, match="no lights"):
+        bpy.ops.disco.relight()
+    area = bpy.data.objects.new("area", bpy.data.lights.new("area", "AREA"))
+    bpy.context.scene.collection.objects.link(area)
+    bpy.context.view_layer.objects.active = obj
+    with pytest.raises(RuntimeError, match="area light"):
+        bpy.ops.disco.relight()
+    with pytest.raises(RuntimeError, match="Build Cycles twin"):
+        bpy.ops.disco.compare(directory="/nonexistent")
+    obj.disco.bundle_path = "/nonexistent/x.disco"
+    area.hide_render = True
+    spot = bpy.data.objects.new("s", bpy.data.lights.new("s", "SPOT"))
+    bpy.context.scene.collection.objects.link(spot)
+    with pytest.raises(RuntimeError, match="F.npy"):
+        bpy.ops.disco.relight()
+
+
+def test_the_node_is_in_the_add_menu_and_leaves_with_the_extension(disco):
+    menu = bpy.types.NODE_MT_category_shader_shader
+    mine = lambda: [f for f in menu._dyn_ui_initialize() if getattr(f, "__module__", "").startswith(MODULE)]  # noqa
+    assert len(mine()) == 1
+    mat = bpy.data.materials.new("m")
+    node = mat.node_tree.nodes.new("DISCO_ShaderNodeTranslucency")
+    assert [s.name for s in node.outputs] == ["Emission", "Radiance"]
+    assert {s.name for s in node.inputs} == {"Strength", "IOR"}
+    copy = mat.copy()
+    assert translucent_group(copy) is not translucent_group(mat)
+    assert bpy.ops.preferences.addon_disable(module=MODULE) == {"FINISHED"}
+    assert mine() == [] and not hasattr(bpy.types, "DISCO_ShaderNodeTranslucency")
+    assert bpy.ops.preferences.addon_enable(module=MODULE) == {"FINISHED"}
+
+
+def translucent_group(mat):
+    return next(n for n in mat.node_tree.nodes if n.bl_idname == "DISCO_ShaderNodeTranslucency").node_tree
+
+
+def test_add_projector_operator(disco, tmp_path):
+    from disco_core.render.blender_compare import write_png
+
+    px8 = np.round(slide(30, 40) * 255).astype(np.uint8)
+    p = write_png(tmp_path / "s.png", px8)
+    bpy.context.scene.cursor.location = (0.0, -0.2, 0.1)
+    assert bpy.ops.disco.add_projector(filepath=str(p), fov_deg=25.0, power=12.0) == {"FINISHED"}
+    obj = bpy.context.view_layer.objects.active
+    s = light_spec(disco.disco_addon.lights_io.read_light(obj), TurntableFrame.identity(1000.0))
+    assert s.type == "projector" and s.fov_deg == pytest.approx(25.0, rel=1e-5)
+    np.testing.assert_allclose(s.position, [0.0, -200.0, 100.0], atol=1e-4)
+    np.testing.assert_allclose(s.color, 12.0 * 1000.0 / (4 * math.pi), rtol=1e-6)
+    # an 8-bit sRGB PNG is linearised: the slide is the decoded picture, top row first
+    px = px8 / 255.0
+    lin = np.where(px <= 0.04045, px / 12.92, ((px + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(s._cache["slide"], lin, atol=2e-3)
+
+
+class _WM:
+    def __init__(self):
+        self.log = []
+
+    def progress_begin(self, a, b):
+        self.log.append(("begin", a, b))
+
+    def progress_update(self, v):
+        self.log.append(("update", v))
+
+    def progress_end(self):
+        self.log.append(("end",))
+
+    def event_timer_add(self, dt, window=None):
+        return "timer"
+
+    def event_timer_remove(self, t):
+        self.log.append(("timer_removed",))
+
+    def modal_handler_add(self, op):
+        self.log.append(("modal",))
+
+
+class _WS:
+    def __init__(self):
+        self.texts = []
+
+    def status_text_set(self, t):
+        self.texts.append(t)
+
+
+class _Ctx:
+    def __init__(self):
+        self.window_manager, self.workspace, self.window = _WM(), _WS(), object()
+
+
+class _Event:
+    def __init__(self, kind):
+        self.type = kind
+
+
+def test_staged_operator_runs_stages_modally_with_workers_progress_and_cancel(disco):
+    """The UI path of relight/compare (a window-less test cannot click): stages tick by on timer events,
+    thread stages run in a worker while the UI gets PASS_THROUGH, Esc cancels, a DiscoError is a report."""
+    import threading
+    import time
+
+    bg = disco.operators.background
+    DiscoError = disco.disco_core.errors.DiscoError
+
+    class Op(bg.StagedOperator):
+        bl_label = "Test"
+
+        def __init__(self, stages):
+            self._mk, self.reports, self.finished = stages, [], None
+
+        def stages(self, context):
+            return self._mk(), {"n": 0}
+
+        def finish(self, context, state):
+            self.finished = state
+
+        def report(self, kind, msg):
+            self.reports.append((kind, msg))
+
+    main = threading.current_thread()
+    seen = {}
+
+    def work(s):  # a worker stage: not on the main thread, UI events pass meanwhile
+        seen["thread"] = threading.current_thread() is not main
+        time.sleep(0.3)
+        s["n"] += 1
+
+    def write(s):
+        seen["main"] = threading.current_thread() is main
+        s["n"] += 10
+
+    op, ctx = Op(lambda: [bg.Stage("compute", work, thread=True), bg.Stage("write", write)]), _Ctx()
+    assert op.invoke(ctx, None) == {"RUNNING_MODAL"}
+    assert op.modal(ctx, _Event("MOUSEMOVE")) == {"PASS_THROUGH"}
+    results = []
+    for _ in range(100):
+        r = op.modal(ctx, _Event("TIMER"))
+        results.append(r)
+        if r != {"RUNNING_MODAL"}:
+            break
+        time.sleep(0.02)
+    assert results[-1] == {"FINISHED"} and op.finished["n"] == 11 and seen == {"thread": True, "main": True}
+    assert set(op.finished["seconds"]) == {"compute", "write"} and op.finished["seconds"]["compute"] >= 0.29
+    assert ("end",) in ctx.window_manager.log and ctx.workspace.texts[-1] is None
+    assert any(t and "compute" in t and "Esc" in t for t in ctx.workspace.texts)
+    # Esc between stages
+    op, ctx = Op(lambda: [bg.Stage("a", lambda s: None), bg.Stage("b", write)]), _Ctx()
+    op.invoke(ctx, None)
+    op.modal(ctx, _Event("TIMER"))
+    assert op.modal(ctx, _Event("ESC")) == {"CANCELLED"} and op.finished is None and "cancelled" in op.reports[-1][1]
+    # an error in a worker becomes a report
+    def bad(s):
+        raise DiscoError("no good", "here", "fix it")
+
+    op, ctx = Op(lambda: [bg.Stage("bad", bad, thread=True)]), _Ctx()
+    op.invoke(ctx, None)
+    for _ in range(100):
+        r = op.modal(ctx, _Event("TIMER"))
+        if r != {"RUNNING_MODAL"}:
+            break
+        time.sleep(0.02)
+    assert r == {"CANCELLED"} and op.reports[-1] == ({"ERROR"}, "here: no good — fix it")
+    # and the script path runs everything at once
+    op = Op(lambda: [bg.Stage("compute", work, thread=True), bg.Stage("write", write)])
+    assert op.execute(_Ctx()) == {"FINISHED"} and op.finished["n"] == 11
