@@ -1,12 +1,17 @@
-"""The processing driver: capture dataset -> model bundle (global term), DESIGN.md "The pipeline".
+"""The processing driver: capture dataset -> model bundle, DESIGN.md "The pipeline".
 
 Stages (each a plain function of its own module; this file only strings them together):
 §5 per-view precompute and §6.1 resampling (:mod:`.resample`) -> §6.2 hole filling
 (:mod:`.holefill`) -> for hat-sampled rows, nodal values through the consistent mass matrix
-(:mod:`.mass`) -> the bundle (:mod:`disco_core.model.bundle`).
+(:mod:`.mass`) -> the texture atlas (§7, :func:`disco_core.geometry.atlas.build_atlas`) -> the second
+streaming pass over the accepted laser frames: local kernels and the correction C (§7.1, §7.2,
+:mod:`.local_term`) and the detail texture T_rho (§6.3, :mod:`.detail`) -> the bundle (schema 2,
+:mod:`disco_core.model.bundle`). ``local.kernel_size = 0`` and ``detail = False`` give the global-only
+bundle of the backbone (no atlas).
 
-Checkpointing: the resampled matrix is written to ``<bundle>.work/`` when resampling ends; a rerun
-with ``resume=True`` whose capture manifest is unchanged skips straight to hole filling.
+Checkpointing: the resampled matrix (and the table of accepted spots) is written to ``<bundle>.work/``
+when resampling ends, the atlas and the second pass's textures when that pass ends; a rerun with
+``resume=True`` whose capture manifest and options are unchanged skips what is done.
 """
 from __future__ import annotations
 
@@ -25,8 +30,9 @@ from ..capture.dataset import CaptureDataset
 from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json
 from ..model.bundle import Model, write_bundle
 from .holefill import FillOptions, fill_holes
+from .local_term import LocalOptions, LocalResult, estimate_local
 from .mass import delump_rows
-from .resample import ResampleOptions, Resampled, resample_capture
+from .resample import SPOT_FIELDS, ResampleOptions, Resampled, resample_capture
 
 #: how many columns of F before filling are kept in the bundle for the paper's Figure 4
 N_DIAGNOSTIC_COLUMNS = 8
@@ -42,6 +48,16 @@ class ProcessOptions:
     resume: bool = True
     #: turn hat-projected rows into Galerkin nodal values (:mod:`.mass`); only for ``sampling="hat"``
     mass_correction: bool = True
+    #: texels per side of the texture atlas (the local term and T_rho live on it)
+    atlas_size: int = 512
+    #: the local term (§7); ``local.kernel_size = 0`` turns it off
+    local: LocalOptions = field(default_factory=LocalOptions)
+    #: the detail texture T_rho (§6.3)
+    detail: bool = True
+
+    @property
+    def needs_atlas(self) -> bool:
+        return int(self.local.kernel_size) > 0 or bool(self.detail)
 
 
 def _capture_fingerprint(ds: CaptureDataset, resample: ResampleOptions | None = None) -> str:
@@ -73,6 +89,8 @@ def _save_checkpoint(work: Path, fp: str, res: Resampled) -> None:
     for name in _CHECKPOINT_ARRAYS:
         if getattr(res, name) is not None:
             atomic_save_npy(work / f"{name}.npy", getattr(res, name))
+    for k, v in (res.spots or {}).items():
+        atomic_save_npy(work / f"spots_{k}.npy", np.asarray(v))
     atomic_write_json(work / "checkpoint.json", {"capture": fp, "stage": "resampled", "stats": res.stats})
 
 
@@ -86,7 +104,47 @@ def _load_checkpoint(work: Path, fp: str) -> Resampled | None:
     arrs = {n: load_npy(work / f"{n}.npy") for n in _CHECKPOINT_ARRAYS if (work / f"{n}.npy").is_file()}
     if len(arrs) < len(_CHECKPOINT_ARRAYS) - 1:  # only the optional censored mask may be absent
         return None
-    return Resampled(stats={**meta.get("stats", {}), "resumed": True}, **arrs)
+    spots = None
+    if all((work / f"spots_{k}.npy").is_file() for k in SPOT_FIELDS):
+        spots = {k: load_npy(work / f"spots_{k}.npy") for k in SPOT_FIELDS}
+    return Resampled(stats={**meta.get("stats", {}), "resumed": True}, spots=spots, **arrs)
+
+
+_LOCAL_TEXTURES = ("kernel_params", "kernel_flags", "correction", "T_rho")
+
+
+def _local_fingerprint(fp: str, options: "ProcessOptions") -> str:
+    """The second pass depends on the capture, the resampling (``fp``), F's processing and its own options."""
+    o = {"fill": asdict(options.fill), "mass": options.mass_correction, "atlas_size": options.atlas_size,
+         "local": asdict(options.local), "detail": options.detail}
+    return hashlib.sha256((fp + json.dumps(_jsonable(o), sort_keys=True)).encode()).hexdigest()
+
+
+def _save_local(work: Path, lfp: str, atlas, lres: LocalResult) -> None:
+    (work / "atlas").mkdir(parents=True, exist_ok=True)
+    for k, v in atlas.to_arrays().items():
+        atomic_save_npy(work / "atlas" / f"{k}.npy", np.asarray(v))
+    for k in _LOCAL_TEXTURES:
+        if getattr(lres, k) is not None:
+            atomic_save_npy(work / f"local_{k}.npy", getattr(lres, k))
+    for k, v in (lres.example or {}).items():
+        atomic_save_npy(work / f"local_example_{k}.npy", np.asarray(v))
+    atomic_write_json(work / "local.json", {"fingerprint": lfp, "stats": lres.stats})
+
+
+def _load_local(work: Path, lfp: str):
+    """``(atlas, LocalResult)`` of a finished second pass with the same fingerprint, else ``None``."""
+    from ..geometry.atlas import Atlas
+
+    meta_p = work / "local.json"
+    if not meta_p.is_file() or read_json(meta_p).get("fingerprint") != lfp:
+        return None
+    atlas = Atlas.from_arrays({p.stem: load_npy(p) for p in (work / "atlas").glob("*.npy")})
+    tex = {k: load_npy(work / f"local_{k}.npy") if (work / f"local_{k}.npy").is_file() else None
+           for k in _LOCAL_TEXTURES}
+    ex = {p.stem[len("local_example_"):]: load_npy(p) for p in work.glob("local_example_*.npy")}
+    stats = {**read_json(meta_p).get("stats", {}), "resumed": True}
+    return atlas, LocalResult(stats=stats, example=ex or None, **tex)
 
 
 def process_capture(capture: str | Path, out: str | Path, options: ProcessOptions | None = None,
@@ -102,6 +160,8 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     stages: dict[str, float] = {}
 
     res = _load_checkpoint(work, fp) if options.resume else None
+    if res is not None and options.needs_atlas and res.spots is None:
+        res = None  # a checkpoint without the table of accepted spots: the second pass needs it
     if res is None:
         t = time.perf_counter()
         res = resample_capture(ds, options.resample,
@@ -124,6 +184,25 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
         F, mass_stats = delump_rows(F, mesh)
         stages["mass_correction"] = time.perf_counter() - t
 
+    atlas, lres = None, LocalResult(None, None, None, None, {})
+    if options.needs_atlas:
+        lfp = _local_fingerprint(fp, options)
+        got = _load_local(work, lfp) if options.resume else None
+        if got is None:
+            from ..geometry.atlas import build_atlas
+
+            t = time.perf_counter()
+            atlas = build_atlas(mesh, size=int(options.atlas_size),
+                                gutter=max(5, int(options.local.kernel_size) // 2 + 1))
+            stages["atlas"] = time.perf_counter() - t
+            t = time.perf_counter()
+            lres = estimate_local(ds, atlas, res.spots, F, options.local, options.detail,
+                                  progress=(lambda i, n: progress("local", i, n)) if progress else None)
+            stages["local_pass"] = time.perf_counter() - t
+            _save_local(work, lfp, atlas, lres)
+        else:
+            atlas, lres = got
+
     t = time.perf_counter()
     stats = {
         "n_vertices": mesh.n_vertices,
@@ -133,6 +212,14 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
         "fill": filled.stats,
         "mass_correction": mass_stats,
     }
+    if atlas is not None:
+        stats["atlas"] = {"size": int(atlas.size), "gutter": int(atlas.gutter), "chart_texels": int(atlas.n_chart),
+                          "texel_mm": float(atlas.texel_mm), "stretch": dict(atlas.stretch)}
+        stats["local"] = lres.stats
+    diagnostics = {"columns_before": columns_before, "columns_observed": observed_before,
+                   "columns_index": cols.astype(np.int64)}
+    for k, v in (lres.example or {}).items():
+        diagnostics[f"local_example_{k}"] = np.asarray(v)
     meta = {
         "name": out.stem,
         "provenance": {"capture": str(Path(capture).resolve()),
@@ -140,15 +227,35 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
                        "disco_version": __version__, "options": _jsonable(asdict(options))},
         "statistics": stats,
     }
+    ks = int(options.local.kernel_size) if lres.kernel_params is not None else 0
     model = Model(mesh=mesh, F=F, observed=res.observed, lit=res.lit, confidence=res.row_confidence,
-                  eta=ds.manifest.eta, meta=meta,
-                  diagnostics={"columns_before": columns_before, "columns_observed": observed_before,
-                               "columns_index": cols.astype(np.int64)})
+                  eta=ds.manifest.eta, meta=meta, diagnostics=diagnostics, atlas=atlas, T_rho=lres.T_rho,
+                  kernel_params=lres.kernel_params, kernel_flags=lres.kernel_flags, correction=lres.correction,
+                  kernel_size=ks)
     write_bundle(out, model, options.f_dtype)
     stages["write"] = time.perf_counter() - t
+    if atlas is not None:
+        t = time.perf_counter()
+        _local_figures(out / "diagnostics", atlas, lres, options.local)
+        stages["figures"] = time.perf_counter() - t
     stages["total"] = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
     return {"stages": stages, **stats}
+
+
+def _local_figures(folder: Path, atlas, lres: LocalResult, local: LocalOptions) -> None:
+    """Figure 8 (one well-observed spot of this capture, §7.1) and the detail texture (Figure 7 right)."""
+    from ..report.figures_detail import detail_figure
+    from ..report.figures_local import figure8
+
+    ex = lres.example
+    if ex is not None and np.any(ex["valid"]):
+        v = np.asarray(ex["valid"], bool)
+        figure8(folder / "figure8.png", ex["d_texel"][v], ex["d"][v], ex["values"][v], ex["params"],
+                title=f"view {int(ex['view'])}, laser {int(ex['laser'])}: {int(v.sum())} samples",
+                xi=(local.xi1_mm, local.xi2_mm))
+    if lres.T_rho is not None:
+        detail_figure(folder / "T_rho.png", atlas, lres.T_rho)
 
 
 def _jsonable(obj):
