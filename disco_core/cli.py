@@ -6,7 +6,12 @@
     disco evaluate cow.disco --scene scene.toml --out eval/
     disco demo --out DIR
     disco validate PATH
+    disco plan scene.toml --out plan.toml
+    disco acquire plan.toml --rig rig.toml --out capture/ [--resume]   (or --simulate)
     disco bench {resampling,holefill,exr,relight} [--quick] [--figures DIR]
+    disco bench accuracy [--quick] [--out DIR] [--docs docs/]
+    disco calibrate {intrinsics,pose,projector,white-balance,drift} ...
+    disco bench calibration [--out DIR] [--figures DIR]
 
 Errors from ``disco_core`` (``DiscoError``) print one line naming what, where and the fix, and exit 2.
 """
@@ -67,6 +72,9 @@ def _cmd_process(a) -> int:
     opts.resample.censor = not a.no_censor
     opts.resample.sampling = a.sampling
     opts.mass_correction = not a.no_mass_correction
+    opts.atlas_size = a.atlas_size
+    opts.local.kernel_size = a.kernel_size
+    opts.detail = not a.no_detail
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
     return 0
@@ -111,6 +119,24 @@ def _cmd_validate(a) -> int:
 def _cmd_bench(a) -> int:
     from .report.bench import run_bench
 
+    if a.what == "accuracy":
+        from .report.accuracy_bench import run_accuracy_bench, table_rows
+        from .report.bench import table
+
+        res = run_accuracy_bench(Path(a.out), quick=a.quick, docs=Path(a.docs) if a.docs else None,
+                                 log=None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+        print(table(table_rows(res), "What accuracy costs in time"))
+        print("\n".join(res["notes"] + [f"wrote {f}" for f in res["files"]]))
+        return 0
+    if a.what == "calibration":
+        from .calibrate.bench_calibration import run_bench_calibration
+        from .report.bench import table
+
+        res = run_bench_calibration(Path(a.out) / "calibration", Path(a.figures) if a.figures else None,
+                                    log=None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+        print(table(res["rows"], "Calibration: recovered errors against the issue's limits"))
+        print("seconds: " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
+        return 0 if all(r["result"] != "FAIL" for r in res["rows"]) else 1
     print(run_bench(a.what, Path(a.out), quick=a.quick, figures=Path(a.figures) if a.figures else None))
     return 0
 
@@ -126,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--truth", help="ground-truth folder (default: OUT.truth, never read by `disco process`)")
     s.set_defaults(func=_cmd_simulate)
 
-    s = sub.add_parser("process", help="capture dataset -> model bundle (global term)")
+    s = sub.add_parser("process", help="capture dataset -> model bundle (global term, local kernels, T_rho)")
     s.add_argument("capture")
     s.add_argument("--out", required=True)
     s.add_argument("--solver", choices=["direct", "explicit"], default="direct",
@@ -145,6 +171,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="average every sample, also below the noise (paper); default: such entries are observed as 0")
     s.add_argument("--f-dtype", choices=["float32", "float16"], default="float32")
     s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
+    s.add_argument("--atlas-size", type=int, default=512, help="texels per side of the texture atlas (default 512)")
+    s.add_argument("--kernel-size", type=int, choices=[0, 5, 7, 9], default=7,
+                   help="local filter kernels of this many texels (paper §7: 7); 0: no local term")
+    s.add_argument("--no-detail", action="store_true", help="no detail texture T_rho (§6.3)")
     s.set_defaults(func=_cmd_process)
 
     s = sub.add_parser("render", help="relight a model bundle from a camera")
@@ -152,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--light", action="append", required=True, help="light TOML file (repeatable)")
     s.add_argument("--camera", required=True, help="camera TOML file")
     s.add_argument("--out", required=True, help="output EXR (a PNG preview is written beside it)")
-    s.add_argument("--terms", default="global", help="terms to render (this version: global)")
+    s.add_argument("--terms", default="local,global",
+                   help="terms to render: local,global (default), global or local (paper §8, Figures 10-11)")
     s.set_defaults(func=_cmd_render)
 
     s = sub.add_parser("evaluate", help="relight model and ground truth under held-out lights and camera")
@@ -171,11 +202,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "all"])
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration", "all"],
+                   help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all')")
     s.add_argument("--out", default="bench_out")
-    s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400)")
+    s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
+                   "accuracy: a smaller rig and mesh, one light, six points (~2 min)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")
+    s.add_argument("--docs", help="accuracy: also write accuracy-vs-time.md and figures/ into this folder (docs/)")
     s.set_defaults(func=_cmd_bench)
+
+    from .rig.acquire_cli import add_parsers as _rig_parsers   # disco plan, disco acquire (the real rig)
+
+    _rig_parsers(sub)
+    from .calibrate.cli import add_calibrate_parser   # disco calibrate ... (paper §4.4)
+
+    add_calibrate_parser(sub)
     return p
 
 

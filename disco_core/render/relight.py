@@ -44,6 +44,11 @@ ROW_BLOCK = 256
 F_COPY_MAX_BYTES = 1 << 30
 #: the terms a full model renders
 TERMS = ("local", "global")
+#: how the global term gets its per-vertex flux: "point" — the backbone's E_k Ft A_k at the vertices
+#: (measured better on the demo cow: rel. RMSE 0.045 / 0.064 under smooth / shadow_edge light against
+#: 0.050 / 0.071 with "lightmap", the hat projection of the light map that Lensch et al. 2003 use:
+#: F's mass-corrected entries were fitted against lumped flux)
+GLOBAL_FLUX = ("point", "lightmap")
 
 
 def transmittance(cos, eta: float, fresnel: bool = True) -> np.ndarray:
@@ -189,7 +194,7 @@ def has_local_term(model: Model) -> bool:
 
 
 def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split: str = "window",
-                 operator=None) -> Relit:
+                 operator=None, global_flux: str = "point") -> Relit:
     """Relight ``model`` under ``lights`` with the hierarchical model (see the module docstring).
 
     ``terms``: ``("local", "global")`` (default), ``("global",)`` (the global term alone, full F, light-map
@@ -198,9 +203,13 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     with T_rho. Asking for ``("local",)`` alone from a model without kernels raises InputError, as
     does a bad light (e.g. one inside the object). ``split``: see :class:`~.local.LocalOperator`;
     ``operator``: a prebuilt :class:`~.local.LocalOperator` of this model to use instead (e.g. with
-    closed-form kernels).
+    closed-form kernels). ``global_flux``: the global term's vertex flux, ``"point"`` (default, the
+    backbone's) or ``"lightmap"`` (the light map's hat projection); see :data:`GLOBAL_FLUX`.
     """
     from .lightmap import fill_index, light_map
+
+    if global_flux not in GLOBAL_FLUX:
+        raise InputError(f"global_flux {global_flux!r}", "relight_full", f"use one of {GLOBAL_FLUX}")
     from .lights import light_names
     from .local import LocalOperator
 
@@ -241,9 +250,11 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     B = np.zeros((nL, N, 3))
     if "global" in want:
         t = time.perf_counter()
-        B = apply_F_fast(model, lm.vertex_flux)
+        phi = lm.vertex_flux if global_flux == "lightmap" else \
+            np.asarray(incident_flux(model, lights, fresnel), np.float64).reshape(nL, N, 3)
+        B = apply_F_fast(model, phi)
         if op is not None:
-            B -= op.near_apply(lm.vertex_flux)
+            B -= op.near_apply(phi)
         sec["global"] = time.perf_counter() - t
     T = getattr(model, "T_rho", None)
     T = None if T is None or "global" not in want else finite_or_zero(np.asarray(T, MODEL_DTYPE))
@@ -251,4 +262,4 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
 
 
 __all__ = ["transmittance", "incident_flux", "apply_F", "apply_F_fast", "relight_vertices", "radiance_towards",
-           "relight_full", "Relit", "parse_terms", "has_local_term", "TERMS", "ROW_BLOCK", "F_COPY_MAX_BYTES"]
+           "relight_full", "Relit", "parse_terms", "has_local_term", "TERMS", "GLOBAL_FLUX", "ROW_BLOCK", "F_COPY_MAX_BYTES"]

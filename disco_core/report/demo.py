@@ -13,10 +13,13 @@ from typing import Callable
 
 from ..fsutil import atomic_write_bytes, atomic_write_json
 
+#: texels per side of the demo model's atlas (see run_demo)
+DEMO_ATLAS_SIZE = 256
+
 
 def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str, int, int], None] | None = None,
              keep_capture: bool = True) -> dict:
-    from ..process.pipeline import process_capture
+    from ..process.pipeline import ProcessOptions, process_capture
     from ..render.evaluate import evaluate
     from ..simulate.rig import simulate_capture
     from ..simulate.scene import default_scene_path, load_scene
@@ -36,7 +39,9 @@ def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str,
     sim = simulate_capture(scene, capture, progress=(lambda i, n: progress("simulate", i, n)) if progress else None)
     stages["simulate"] = time.perf_counter() - t
     t = time.perf_counter()
-    proc = process_capture(capture, bundle, progress=progress)
+    # the demo's 160x128 cameras see ~0.7 mm per pixel: a 256^2 atlas (0.53 mm texels) matches them, a
+    # 512^2 one (the paper's and `disco process`'s default) triples the local pass for no measured gain
+    proc = process_capture(capture, bundle, ProcessOptions(atlas_size=DEMO_ATLAS_SIZE), progress=progress)
     stages["process"] = time.perf_counter() - t
     t = time.perf_counter()
     metrics = evaluate(bundle, scene, out / "eval")
@@ -67,12 +72,21 @@ def _markdown(report: dict, scene, eval_dir: Path) -> str:
     lines += ["", "## Global term against ground truth", "", "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4g} |" for k, v in sorted(report.items()) if k.startswith("F.") and isinstance(v, float)]
     lines += ["", "## Relighting under held-out lights and camera", "",
-              "| light | rel. RMSE | PSNR (dB) |", "|---|---|---|"]
+              "Relative RMSE against the ground truth (lower is better): the full model (local + global term "
+              "with T_rho), its global term alone, and the best homogeneous dipole fitted to the measured F.", "",
+              "| light | full model | PSNR (dB) | global term only | homogeneous dipole |", "|---|---|---|---|---|"]
     for l in scene.eval_lights:
         r = report.get(f"relight.{l.name}.rel_rmse")
         p = report.get(f"relight.{l.name}.psnr_db")
+        g = report.get(f"relight.{l.name}.global_only.rel_rmse")
+        d = report.get(f"relight.{l.name}.dipole.rel_rmse")
         if r is not None:
-            lines.append(f"| {l.name} | {r:.4f} | {p:.1f} |")
+            cell = lambda v: "—" if v is None else f"{v:.4f} ({v / max(r, 1e-30):.2f}x)"
+            lines.append(f"| {l.name} | {r:.4f} | {p:.1f} | {cell(g)} | {cell(d)} |")
+    if "dipole.sigma_a.r" in report:
+        fmt = lambda name: "(" + ", ".join(f"{report[f'dipole.{name}.{c}']:.4g}" for c in "rgb") + ")"
+        lines += ["", f"Fitted homogeneous dipole (R, G, B): sigma_a = {fmt('sigma_a')} /mm, "
+                      f"sigma_s' = {fmt('sigma_s_prime')} /mm, diffusion length {fmt('diffusion_length_mm')} mm."]
     for title, folder in (("Capture", eval_dir.parent / "capture_figures"), ("Evaluation", eval_dir)):
         figs = sorted(folder.glob("*.png"))
         if figs:
