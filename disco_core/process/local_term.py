@@ -84,6 +84,9 @@ class LocalOptions:
     detail_clamp: float = 4.0  # T_rho in [1 / clamp, clamp]
     detail_max_frames: int = 400  # T_rho from at most this many frames per view and colour (evenly spread)
     detail_strength: float = 0.5  # T_rho = (measured ratio)^strength before normalisation (docs/processing.md)
+    kernel_pooling: str = "global"  # "texel": every texel its own interpolated fit (paper §7.2); "global": one
+    #   robust kernel shape (the median of the measured texels' parameters) everywhere, C still per texel —
+    #   measured better on the demo rig under all four held-out lights (docs/local-term.md)
 
     def check(self) -> None:
         if int(self.kernel_size) not in KERNEL_SIZES:
@@ -100,8 +103,37 @@ class LocalOptions:
                              "need batch >= 1, max_fit_samples >= 16, detail_max_frames >= 1")
         if not 0.0 <= self.detail_strength <= 1.0:
             raise InputError(f"detail_strength = {self.detail_strength}", "LocalOptions", "give a number in [0, 1]")
+        if self.kernel_pooling not in KERNEL_POOLING:
+            raise InputError(f"kernel_pooling {self.kernel_pooling!r}", "LocalOptions", f"use one of {KERNEL_POOLING}")
         if not 0.0 <= self.few_points_weight <= 1.0:
             raise InputError(f"few_points_weight = {self.few_points_weight}", "LocalOptions", "give a weight in [0, 1]")
+
+
+#: the choices of LocalOptions.kernel_pooling
+KERNEL_POOLING = ("global", "texel")
+
+
+def pool_kernels(params: np.ndarray, flags: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """One kernel shape for every texel: the median of the measured texels' parameters (alphas linear,
+    ``c`` in log), written wherever a texel has parameters. ``params (S, S, 8)``, ``flags (S, S)``; returns
+    the pooled ``params`` (float32) and the 8 pooled values. Without any measured texel, ``params`` is
+    returned unchanged.
+
+    Why (measured, docs/local-term.md): at the demo rig's 0.7 mm pixels and 2 mm beam the per-texel fits
+    scatter more than the material's real variation, and that scatter shows as speckle in every relit
+    image; the pooled shape keeps what the local term is for — the sharp near field at light edges —
+    and the per-texel correction C keeps the fixed surface detail."""
+    P = np.asarray(params, np.float64)
+    meas = (np.asarray(flags) & FLAG_MEASURED) > 0
+    if not meas.any():
+        return np.asarray(params, np.float32), []
+    L = P[meas].copy()
+    L[:, 2:] = np.log(np.maximum(L[:, 2:], 1e-30))
+    med = np.median(L, axis=0)
+    med[2:] = np.exp(med[2:])
+    has = np.any(P != 0, axis=-1)
+    out = np.where(has[..., None], med, P).astype(np.float32)
+    return out, [float(v) for v in med]
 
 
 # ------------------------------------------------------------------------------------------ the pass
@@ -435,6 +467,8 @@ def estimate_local(dataset, atlas, spots: dict, F: np.ndarray, options: LocalOpt
     params = flags = corr = T_rho = None
     if local:
         params, flags, corr, kst = finish_kernels(kacc, graph, ids, seen, atlas)
+        if options.kernel_pooling == "global":
+            params, kst["pooled"] = pool_kernels(params, flags)
         stats["kernels"] = kst
     tm["interpolate_s"] = time.perf_counter() - t
     t = time.perf_counter()

@@ -187,3 +187,26 @@ def test_resume_skips_the_passes_and_global_only_is_the_backbone(pebble, resampl
         else:
             assert b.atlas is None and b.kernel_params is None and b.T_rho is None and b.kernel_size == 0
             assert json.loads((out / "model.json").read_text())["local"] is None
+
+
+def test_pool_kernels_takes_the_median_of_measured_texels_only():
+    """Pooling (LocalOptions.kernel_pooling = "global"): the median of the MEASURED texels (alphas linear,
+    c in log) replaces every texel's parameters; empty texels stay empty; nothing measured: unchanged."""
+    from disco_core.model.kernels import FLAG_INTERPOLATED, FLAG_MEASURED
+    from disco_core.process.local_term import pool_kernels
+
+    S = 4
+    params = np.zeros((S, S, 8), np.float32)
+    flags = np.zeros((S, S), np.uint8)
+    truth = np.array([-0.6, -4.0, 0.1, 0.08, 0.06, 0.5, 0.4, 0.3])
+    for i, f in enumerate([0.5, 1.0, 2.0]):  # three measured texels around the truth (c x 0.5, 1, 2)
+        params[0, i] = np.r_[truth[:2] * [1.0, 1.0 + 0.1 * (i - 1)], truth[2:] * f]
+        flags[0, i] = FLAG_MEASURED
+    params[1, 1] = np.r_[-5.0, -9.0, [9.0] * 6]  # an outlier that was interpolated, not measured
+    flags[1, 1] = FLAG_INTERPOLATED
+    out, med = pool_kernels(params, flags)
+    assert np.allclose(med, truth, rtol=1e-6)
+    assert np.allclose(out[1, 1], truth, rtol=1e-6) and np.allclose(out[0, 2], truth, rtol=1e-6)
+    assert np.all(out[3, 3] == 0)  # an empty texel stays empty
+    same, none = pool_kernels(params, np.zeros_like(flags))
+    assert none == [] and np.array_equal(same, params)
