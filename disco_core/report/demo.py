@@ -55,6 +55,7 @@ def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str,
     from .figures_sim import write_capture_figures
 
     write_capture_figures(capture, out / "capture_figures")
+    _terms_figures(bundle, scene, out / "eval")
     stages["figures"] = time.perf_counter() - t
     stages["total"] = time.perf_counter() - t0
 
@@ -98,3 +99,26 @@ def _markdown(report: dict, scene, eval_dir: Path) -> str:
             lines += ["", f"## {title} figures", ""]
             lines += [f"![{f.stem}]({folder.name}/{f.name})" for f in figs]
     return "\n".join(lines) + "\n"
+
+
+def _terms_figures(bundle: Path, scene, eval_dir: Path) -> list[Path]:
+    """The paper's Figures 10-11 (local / global / combined / truth) for every projector light."""
+    from ..capture.exr import read_rgb
+    from ..model.bundle import load_bundle
+    from ..render.image import camera_from_spec
+    from ..render.relight import has_local_term
+    from .figures import figure_terms
+
+    model = load_bundle(bundle)
+    if not has_local_term(model):
+        return []
+    paths = []
+    for l in scene.eval_lights:
+        if l.type != "projector":
+            continue
+        cam = camera_from_spec(scene.camera_for(l.name) or scene.eval_camera)
+        truth_path = eval_dir / f"truth_{l.name}.exr"
+        truth = read_rgb(truth_path) if truth_path.is_file() else None
+        paths.append(figure_terms(eval_dir / f"terms_{l.name}.png", model, l, cam, truth, scene.has("fresnel"),
+                                  title=f"{scene.name}: light '{l.name}' — the terms of the hierarchical model"))
+    return paths

@@ -141,3 +141,30 @@ def figure_column(path: str | Path, mesh: Mesh, before, after, missing, k: int, 
 
 
 __all__ = ["save_figure", "relative_error_map", "figure_relight", "column_camera", "figure_column", "MISSING_RGB"]
+
+
+def figure_terms(path: str | Path, model, light, camera: Camera, truth=None, fresnel: bool = True,
+                 title: str = "") -> Path:
+    """The paper's Figures 10 and 11 for one light: the local term alone, the global term alone, both
+    together (and the ground truth ``truth (H, W, 3)`` when given), all at the combined image's exposure.
+    The global panel is the global term *alone* (full F, as ``relight_full(terms=("global",))``), not the
+    far part the combined image adds to the local term. ``model``: a Model with a local term."""
+    from ..render.image import render_model_image
+    from ..render.relight import relight_full
+
+    panels = []
+    for terms, name in ((("local",), "local term"), (("global",), "global term"), (("local", "global"), "combined")):
+        img, mask = render_model_image(model, relight_full(model, [light], terms=terms, fresnel=fresnel), camera, fresnel)
+        panels.append((name, img[0] if img.ndim == 4 else img, mask))
+    if truth is not None:
+        panels.append(("ground truth", np.asarray(truth), panels[-1][2]))
+    _, ex = tonemap(panels[2][1], panels[2][2])
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.0))
+    for ax, (name, img, mask) in zip(axes, panels):
+        ax.imshow(tonemap(img, mask, exposure=ex)[0])
+        ax.set_title(name, fontsize=10)
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path)
