@@ -44,11 +44,12 @@ ROW_BLOCK = 256
 F_COPY_MAX_BYTES = 1 << 30
 #: the terms a full model renders
 TERMS = ("local", "global")
-#: how the global term gets its per-vertex flux: "point" — the backbone's E_k Ft A_k at the vertices
-#: (measured better on the demo cow: rel. RMSE 0.045 / 0.064 under smooth / shadow_edge light against
-#: 0.050 / 0.071 with "lightmap", the hat projection of the light map that Lensch et al. 2003 use:
-#: F's mass-corrected entries were fitted against lumped flux)
-GLOBAL_FLUX = ("point", "lightmap")
+#: how the global term gets its per-vertex flux: "lightmap" (default) — the hat projection of the light map,
+#: as Lensch et al. 2003 do; with the exact F and kernels a sharp edge relights 2.7x closer to the truth than
+#: with "point" (tests/core/test_relight_full.py), and on the demo cow the full model matches the backbone
+#: under smooth light (0.0455 against 0.0453) — "point": the backbone's E_k Ft A_k at the vertices, which
+#: the demo's mass-corrected F favours under the back light (0.197 against 0.233; docs/rendering.md)
+GLOBAL_FLUX = ("lightmap", "point")
 
 
 def transmittance(cos, eta: float, fresnel: bool = True) -> np.ndarray:
@@ -194,7 +195,7 @@ def has_local_term(model: Model) -> bool:
 
 
 def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split: str = "window",
-                 operator=None, global_flux: str = "point") -> Relit:
+                 operator=None, global_flux: str = "lightmap") -> Relit:
     """Relight ``model`` under ``lights`` with the hierarchical model (see the module docstring).
 
     ``terms``: ``("local", "global")`` (default), ``("global",)`` (the global term alone, full F, light-map
@@ -203,8 +204,8 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     with T_rho. Asking for ``("local",)`` alone from a model without kernels raises InputError, as
     does a bad light (e.g. one inside the object). ``split``: see :class:`~.local.LocalOperator`;
     ``operator``: a prebuilt :class:`~.local.LocalOperator` of this model to use instead (e.g. with
-    closed-form kernels). ``global_flux``: the global term's vertex flux, ``"point"`` (default, the
-    backbone's) or ``"lightmap"`` (the light map's hat projection); see :data:`GLOBAL_FLUX`.
+    closed-form kernels). ``global_flux``: the global term's vertex flux, ``"lightmap"`` (default, the
+    light map's hat projection) or ``"point"`` (the backbone's); see :data:`GLOBAL_FLUX`.
     """
     from .lightmap import fill_index, light_map
 

@@ -194,3 +194,16 @@ def test_disco_render_terms_on_a_v2_bundle(slab, tmp_path, capsys):
     assert main(["render", str(bundle), "--light", str(tmp_path / "edge.toml"), "--camera",
                  str(tmp_path / "view.toml"), "--out", str(tmp_path / "x.exr"), "--terms", "detail"]) == 2
     assert "--terms" in capsys.readouterr().err
+
+
+def test_point_flux_is_the_backbones_global_term(slab):
+    """``global_flux="point"`` gives exactly the backbone's per-vertex relight; a bad choice is refused."""
+    from disco_core.errors import InputError
+    from disco_core.render.relight import relight_vertices
+
+    model, _, _ = slab
+    lights = [edge_projector()]
+    got = relight_full(model, lights, terms=("global",), global_flux="point").global_vertex
+    np.testing.assert_allclose(got, relight_vertices(model, lights), rtol=1e-5, atol=1e-9)
+    with pytest.raises(InputError, match="global_flux"):
+        relight_full(model, lights, global_flux="vertex")
