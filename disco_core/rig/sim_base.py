@@ -5,8 +5,10 @@ whole stack (termios on a pty, sockets) without hardware:
 
 - ``pty``: :func:`os.openpty`; the slave is put in raw mode and published through a stable symlink
   (``<dir>/<name>``, like ``/dev/serial/by-id/...``); the client opens the symlink. A *disconnect*
-  closes the master (the client's reads fail with EIO) and, ``down_s`` later, creates a new pty and
-  re-points the symlink — what a USB adapter does when it re-enumerates.
+  removes the symlink and closes the master (the client's reads fail with EIO) and, ``down_s`` later,
+  creates a new pty and links it again — what a USB adapter does when it re-enumerates. (The symlink must
+  go: the kernel hands a freed pty number to the next pty opened anywhere, so a stale link would lead the
+  client into another device.)
 - ``tcp``: a listener on ``127.0.0.1`` (``socket://127.0.0.1:PORT``); a *disconnect* closes the
   connection and the listener, and listens again on the same port ``down_s`` later.
 
@@ -14,6 +16,11 @@ Faults are scheduled by a :class:`FaultPlan`: at given request numbers, or at ra
 ``p`` from a seeded generator. Request numbering counts every line and real-time command the device
 answers, except status polls unless ``count_polls=True`` (their number depends on timing, so a plan that
 skips them places its faults on the same requests in every run).
+
+Time: the simulated physics (moves, homing, galvo settling) runs on a :class:`DeviceClock`, which is wall
+time (:func:`time.monotonic`) unless a test *holds* it: then the device stands still where it is (a move
+stays half done, a galvo stays unsettled) until the test advances or releases the clock, so "the device is
+still moving" can be asserted without racing a busy machine. Link downtime (``down_s``) is always wall time.
 """
 from __future__ import annotations
 
@@ -25,6 +32,7 @@ import socket
 import threading
 import time
 import tty
+from contextlib import contextmanager
 from pathlib import Path
 
 FAULT_KINDS = ("disconnect", "timeout", "garble", "reset", "alarm")
@@ -88,6 +96,61 @@ class FaultPlan:
             return out
 
 
+# ------------------------------------------------------------------------------------------- clock
+
+class DeviceClock:
+    """Device time (s) of the simulators: :func:`time.monotonic` while it runs; frozen while held.
+
+    ``hold()`` stops device time (every simulated motion stands still), ``advance(s)`` steps it forward,
+    ``release()`` lets it run again from where it stood (device time never jumps back). Thread-safe: the
+    simulator thread reads it, the test thread holds and steps it. ``held()`` is the context-manager form.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._offset = 0.0                  # running: device time = monotonic() - offset
+        self._frozen: float | None = None   # held: device time
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self._frozen if self._frozen is not None else time.monotonic() - self._offset
+
+    @property
+    def is_held(self) -> bool:
+        return self._frozen is not None
+
+    def hold(self) -> None:
+        with self._lock:
+            if self._frozen is None:
+                self._frozen = time.monotonic() - self._offset
+
+    def release(self) -> None:
+        with self._lock:
+            if self._frozen is not None:
+                self._offset = time.monotonic() - self._frozen
+                self._frozen = None
+
+    def advance(self, seconds: float) -> None:
+        """Step device time forward by ``seconds`` (clock seconds: a device duration ``d`` lasts
+        ``sim.scaled(d)`` of them)."""
+        if not seconds >= 0.0:
+            raise ValueError(f"a device clock only runs forward: advance({seconds!r})")
+        with self._lock:
+            if self._frozen is not None:
+                self._frozen += float(seconds)
+            else:
+                self._offset -= float(seconds)
+
+    @contextmanager
+    def held(self):
+        """``with clock.held(): ...`` — device time stands still inside (and runs on after)."""
+        self.hold()
+        try:
+            yield self
+        finally:
+            self.release()
+
+
 # ------------------------------------------------------------------------------------------- links
 
 class PtyLink:
@@ -144,6 +207,8 @@ class PtyLink:
                 select.select([], [self.master], [], 0.01)
 
     def drop(self) -> None:
+        if self.path.is_symlink():      # first: the freed pty number is reused by the next pty opened anywhere
+            self.path.unlink()
         for fd in (self.master, self._slave):
             if fd is not None:
                 os.close(fd)
@@ -151,8 +216,6 @@ class PtyLink:
 
     def close(self) -> None:
         self.drop()
-        if self.path.is_symlink():
-            self.path.unlink()
 
 
 class TcpLink:
@@ -238,6 +301,7 @@ class DeviceSimulator:
 
     ``time_scale`` multiplies every simulated duration (moves, homing, galvo settling): 0.01 runs the
     device 100 times faster than real hardware. ``down_s`` is the time a dropped link stays down (wall s).
+    ``clock`` is the :class:`DeviceClock` the physics runs on (a new one by default; tests hold it).
     All device state is guarded by ``self.lock`` so a simulated camera can read it from another thread.
     """
 
@@ -247,7 +311,7 @@ class DeviceSimulator:
 
     def __init__(self, transport: str = "pty", *, directory: str | Path | None = None,
                  plan: FaultPlan | None = None, seed: int = 0, time_scale: float = 1.0, down_s: float = 0.1,
-                 port: int = 0):
+                 port: int = 0, clock: DeviceClock | None = None):
         if transport not in ("pty", "tcp"):
             raise ValueError(f"transport {transport!r}: expected 'pty' or 'tcp'")
         if transport == "pty" and directory is None:
@@ -256,6 +320,7 @@ class DeviceSimulator:
         self.plan = plan or FaultPlan()
         self.rng = random.Random(seed + 7919)
         self.time_scale, self.down_s = float(time_scale), float(down_s)
+        self.clock = clock if clock is not None else DeviceClock()
         self.lock = threading.RLock()
         self.link: PtyLink | TcpLink | None = None
         self.requests = 0
@@ -294,7 +359,8 @@ class DeviceSimulator:
         self.stop()
 
     def now(self) -> float:
-        return time.monotonic()
+        """Device time (s): the clock the simulated physics runs on (see :class:`DeviceClock`)."""
+        return self.clock()
 
     def scaled(self, seconds: float) -> float:
         """A device duration (s) in wall seconds."""
@@ -305,7 +371,7 @@ class DeviceSimulator:
         try:
             while not self._stop.is_set():
                 if self._down_until is not None:
-                    if self.now() < self._down_until:
+                    if time.monotonic() < self._down_until:
                         time.sleep(0.005)
                         continue
                     self._down_until = None
@@ -339,7 +405,7 @@ class DeviceSimulator:
         if kind == "disconnect":
             self.link.drop()
             self._buf.clear()
-            self._down_until = self.now() + self.down_s
+            self._down_until = time.monotonic() + self.down_s
             return
         with self.lock:
             if kind == "reset":

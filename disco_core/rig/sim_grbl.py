@@ -66,11 +66,11 @@ class GrblSimulator(DeviceSimulator):
         self.boots = 1
 
     # ---------------------------------------------------------------- physics
-    def _position(self) -> float:
+    def _position(self, now: float | None = None) -> float:
         if self._move is None:
             return self.pos
         a, b, t0, t1 = self._move
-        now = self.now()
+        now = self.now() if now is None else now
         if now >= t1:
             return b
         return a + (b - a) * (now - t0) / (t1 - t0)
@@ -108,9 +108,9 @@ class GrblSimulator(DeviceSimulator):
         return out
 
     def _start_move(self, target: float, rate: float) -> None:
-        here = self._position()
+        t0 = self.now()                      # one clock read: the move starts where the stage is at t0
+        here = self._position(t0)
         dur = self.scaled(abs(target - here) / max(rate, 1e-9))
-        t0 = self.now()
         self._move = (here, target, t0, t0 + max(dur, 1e-6))
         self.state = "Run"
 
@@ -192,11 +192,12 @@ class GrblSimulator(DeviceSimulator):
         if text == "$H":
             if self.critical:
                 return _error(9)
-            here = self._position()
+            now = self.now()
+            here = self._position(now)
             self.state = "Home"
             dur = self.scaled(abs(here) / self.homing_rate + 0.5)   # seek + pull-off
-            self._move = (here, 0.0, self.now(), self.now() + max(dur, 1e-6))
-            self._home_done = (self.now() + dur, fault)
+            self._move = (here, 0.0, now, now + max(dur, 1e-6))
+            self._home_done = (now + dur, fault)
             return []
         if text == "$X":
             if self.critical:

@@ -54,11 +54,13 @@ class ProjectorSimulator(DeviceSimulator):
         self.boots += 1
 
     # ---------------------------------------------------------------- physics
-    def _moving(self) -> bool:
-        return self.now() < self._t1
+    # one snapshot reads the clock once: position and moving flag of the same instant (a thread preempted
+    # between two reads would otherwise report a half-way position as settled)
+    def _moving(self, now: float | None = None) -> bool:
+        return (self.now() if now is None else now) < self._t1
 
-    def _position(self) -> tuple[float, float]:
-        now = self.now()
+    def _position(self, now: float | None = None) -> tuple[float, float]:
+        now = self.now() if now is None else now
         if now >= self._t1:
             return self.x, self.y
         a = (now - self._t0) / (self._t1 - self._t0)
@@ -68,9 +70,10 @@ class ProjectorSimulator(DeviceSimulator):
         """What the hardware really does, for a simulated camera (thread-safe): deflection (deg),
         ``emitting`` (the colour whose beam leaves the projector, or None), ``moving``."""
         with self.lock:
-            x, y = self._position()
+            now = self.now()
+            x, y = self._position(now)
             emitting = self.laser if not (self.fault or self.interlock_open) else None
-            return {"x_deg": x, "y_deg": y, "emitting": emitting, "moving": self._moving(), "sid": self.sid}
+            return {"x_deg": x, "y_deg": y, "emitting": emitting, "moving": self._moving(now), "sid": self.sid}
 
     def set_interlock(self, open_: bool) -> None:
         """Open or close the safety interlock (opening it switches the lasers off at once)."""
@@ -90,9 +93,10 @@ class ProjectorSimulator(DeviceSimulator):
         return self._reply(f"ERR {code} {ERROR_TEXT[code]}{(': ' + extra) if extra else ''}"[:90], seq)
 
     def state_body(self) -> str:
-        x, y = self._position()
+        now = self.now()
+        x, y = self._position(now)
         temp = 25.0 + (0.8 if self.laser else 0.0)
-        return (f"STATE x={x:.6f} y={y:.6f} laser={self.laser or 'off'} moving={int(self._moving())} "
+        return (f"STATE x={x:.6f} y={y:.6f} laser={self.laser or 'off'} moving={int(self._moving(now))} "
                 f"temp={temp:.1f} interlock={int(self.interlock_open)} fault={int(self.fault)} sid={self.sid}")
 
     def power_cycle(self) -> list[bytes]:
@@ -145,8 +149,9 @@ class ProjectorSimulator(DeviceSimulator):
             x, y = float(args[0]), float(args[1])
             if abs(x) > self.limit or abs(y) > self.limit:
                 return self._err(ERR_RANGE, seq, f"limit {self.limit:g}")
-            px, py = self._position()
-            self._from, self._t0 = (px, py), self.now()
+            now = self.now()
+            px, py = self._position(now)
+            self._from, self._t0 = (px, py), now
             step = max(abs(x - px), abs(y - py))
             self._t1 = self._t0 + (self.scaled(self.settle_s + self.settle_per_deg_s * step) if step > 0 else 0.0)
             self.x, self.y = x, y

@@ -7,6 +7,8 @@ as the real devices over a pty or a loopback socket, with fault injection.
   at random with a seed.
 - :class:`SimulatedRig`: both simulators started together, with the :class:`~.devices.RigConfig` (or a
   rig.toml) that points the drivers at them.
+- :class:`DeviceClock` (:mod:`.sim_base`): the simulated physics' time, which a test can hold and step
+  (a move caught half done, whatever the load on the machine).
 
 A simulated camera reads the devices' *physical* state (``GrblSimulator.physical_angle_deg()``,
 ``ProjectorSimulator.physical_state()``), not what the drivers believe, so a frame taken at the wrong
@@ -18,12 +20,12 @@ from dataclasses import replace
 from pathlib import Path
 
 from .devices import ProjectorConfig, RigConfig, TurntableConfig
-from .sim_base import FAULT_KINDS, DeviceSimulator, FaultPlan, PtyLink, TcpLink
+from .sim_base import FAULT_KINDS, DeviceClock, DeviceSimulator, FaultPlan, PtyLink, TcpLink
 from .sim_grbl import GrblSimulator
 from .sim_projector import ProjectorSimulator
 
-__all__ = ["FAULT_KINDS", "DeviceSimulator", "FaultPlan", "GrblSimulator", "ProjectorSimulator", "PtyLink",
-           "SimulatedRig", "TcpLink"]
+__all__ = ["FAULT_KINDS", "DeviceClock", "DeviceSimulator", "FaultPlan", "GrblSimulator", "ProjectorSimulator",
+           "PtyLink", "SimulatedRig", "TcpLink"]
 
 
 class SimulatedRig:
@@ -43,13 +45,18 @@ class SimulatedRig:
         How long a dropped link stays down (wall seconds).
     turntable_kw, projector_kw : dict
         Extra keyword arguments of :class:`GrblSimulator` / :class:`ProjectorSimulator`.
+    clock : DeviceClock, optional
+        The device time of both simulators (one rig, one time: holding it freezes the stage and the galvo);
+        a new one by default, as :attr:`clock`.
     """
 
     def __init__(self, directory: str | Path, transport: str = "pty", *, turntable_plan: FaultPlan | None = None,
                  projector_plan: FaultPlan | None = None, seed: int = 0, time_scale: float = 0.01,
-                 down_s: float = 0.1, turntable_kw: dict | None = None, projector_kw: dict | None = None):
+                 down_s: float = 0.1, turntable_kw: dict | None = None, projector_kw: dict | None = None,
+                 clock: DeviceClock | None = None):
         self.directory = Path(directory)
-        common = dict(directory=self.directory, seed=seed, time_scale=time_scale, down_s=down_s)
+        self.clock = clock if clock is not None else DeviceClock()
+        common = dict(directory=self.directory, seed=seed, time_scale=time_scale, down_s=down_s, clock=self.clock)
         self.turntable = GrblSimulator(transport, plan=turntable_plan, **common, **(turntable_kw or {}))
         self.projector = ProjectorSimulator(transport, plan=projector_plan, **common, **(projector_kw or {}))
 

@@ -1,6 +1,9 @@
 """The acquisition runner (paper §4, Figure 3) on the device simulators over ptys: frames against the
 rendering of the commanded state, glitches during an exposure discarded, warm-up after every laser
-switch-on, Ctrl-C and crash recovery with the journal as the commit record, the fault policy, the CLI."""
+switch-on, Ctrl-C and crash recovery with the journal as the commit record, the fault policy, the CLI.
+
+The tests that count faults or laser switch-ons lose no reply on purpose, so their drivers wait ``SLOW``
+seconds for one: a loaded machine's late reply is then never a fault the test did not plan."""
 from __future__ import annotations
 
 import json
@@ -25,6 +28,9 @@ from disco_core.simulate.rig_frame import FrameRenderer
 from disco_core.simulate.scene import load_scene
 
 FAST = dict(time_scale=0.01, down_s=0.03)
+# reply / reset timeouts (s) of runs that inject no timeout: upper bounds, never reached unless the host stalls
+SLOW = dict(projector_timeout_s=5.0, turntable_timeout_s=5.0, projector_reset_timeout_s=5.0,
+            turntable_reset_timeout_s=5.0)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +39,7 @@ def setup(tmp_path_factory):
     sp, plan = make_soak_plan(d / "scene", lasers_per_view=4, reference_every=3)
     scene = load_scene(sp)
     with SimulatedRig(d / "sim", "pty", **FAST) as sims:
-        acquire(plan, open_rig(sims.config()), VirtualCamera(scene, sims.turntable, sims.projector), d / "ref",
+        acquire(plan, open_rig(sims.config(**SLOW)), VirtualCamera(scene, sims.turntable, sims.projector), d / "ref",
                 AcquireOptions(time_scale=0.0, clock="plan"))
     return {"dir": d, "scene_path": sp, "scene": scene, "plan": plan, "ref": fingerprint(d / "ref")}
 
@@ -41,8 +47,7 @@ def setup(tmp_path_factory):
 def _run(setup, out, sims, cam=None, **kw):
     opts = AcquireOptions(time_scale=0.0, clock="plan", **kw)
     cam = cam or VirtualCamera(setup["scene"], sims.turntable, sims.projector)
-    return acquire(setup["plan"], open_rig(sims.config(projector_timeout_s=0.15, turntable_timeout_s=0.2)), cam,
-                   out, opts)
+    return acquire(setup["plan"], open_rig(sims.config(**SLOW)), cam, out, opts)
 
 
 def test_frames_are_the_rendering_of_the_commanded_state(setup):
@@ -121,7 +126,7 @@ def test_warm_up_after_every_laser_switch_on(setup, tmp_path, monkeypatch):
             calls.append(("frame", req.color))
             return orig(req)
         cam.capture = capture
-        rig = open_rig(sims.config())
+        rig = open_rig(sims.config(**SLOW))
         real_laser = rig.projector.laser
 
         def laser(color, on):

@@ -2,6 +2,7 @@
 the folder camera's wait for new complete EXRs, the virtual camera against the simulated devices' state."""
 from __future__ import annotations
 
+import ctypes
 import threading
 import time
 
@@ -14,6 +15,30 @@ from disco_core.rig.cameras import (CameraDisconnected, CameraTimeout, CaptureRe
                                     open_camera)
 
 cv2 = pytest.importorskip("cv2")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_blas_thread():
+    """cv2 ships its own OpenBLAS, whose worker threads spin: on a loaded 2-core machine the response
+    recovery (one SVD) then takes minutes instead of a second. One thread gives the same response in a
+    bounded time. (Linux: the loaded libraries are found in /proc/self/maps; elsewhere nothing changes.)"""
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and "/" in ln})
+    except OSError:
+        paths = []
+    restore = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+            get, put = lib.openblas_get_num_threads, lib.openblas_set_num_threads
+        except (OSError, AttributeError):       # not an OpenBLAS with the plain API (numpy's is prefixed)
+            continue
+        restore.append((put, get()))
+        put(1)
+    yield
+    for put, n in restore:
+        put(n)
 
 REQ = CaptureRequest("frame", 0, 0, "r", 3)
 

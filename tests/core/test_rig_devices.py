@@ -1,10 +1,19 @@
 """The rig drivers against the device simulators through the real pyserial stack (a pty and socket://),
 with every fault kind and the recovery path. Ground truth is the simulators' PHYSICAL state (where the
-stage really stands, which beam really leaves the projector), never what the drivers believe."""
+stage really stands, which beam really leaves the projector), never what the drivers believe.
+
+No assertion races the wall clock (a loaded CI machine may stall any thread for a long moment):
+- "still moving" is observed with the simulators' device clock held (``sim.clock``): the stage or the
+  galvo stands half way until the test releases it;
+- replies, resets and settling are awaited for ``SLOW`` seconds, a bound only a stalled machine reaches,
+  so no retry the test did not plan shifts a fault plan's request numbering; only the tests that lose a
+  reply on purpose wait the short ``LOST`` for it, set after the driver opened (and they stay correct if
+  a slow reply costs a retry more)."""
 from __future__ import annotations
 
 import itertools
 import math
+import os
 import socket
 import time
 
@@ -20,6 +29,8 @@ from disco_core.rig.projector import frame
 from disco_core.rig.simulators import FaultPlan, GrblSimulator, ProjectorSimulator, SimulatedRig
 
 FAST = dict(time_scale=0.01, down_s=0.05)
+SLOW = 5.0      # s: reply / reset / settle timeout where nothing is lost on purpose (an upper bound only)
+LOST = 0.3      # s: reply timeout of the tests that swallow a reply on purpose (what each lost reply costs)
 _ids = itertools.count()
 
 
@@ -38,8 +49,8 @@ def grbl(tmp_path):
         d = tmp_path / f"g{next(_ids)}"
         d.mkdir()
         sim = GrblSimulator(transport, directory=d, plan=plan, **{**FAST, **sim_kw}).start()
-        kw = dict(timeout_s=0.3, move_timeout_s=10.0, home_timeout_s=10.0, reset_timeout_s=1.0, retries=3,
-                  reconnect_attempts=40, reconnect_delay_s=0.03, poll_s=0.005, axis=sim.axis)
+        kw = dict(timeout_s=SLOW, move_timeout_s=30.0, home_timeout_s=30.0, reset_timeout_s=SLOW, retries=3,
+                  reconnect_attempts=100, reconnect_delay_s=0.03, poll_s=0.005, axis=sim.axis)
         drv = GrblTurntable(SerialTransport(sim.url), **{**kw, **(drv_kw or {})})
         made.append((sim, drv))
         drv.open()
@@ -56,7 +67,7 @@ def galvo(tmp_path):
         d = tmp_path / f"p{next(_ids)}"
         d.mkdir()
         sim = ProjectorSimulator(transport, directory=d, plan=plan, **{**FAST, **sim_kw}).start()
-        kw = dict(timeout_s=0.2, settle_timeout_s=2.0, reset_timeout_s=1.0, retries=3, reconnect_attempts=40,
+        kw = dict(timeout_s=SLOW, settle_timeout_s=SLOW, reset_timeout_s=SLOW, retries=3, reconnect_attempts=100,
                   reconnect_delay_s=0.03, poll_s=0.002)
         drv = GalvoProjector(transport_cls(sim.url), **{**kw, **(drv_kw or {})})
         made.append((sim, drv))
@@ -75,16 +86,16 @@ def _kinds(drv):
 def test_transport_loop_query_and_partial_lines():
     t = SerialTransport("loop://", device="echo")
     t.open()
-    assert t.query("hello", timeout=0.5) == b"hello"
+    assert t.query("hello", timeout=SLOW) == b"hello"
     t.write(b"par")
     with pytest.raises(DeviceTimeout, match="partial") as e:
         t.read_line(0.05, command="X?")
     assert e.value.port == "loop://" and e.value.command == "X?" and "echo on loop://" in str(e.value)
     t.write(b"tial\r\n\n")
-    assert t.read_line(0.5) == b"partial"                  # the partial line was kept, the empty one skipped
+    assert t.read_line(SLOW) == b"partial"                 # the partial line was kept, the empty one skipped
     t.write(b"x" * 300)
     with pytest.raises(FrameLengthError, match="without an end of line"):
-        t.read_line(0.5)
+        t.read_line(SLOW)
     t.close()
     with pytest.raises(DeviceDisconnected, match="not open"):
         t.write(b"a\n")
@@ -94,9 +105,9 @@ def test_transport_injected_serial_base_and_reconnect():
     port = serial.serial_for_url("loop://", do_not_open=True)
     t = SerialTransport(serial_port=port, device="injected")
     t.open()
-    assert t.query(b"ping\n", 0.5) == b"ping"
+    assert t.query(b"ping\n", SLOW) == b"ping"
     t.reconnect(attempts=2, delay_s=0.0)
-    assert t.is_open and t.query("again", 0.5) == b"again"
+    assert t.is_open and t.query("again", SLOW) == b"again"
     t.close()
     with pytest.raises(ValueError):
         SerialTransport()
@@ -134,12 +145,15 @@ def test_grbl_home_and_moves(grbl, transport):
 
 
 def test_grbl_reports_motion_and_move_timeout(grbl):
-    sim, tt = grbl(homed=True, time_scale=0.2)                # 90 deg at 30 deg/s: 0.6 s
-    tt.move_to(90.0)
-    st = tt.status()
-    assert st.state == "Run" and 0.0 <= st.mpos[0] < 90.0
-    with pytest.raises(DeviceTimeout, match="state Run"):
-        tt.wait_idle(timeout=0.02)
+    sim, tt = grbl(homed=True)                                # 90 deg at 30 deg/s: 3 device s
+    with sim.clock.held():                                    # device time stands still: the move is caught
+        tt.move_to(90.0)
+        sim.clock.advance(sim.scaled(1.5))                    # half way, however long the host took
+        st = tt.status()
+        assert st.state == "Run" and st.mpos[0] == pytest.approx(45.0, abs=1e-3)
+        with pytest.raises(DeviceTimeout, match="state Run"):
+            tt.wait_idle(timeout=0.02)
+        assert sim.physical_angle_deg() == pytest.approx(45.0, abs=1e-6)
     assert tt.wait_idle() == pytest.approx(90.0, abs=1e-3)
 
 
@@ -167,6 +181,7 @@ def test_grbl_travel_and_rejection(grbl):
 def test_grbl_transient_fault_on_move_is_retried(grbl, transport, kind):
     # counted requests: 1 = $H, 2 = the move (status polls are not counted)
     sim, tt = grbl(transport, plan=FaultPlan(at={2: kind}))
+    tt.timeout_s = LOST if kind == "timeout" else SLOW          # opened with SLOW: a late reply shifts nothing
     tt.home()
     tt.move_to(90.0)
     assert tt.wait_idle() == pytest.approx(90.0, abs=1e-3)
@@ -177,6 +192,7 @@ def test_grbl_transient_fault_on_move_is_retried(grbl, transport, kind):
 
 def test_grbl_lost_homing_ok_costs_a_reply_timeout_not_the_homing_timeout(grbl):
     sim, tt = grbl(plan=FaultPlan(at={1: "timeout"}), drv_kw=dict(home_timeout_s=60.0))   # 1 = $H
+    tt.timeout_s = LOST
     assert tt.home() == 0.0 and sim.homed
     # the cycle's end was seen in the status reports (two Idle), not waited out for 60 s
     assert [e.action for e in tt.events if e.command == "$H"] == ["accepted"]
@@ -197,14 +213,16 @@ def test_grbl_reset_fault_loses_position_and_recovers(grbl):
 
 def test_grbl_alarm_fault_mid_move_and_recovery(grbl):
     # polls counted: 1 = open's ?, 2 = $H, 3 = home's ?, 4 = move, 5.. = wait_idle's polls
-    sim, tt = grbl(plan=FaultPlan(at={6: "alarm"}, count_polls=True), time_scale=0.3)   # 90 deg: 0.9 s
+    sim, tt = grbl(plan=FaultPlan(at={6: "alarm"}, count_polls=True))
     tt.home()
-    tt.move_to(90.0)
-    with pytest.raises(DeviceAlarm, match="ALARM:1: hard limit") as e:
-        tt.wait_idle()
+    with sim.clock.held():                                    # the limit switch trips a third of the way
+        tt.move_to(90.0)
+        sim.clock.advance(sim.scaled(1.0))                    # 90 deg at 30 deg/s: 1 of 3 device s
+        with pytest.raises(DeviceAlarm, match="ALARM:1: hard limit") as e:
+            tt.wait_idle()
     assert e.value.code == 1
     stopped = sim.physical_angle_deg()
-    assert 0.0 < stopped < 90.0 and sim.critical
+    assert stopped == pytest.approx(30.0, abs=1e-6) and sim.critical
     with pytest.raises(DeviceAlarm, match="error:9"):
         tt.move_to(90.0)
     assert tt.reset_and_recover() == pytest.approx(90.0, abs=1e-3)
@@ -213,16 +231,19 @@ def test_grbl_alarm_fault_mid_move_and_recovery(grbl):
 
 
 def test_grbl_soft_reset_during_motion(grbl):
-    sim, tt = grbl(homed=True, time_scale=0.3)                # 120 deg: 1.2 s
-    tt.move_to(120.0)
-    after = tt.soft_reset()
-    assert "[MSG:'$H'|'$X' to unlock]" in after and sim.state == "Alarm"
-    assert 0.0 <= sim.physical_angle_deg() < 120.0
+    sim, tt = grbl(homed=True)                                # 120 deg at 30 deg/s: 4 device s
+    with sim.clock.held():
+        tt.move_to(120.0)
+        sim.clock.advance(sim.scaled(2.0))                    # half way when Ctrl-X arrives
+        after = tt.soft_reset()
+    assert "[MSG:'$H'|'$X' to unlock]" in after and sim.state == "Alarm" and not sim.homed
+    assert sim.physical_angle_deg() == pytest.approx(60.0, abs=1e-6)      # stopped where it was
     assert tt.reset_and_recover() == pytest.approx(120.0, abs=1e-3)
 
 
 def test_grbl_persistent_timeout_gives_up(grbl):
-    sim, tt = grbl(homed=True, plan=FaultPlan(p=1.0, kinds=("timeout",)), drv_kw=dict(retries=1, timeout_s=0.1))
+    sim, tt = grbl(homed=True, plan=FaultPlan(p=1.0, kinds=("timeout",)), drv_kw=dict(retries=1))
+    tt.timeout_s = 0.1                                       # after open: every reply is lost from here on
     with pytest.raises(DeviceTimeout, match="still failing after 2 attempts") as e:
         tt.move_to(10.0)
     assert e.value.command == "G90 G0 X10.0000" and e.value.port == sim.url
@@ -268,17 +289,20 @@ def test_projector_deflect_settle_lasers(galvo, transport):
 
 
 def test_projector_moving_state(galvo):
-    sim, pj = galvo(settle_s=1.0, time_scale=1.0)          # 1 s: the asserts below run well within it
-    pj.set_deflection(math.radians(10.0), 0.0)
-    st = pj.state()
-    assert st.moving and 0.0 <= st.x_deg < 10.0 and sim.physical_state()["moving"]
-    with pytest.raises(PositionError, match="moving=True"):
-        pj.verify()                                       # a frame now would be discarded
+    sim, pj = galvo(settle_s=1.0)                          # a 10 deg step: 1.005 device s to settle
+    with sim.clock.held():                                 # device time stands still: the galvo is caught moving
+        pj.set_deflection(math.radians(10.0), 0.0)
+        sim.clock.advance(sim.scaled(1.005) / 2)
+        st = pj.state()
+        assert st.moving and st.x_deg == pytest.approx(5.0, abs=1e-5) and sim.physical_state()["moving"]
+        with pytest.raises(PositionError, match="moving=True"):
+            pj.verify()                                   # a frame now would be discarded
     st = pj.wait_settled()
     assert not st.moving and st.x_deg == 10.0 and not sim.physical_state()["moving"]
-    with pytest.raises(DeviceTimeout, match="not settled"):
+    with sim.clock.held(), pytest.raises(DeviceTimeout, match="not settled"):
         pj.set_deflection(0.0, 0.0)
         pj.wait_settled(timeout=0.01)
+    assert pj.wait_settled().x_deg == 0.0
 
 
 def test_projector_limits_and_rejections(galvo):
@@ -314,6 +338,7 @@ def test_projector_transient_fault_is_retried(galvo, transport, kind, seed):
     # counted requests: 1 = ID?, 2 = DEFL (STATE? polls are not counted); garble seeds 0, 1, 4 truncate the
     # reply, flip a byte, corrupt the checksum
     sim, pj = galvo(transport, plan=FaultPlan(at={2: kind}), seed=seed)
+    pj.timeout_s = LOST if kind == "timeout" else SLOW          # opened with SLOW: a late reply shifts nothing
     pj.set_deflection(math.radians(-4.0), math.radians(7.5))
     st = pj.wait_settled()
     assert (st.x_deg, st.y_deg) == (-4.0, 7.5)
@@ -396,8 +421,8 @@ def test_projector_garbled_request_is_refused_then_resent(galvo):
 
 
 def test_projector_persistent_timeout_gives_up(galvo):
-    sim, pj = galvo(drv_kw=dict(retries=1, timeout_s=0.05))
-    sim.plan = FaultPlan(p=1.0, kinds=("timeout",))
+    sim, pj = galvo(drv_kw=dict(retries=1))
+    sim.plan, pj.timeout_s = FaultPlan(p=1.0, kinds=("timeout",)), 0.05     # every reply lost from here on
     with pytest.raises(DeviceTimeout, match="still failing after 2 attempts") as e:
         pj.laser("r", True)
     assert e.value.command == "LASER r ON"
@@ -408,7 +433,8 @@ def test_projector_persistent_timeout_gives_up(galvo):
 def test_rig_toml_to_simulators_and_safe_stop(tmp_path):
     with SimulatedRig(tmp_path / "sim", "pty", **FAST) as sims:
         rig = open_rig(load_rig(sims.write_rig_toml(tmp_path / "rig.toml", projector_retries=1,
-                                                    projector_reconnect_attempts=2, projector_timeout_s=0.1)))
+                                                    projector_reconnect_attempts=2, projector_timeout_s=SLOW,
+                                                    turntable_timeout_s=SLOW)))
         with rig:
             rig.turntable.home()
             rig.turntable.move_to(30.0)
@@ -485,9 +511,9 @@ def test_identify_probes_without_side_effects(grbl, galvo):
     psim, pj = galvo()
     tt.close()
     pj.close()
-    assert identify(gsim.url, timeout_s=0.5, boot_s=0.05) == "turntable"
-    assert identify(psim.url, timeout_s=0.5, boot_s=0.05) == "projector"
-    assert identify("loop://", timeout_s=0.1, boot_s=0.05) is None      # an echo is neither
+    assert identify(gsim.url, timeout_s=SLOW, boot_s=0.05) == "turntable"
+    assert identify(psim.url, timeout_s=SLOW, boot_s=0.05) == "projector"
+    assert identify("loop://", timeout_s=0.1, boot_s=0.05) is None      # an echo (synchronous) is neither
     assert gsim.physical_angle_deg() == 0.0 and gsim.state == "Alarm"   # nothing moved, nothing unlocked
     assert psim.physical_state()["emitting"] is None
 
@@ -498,8 +524,7 @@ def test_grbl_reset_while_idle_is_noticed_by_the_next_command(grbl):
     tt.wait_idle()
     with sim.lock:
         sim.send(sim.power_cycle())       # glitch between two commands: only the banner tells
-    time.sleep(0.05)
-    with pytest.raises(DeviceReset):
+    with pytest.raises(DeviceReset):      # seen before the next command or ahead of its reply: in order either way
         tt.angle()
     assert tt.reset_and_recover() == pytest.approx(20.0, abs=1e-3)
     assert sim.physical_angle_deg() == pytest.approx(20.0, abs=1e-4)
@@ -521,8 +546,34 @@ def test_projector_device_side_checksum_rules(galvo):
     from disco_core.rig.projector import decode_reply
     sim, pj = galvo()
     pj.t.write(b"DEFL 1.5 0\n")
-    assert decode_reply(pj.t.read_line(0.5)).kind == "OK"
+    assert decode_reply(pj.t.read_line(SLOW)).kind == "OK"
     assert _settled_x(sim) == 1.5  # the galvo moves for a while after OK: compare where it comes to rest
     pj.t.write(b"DEFL 2.5 0 #7\n")                            # trailer lost on the way
-    r = decode_reply(pj.t.read_line(0.5))
+    r = decode_reply(pj.t.read_line(SLOW))
     assert (r.kind, r.code, r.seq) == ("ERR", 2, None) and _settled_x(sim) == 1.5
+
+
+def test_pty_disconnect_leaves_no_link_into_another_device(tmp_path):
+    """A dropped pty's number goes to the next pty opened anywhere (here: right away, by the test): while
+    the device is gone its symlink must be gone too, or a reconnecting driver would open a stranger's port."""
+    sim = GrblSimulator("pty", directory=tmp_path, homed=True, plan=FaultPlan(at={1: "disconnect"}),
+                        time_scale=0.01, down_s=60.0).start()           # down for the whole test
+    t = SerialTransport(sim.url, device="turntable")
+    other = None
+    try:
+        t.open()
+        t.write(b"G90 G0 X10\n")                                       # request 1: the adapter vanishes
+        deadline = time.monotonic() + SLOW
+        while sim.link.master is not None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert sim.link.master is None
+        other = os.openpty()                                           # takes the freed number if it is free
+        assert not os.path.lexists(sim.url)
+        with pytest.raises(DeviceDisconnected, match="cannot open"):
+            SerialTransport(sim.url).open()
+    finally:
+        t.close()
+        sim.stop()
+        for fd in other or ():
+            os.close(fd)
+    assert sim.error is None and sim.physical_angle_deg() == 0.0      # the lost command never ran

@@ -13,7 +13,7 @@ from disco_core.rig.errors import (ChecksumError, DeviceError, DeviceTimeout, Fr
 from disco_core.rig.grbl import GRBL_ALARMS, GRBL_ERRORS, classify_line, format_move, parse_status
 from disco_core.rig.projector import (MAX_LINE, crc8, decode_reply, deflection_body, frame, laser_body, parse_state,
                                       unframe)
-from disco_core.rig.sim_base import FAULT_KINDS, FaultPlan
+from disco_core.rig.sim_base import FAULT_KINDS, DeviceClock, FaultPlan
 
 
 # ------------------------------------------------------------------------------------- CRC and framing
@@ -301,6 +301,23 @@ def test_fault_plan_polls_and_limits():
         FaultPlan(at={1: "fire"})
     with pytest.raises(ValueError, match="probability"):
         FaultPlan(p=1.5)
+
+
+def test_device_clock_holds_steps_and_never_runs_back():
+    """The simulators' device time: frozen while held (whatever the wall clock does), stepped exactly by
+    advance(), running on from where it stood after release."""
+    c = DeviceClock()
+    with c.held():
+        t0 = c()
+        assert c.is_held and c() == t0
+        c.advance(2.5)
+        assert c() == t0 + 2.5
+    assert not c.is_held and c() >= t0 + 2.5              # no jump back to the wall clock
+    t1 = c()
+    c.advance(1.0)                                         # running: a step forward too
+    assert c() >= t1 + 1.0
+    with pytest.raises(ValueError, match="forward"):
+        c.advance(-0.1)
 
 
 def test_docs_example_session_checksums():
