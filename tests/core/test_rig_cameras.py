@@ -40,6 +40,7 @@ def _one_blas_thread():
     for put, n in restore:
         put(n)
 
+
 REQ = CaptureRequest("frame", 0, 0, "r", 3)
 
 
