@@ -37,6 +37,21 @@ term uses ``F_far = max(F - dF, 0)`` (:attr:`LocalOperator.near_F`). Two splits 
   sharp edge about as accurate as the window split (0.034-0.044 vs 0.037-0.054 rel. RMSE). Kept as
   an option; the window split conserves energy and its kernels are never negative.
 
+**Column balance** (``balance=True``, the default; window split). A measured F's near entries are
+blurred by the beam and the hat averaging (on the demo cow its diagonal is ~30 % below the truth's,
+its column energies within 1 %), so at ~20 % of the near energy ``dF`` exceeds F's entry and the clamp
+``F_far >= 0`` keeps energy the kernels carry as well: +1.4-3 % on the demo cow under smooth light.
+The balance takes that excess from the far part of the same source vertex: the global term uses
+``F_far diag(s)`` with, per vertex k and channel,
+
+    s_k = clip((E_F,k - E_K,k) / (E_F,k - E_dF,k), 0, 1),    E_X,k = sum_r A_r X[r, k]
+
+(``E_K,k``: the energy the kernels carry per unit flux entering in k's hat, the texel kernels' energies
+averaged with hat and area weights), so that kernel + far part carry F's column energy. It is a
+scaling of the global term's vertex flux (:meth:`LocalOperator.far_flux`), free at relight time.
+Measured on the demo cow (docs/local-term.md): smooth 0.0455 -> 0.0423, shadow_edge 0.0531 ->
+0.0524, back 0.233 -> 0.201. ``balance=False`` keeps the clamp alone (the contract's version).
+
 Speed: the operator of each channel is one CSR matrix ``(n_chart, n_chart)`` float32 with int32
 indices (targets as rows; the three share one sparsity pattern); ``apply`` is three sparse products
 with all lights as columns. With the window split the box's corners (``d >= rho1``, where ``w = 0``)
@@ -117,8 +132,11 @@ class LocalOperator:
     chart texel ``t``, channel c (layout ``"exponentials"``: the two windowed exponentials, see
     ``src_weights``/``dst_weights``). ``near_F``: three CSR ``(N, N)`` float32 matrices ``dF`` (mm^-2)
     to subtract from F. ``texels (n_chart,) int64`` flat indices of the chart texels (rows/columns).
+    ``far_scale (N, 3) float64``: the column balance ``s`` (ones without it), applied to the global term's
+    vertex flux by :meth:`far_flux`.
     ``stats``: counts (``nnz``, ``redirected``, ``off_atlas_offsets``, ``dropped_far``,
-    ``negative_fraction``, ``near_F_clamped_fraction``) and ``build_s``.
+    ``negative_fraction``, ``near_F_clamped_fraction``, ``far_scale_median``, ``far_removed_fraction``)
+    and ``build_s``.
     """
 
     size: int
@@ -131,17 +149,19 @@ class LocalOperator:
     #: layout "exponentials": ``(c1, c2)`` (n_chart, 3) float32 source weights and ``1 / C`` (n_chart, 3)
     src_weights: tuple = ()
     dst_weights: np.ndarray | None = None
+    far_scale: np.ndarray | None = None
     _inputs: tuple = field(default=(), repr=False)
 
     @classmethod
     def build(cls, model, kernel_size: int | None = None, split: str = "window",
-              falloff_fn=None, layout: str = "channels") -> "LocalOperator":
+              falloff_fn=None, layout: str = "channels", balance: bool = True) -> "LocalOperator":
         """Build (or fetch from the model's cache) the operators for ``model`` (atlas, kernel_params,
         correction, T_rho, F). Raises InputError for a model without atlas or kernels.
 
         ``falloff_fn(d (n,) mm, rows (n,) int64) -> (n, 3) mm^-2`` replaces ``falloff(d, params[rows])``
         (``rows``: source chart rows) — for kernels known in closed form (ground truth, baselines).
-        ``layout``: see :data:`LAYOUTS` ("exponentials" falls back to "channels" where it does not apply)."""
+        ``layout``: see :data:`LAYOUTS` ("exponentials" falls back to "channels" where it does not apply).
+        ``balance``: the column balance of the far part (module docstring; window split only)."""
         if split not in SPLITS:
             raise InputError(f"unknown split {split!r}", fix=f"use one of {SPLITS}")
         if layout not in LAYOUTS:
@@ -156,12 +176,13 @@ class LocalOperator:
         if getattr(model, "kernel_params", None) is None and falloff_fn is None:
             raise InputError("the model has no kernel_params", fix="render --terms global")
         key = ("local", k, split, id(model.kernel_params), id(getattr(model, "correction", None)),
-               id(getattr(model, "T_rho", None)), id(model.F), float(model.F_scale), id(atlas), id(falloff_fn), layout)
+               id(getattr(model, "T_rho", None)), id(model.F), float(model.F_scale), id(atlas), id(falloff_fn), layout,
+               bool(balance))
         cache = object_cache(model)
         if key not in cache:
             for old in [c for c in cache if isinstance(c, tuple) and c and c[0] == "local"]:
                 del cache[old]  # one operator per model: a rebuilt one replaces it
-            op = _build(model, atlas, k, split, falloff_fn, layout)
+            op = _build(model, atlas, k, split, falloff_fn, layout, balance)
             # the inputs stay referenced while cached, so their ids in the key cannot be reused
             op._inputs = (model.kernel_params, getattr(model, "correction", None), getattr(model, "T_rho", None),
                           model.F, atlas, falloff_fn)
@@ -192,6 +213,12 @@ class LocalOperator:
             x = np.ascontiguousarray(phi[:, :, c].T)
             out[:, :, c] = (self.mats[c] @ x).T
         return out
+
+    def far_flux(self, vertex_flux) -> np.ndarray:
+        """The global term's vertex flux with the column balance: ``vertex_flux (n_lights, N, 3)`` times
+        :attr:`far_scale`; the global term is then ``F far_flux - dF far_flux`` (:meth:`near_apply`)."""
+        phi = np.asarray(vertex_flux, np.float64)
+        return phi if self.far_scale is None else phi * self.far_scale[None]
 
     def near_apply(self, vertex_flux) -> np.ndarray:
         """``dF Phi``: ``vertex_flux (n_lights, N, 3)`` -> ``(n_lights, N, 3)`` float64 mW/mm^2, the part of
@@ -351,7 +378,44 @@ def _far_blocks(model, mats_dF, pair_t: np.ndarray, pair_u: np.ndarray) -> np.nd
     return Fb.reshape(len(pair_t), 9, 3).astype(np.float32)
 
 
-def _build(model, atlas, k: int, split: str, falloff_fn=None, layout: str = "channels") -> LocalOperator:
+def _column_energy(model) -> np.ndarray:
+    """``(N, 3)``: ``E_F,k = sum_r A_r F[r, k]`` x F_scale (F read in row blocks; non-finite entries as 0)."""
+    A = np.asarray(model.mesh.vertex_areas, np.float64)
+    N = len(A)
+    out = np.zeros((N, 3))
+    for r0 in range(0, N, 256):  # row blocks of the (memory-mapped) F
+        blk = np.asarray(model.F[r0:r0 + 256], np.float64)
+        out += np.einsum("r,rkc->kc", A[r0:r0 + len(blk)], np.where(np.isfinite(blk), blk, 0.0))
+    return out * float(model.F_scale)
+
+
+def _far_balance(model, atlas, mats, near_F, area, layout, src_weights=(), dst_weights=None):
+    """The column balance ``s (N, 3)`` of the module docstring and its stats."""
+    from .lightmap import hat_matrix
+
+    A = np.asarray(model.mesh.vertex_areas, np.float64)
+    a = np.asarray(area, np.float64)
+    if layout == "exponentials":  # K_c[u, t] = (M0[u, t] c1[t] + M1[u, t] c2[t]) / C_c[u]
+        e = np.stack([np.asarray(src_weights[0][:, c], np.float64) * (mats[0].T @ (a * dst_weights[:, c]))
+                      + np.asarray(src_weights[1][:, c], np.float64) * (mats[1].T @ (a * dst_weights[:, c]))
+                      for c in range(3)], axis=1)
+    else:
+        e = np.stack([np.asarray(mats[c].T @ a, np.float64) for c in range(3)], axis=1)  # (n_chart, 3)
+    H = hat_matrix(model.mesh, atlas)
+    wsum = np.asarray(H @ a, np.float64)
+    E_K = np.asarray(H @ (a[:, None] * e), np.float64) / np.maximum(wsum, 1e-300)[:, None]
+    E_F = _column_energy(model)
+    E_dF = np.stack([np.asarray(A @ near_F[c], np.float64).ravel() for c in range(3)], axis=1)
+    far = E_F - E_dF
+    ok = (far > 1e-12 * max(float(np.abs(E_F).max(initial=0.0)), 1e-300)) & (wsum[:, None] > 0)
+    s = np.where(ok, np.clip((E_F - E_K) / np.where(ok, far, 1.0), 0.0, 1.0), 1.0)
+    s = np.where(np.isfinite(s), s, 1.0)
+    removed = float(((1.0 - s) * np.maximum(far, 0.0)).sum()) / max(float(np.maximum(E_F, 0.0).sum()), 1e-300)
+    return s, {"far_scale_median": [float(v) for v in np.median(s, axis=0)], "far_removed_fraction": removed}
+
+
+def _build(model, atlas, k: int, split: str, falloff_fn=None, layout: str = "channels",
+           balance: bool = True) -> LocalOperator:
     t0 = time.perf_counter()
     S = int(atlas.size)
     r = k // 2
@@ -457,13 +521,15 @@ def _build(model, atlas, k: int, split: str, falloff_fn=None, layout: str = "cha
     indptr = indptr.astype(np.int32)
     mats = tuple(sp.csr_matrix((v, cols, indptr), shape=(n, n)) for v in vals)
     neg = sum(int(np.count_nonzero(v < 0)) for v in vals) / max(3 * len(rows), 1)
+    src_w, dst_w = ((c1, c2), (1.0 / C).astype(np.float32)) if layout == "exponentials" else ((), None)
+    far_scale, bstats = None, {"far_scale_median": [1.0, 1.0, 1.0], "far_removed_fraction": 0.0}
+    if balance and split == "window":
+        far_scale, bstats = _far_balance(model, atlas, mats, near_F, area, layout, src_w, dst_w)
     stats = {"kernel_size": k, "split": split, "n_chart": n, "nnz": int(len(cols)), "box_entries": n_box,
              "redirected": int(len(red_t)), "off_atlas_offsets": n_off_atlas, "dropped_far": n_far,
              "negative_fraction": neg, "rho1_mm_median": float(np.median(rho1)) if n else 0.0,
-             "build_s": time.perf_counter() - t0, **nstats}
-    if layout == "exponentials":
-        return LocalOperator(k, split, ids, mats, near_F, stats, layout, (c1, c2), (1.0 / C).astype(np.float32))
-    return LocalOperator(k, split, ids, mats, near_F, stats)
+             "balance": bool(far_scale is not None), **bstats, **nstats, "build_s": time.perf_counter() - t0}
+    return LocalOperator(k, split, ids, mats, near_F, stats, layout, src_w, dst_w, far_scale)
 
 
 __all__ = ["LocalOperator", "kernel_size_of", "window", "SPLITS", "LAYOUTS"]

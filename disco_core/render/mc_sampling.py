@@ -13,7 +13,8 @@ probability close to proportional to the model's response and returns the estima
 
 **Global term** (§3.1, CONTRACTS3 §4). Flux entering with barycentrics ``b`` in a face with corners
 ``k_0..k_2`` leaves with the density ``G(x) = T_rho(x) sum_j beta_j(x) c_j``, ``c = sum_i b_i F'[:, k_i]``
-(beta: x's barycentrics, F' = F, or ``max(F - dF, 0)`` where the local term carries the near part).
+(beta: x's barycentrics, F' = F, or ``max(F - dF, 0) diag(s)`` where the local term carries the near part;
+s: the column balance of :class:`~disco_core.render.local.LocalOperator`).
 Per column k the inverted cumulative distribution over exit *vertices*: ``cdf[k, j] = sum_{j' <= j}
 s[j', k] A_j'`` (s: the channel mean of F', A: vertex areas), float32, N^2 * 4 bytes (34 MB at
 N = 2930; a float64 CDF would be 69 MB). A sample picks one of the three entry columns (probability
@@ -157,7 +158,7 @@ class ExitSampler:
     terms: tuple
     cdf: np.ndarray
     total: np.ndarray
-    near_F: tuple | None
+    near_F: tuple | None  # (dF per channel, far_scale (N, 3) | None) of the local operator, None: F as is
     local: _LocalPart | None
     fan_indptr: np.ndarray
     fan_face: np.ndarray
@@ -187,7 +188,7 @@ class ExitSampler:
 
             op = LocalOperator.build(model, split=split)
             local = _LocalPart.from_operator(op, model.atlas)
-            near = op.near_F if "global" in want else None
+            near = (op.near_F, op.far_scale) if "global" in want else None
         A = mesh.vertex_areas
         cdf = np.zeros((N, N), np.float32)
         carry = np.zeros(N)
@@ -256,8 +257,11 @@ class ExitSampler:
         Fv = np.asarray(model.F[r, k], np.float64) * float(model.F_scale)
         Fv = np.where(np.isfinite(Fv), Fv, 0.0)
         if self.near_F is not None:
+            dF, scale = self.near_F
             for c in range(3):
-                Fv[:, c] = np.maximum(Fv[:, c] - np.asarray(self.near_F[c][r, k], np.float64).ravel(), 0.0)
+                Fv[:, c] = np.maximum(Fv[:, c] - np.asarray(dF[c][r, k], np.float64).ravel(), 0.0)
+                if scale is not None:
+                    Fv[:, c] *= scale[k, c]
         wgt = (np.repeat(xb, 3, axis=1) * np.tile(b, (1, 3))).ravel()
         val = (Fv * wgt[:, None]).reshape(len(xf), 9, 3).sum(axis=1)
         T = getattr(model, "T_rho", None)
@@ -378,13 +382,16 @@ class ExitSampler:
 
 
 def _F_rows(model: Model, near, r0: int, r1: int) -> np.ndarray:
-    """``F'[r0:r1] (rows, N, 3) float64``: F x F_scale, minus the local term's near part when given,
-    clamped at 0 and finite."""
+    """``F'[r0:r1] (rows, N, 3) float64``: F x F_scale, minus the local term's near part when given, clamped
+    at 0, column-balanced (``near = (dF, far_scale)``) and finite."""
     blk = np.asarray(model.F[r0:r1], np.float64) * float(model.F_scale)
     blk = np.where(np.isfinite(blk), blk, 0.0)
     if near is not None:
+        dF, scale = near
         for c in range(3):
-            blk[:, :, c] -= near[c][r0:r1].toarray()
+            blk[:, :, c] -= dF[c][r0:r1].toarray()
+        blk = np.maximum(blk, 0.0)
+        return blk if scale is None else blk * scale[None]
     return np.maximum(blk, 0.0)
 
 

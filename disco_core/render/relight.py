@@ -17,8 +17,8 @@ and §8 (Lensch et al. 2003): the light map on the atlas (:mod:`.lightmap`), the
 light map convolved with the spatially varying kernels (:mod:`.local`) — and the global term
 ``F Phi`` of the light map's hat-projected vertex flux, Gouraud-interpolated and modulated by the
 detail texture T_rho when an image is made (:mod:`.image`). Where both terms are rendered the
-near part the kernels carry is taken out of F (``F - dF``, :class:`~.local.LocalOperator`), so no
-energy is counted twice; ``terms=("global",)`` is the global term alone with the full F.
+near part the kernels carry is taken out of F (``F - dF``, with the far part's column balance,
+:class:`~.local.LocalOperator`), so no energy is counted twice; ``terms=("global",)`` is the global term alone with the full F.
 With ``fresnel=False`` both Fresnel factors are 1 (a scene simulated without the ``fresnel``
 effect is relit consistently).
 
@@ -253,9 +253,11 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
         t = time.perf_counter()
         phi = lm.vertex_flux if global_flux == "lightmap" else \
             np.asarray(incident_flux(model, lights, fresnel), np.float64).reshape(nL, N, 3)
-        B = apply_F_fast(model, phi)
-        if op is not None:
-            B -= op.near_apply(phi)
+        if op is not None:  # the far part, column-balanced (LocalOperator.far_flux)
+            phi = op.far_flux(phi)
+            B = apply_F_fast(model, phi) - op.near_apply(phi)
+        else:
+            B = apply_F_fast(model, phi)
         sec["global"] = time.perf_counter() - t
     T = getattr(model, "T_rho", None)
     T = None if T is None or "global" not in want else finite_or_zero(np.asarray(T, MODEL_DTYPE))

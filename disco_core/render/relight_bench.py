@@ -241,7 +241,11 @@ def bench_full_relight(scene=None, sizes=(256, 512), kernel_size: int = 7, reps:
 
         s_loc, tex = _best(local_step, reps)
         put(col, "local term (kernels x light map, 3 sparse products)", "ms", 1e3 * s_loc)
-        s_glob, B = _best(lambda: apply_F_fast(m, lm.vertex_flux) - op.near_apply(lm.vertex_flux), reps)
+        def global_step():
+            phi = op.far_flux(lm.vertex_flux)
+            return apply_F_fast(m, phi) - op.near_apply(phi)
+
+        s_glob, B = _best(global_step, reps)
         put(col, "global term (F - dF) Phi", "ms", 1e3 * s_glob)
         put(col, "local + global terms", "ms", 1e3 * (s_loc + s_glob))
         total = lm_ms["projector"] + 1e3 * (s_loc + s_glob)

@@ -57,10 +57,17 @@ def impulse(model, op, flat_texel):
     phi[0, pos[flat_texel]] = 1.0
     loc = op.apply(phi)[0].astype(np.float64)
     H = hat_matrix(model.mesh, atlas)
-    vphi = H @ phi[0]
+    vphi = op.far_flux((H @ phi[0])[None])[0]  # the global term's flux, column-balanced
     B = np.einsum("rkc,kc->rc", np.asarray(model.F, np.float64), vphi) - op.near_apply(vphi[None])[0]
     glob = H.T @ B
     return (area[:, None] * (loc + glob)).sum(0), (area[:, None] * loc).sum(0)
+
+
+def dipole_energy(model, t) -> np.ndarray:
+    """The dipole's R_d integrated over the plane around chart texel ``t`` (3,)."""
+    P = model.atlas.point.reshape(-1, 3).astype(float)
+    R = 20.0 - np.abs(P[t][:2]).max()  # the disk inside the plane: closed form; the rest numerically
+    return plane_integral(P[t], 40.0, rd, 0.1, disk=(R, dipole_rd_disk(R, MARBLE.sigma_s_prime, MARBLE.sigma_a, 1.3)))
 
 
 def test_impulse_energy_is_the_dipoles_inside_and_across_the_seam(plane, kernel):
@@ -72,15 +79,39 @@ def test_impulse_energy_is_the_dipoles_inside_and_across_the_seam(plane, kernel)
                          "seam A, 2 texels": (-0.4, -2.2)}.items():
         t = texel_of(plane.atlas, x, y)
         tot, loc = impulse(plane, op, t)
-        R = 20.0 - np.abs(P[t][:2]).max()  # the disk inside the plane: closed form; the rest numerically
-        truth = plane_integral(P[t], 40.0, rd, 0.1, disk=(R, dipole_rd_disk(R, MARBLE.sigma_s_prime,
-                                                                              MARBLE.sigma_a, 1.3)))
+        truth = dipole_energy(plane, t)
         # measured: 1.001-1.002 of the dipole's integral over the plane (vs 1.27-1.37 with the full F)
         np.testing.assert_allclose(tot, truth, rtol=0.006, err_msg=name)
         totals[name], locals_[name] = tot, loc
     # kernels that cross the seam through the links carry what an interior kernel carries
     for name in ("seam A", "seam B", "seam A, 2 texels"):
         np.testing.assert_allclose(locals_[name], locals_["interior"], rtol=1e-4, err_msg=name)
+
+
+def test_the_column_balance_keeps_a_blurred_F_from_counting_energy_twice(plane, kernel):
+    """A measured F's near entries are blurred (beam, hat averaging) while its column energies are right.
+    Where the kernels' projection dF exceeds such an entry the clamp F_far >= 0 keeps energy the kernels
+    carry too; the balance takes it from the same column's far part, so a relit impulse carries the
+    truth's (the dipole's) energy again."""
+    F = np.asarray(plane.F, np.float64)
+    V, A = plane.mesh.vertices, plane.mesh.vertex_areas
+    G = np.exp(-((V[:, None] - V[None]) ** 2).sum(-1) / (2 * 1.5 ** 2))  # a 1.5 mm receiver blur
+    Fb = np.einsum("rj,jkc->rkc", G / G.sum(1, keepdims=True), F)
+    Fb *= (np.einsum("r,rkc->kc", A, F) / np.einsum("r,rkc->kc", A, Fb))[None]  # the column energies kept
+    m = Model(plane.mesh, Fb.astype(np.float32), plane.observed, plane.lit, plane.confidence, 1.3,
+              atlas=plane.atlas, kernel_params=plane.kernel_params, correction=plane.correction, kernel_size=7)
+    bal = LocalOperator.build(m, falloff_fn=kernel)
+    clamp = LocalOperator.build(m, falloff_fn=kernel, balance=False)
+    assert bal.stats["near_F_clamped_fraction"] > 0.05 and bal.stats["far_removed_fraction"] > 0.0
+    assert np.all((bal.far_scale >= 0) & (bal.far_scale <= 1)) and clamp.far_scale is None
+    for x, y in ((-7.1, 3.3), (-0.1, 3.3), (6.3, -4.2)):
+        t = texel_of(plane.atlas, x, y)
+        truth = dipole_energy(plane, t)
+        tot_b, _ = impulse(m, bal, t)
+        tot_c, _ = impulse(m, clamp, t)
+        # measured: 0.9995-0.9999 of the dipole's energy with the balance, 1.10-1.17 with the clamp alone
+        np.testing.assert_allclose(tot_b, truth, rtol=0.003, err_msg=str((x, y)))
+        assert np.all(tot_c > 1.05 * truth), ((x, y), tot_c / truth)
 
 
 def test_kernels_at_the_atlas_corner_lose_no_energy(kernel):

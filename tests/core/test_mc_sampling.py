@@ -136,6 +136,8 @@ def test_local_and_global_estimator_is_unbiased(plane_model, split):
     Pt, _, area = texel_geometry(atlas)
     dF = [m.toarray() for m in op.near_F]
     F_far = np.maximum(np.asarray(model.F, np.float64) - np.stack(dF, axis=-1), 0.0)
+    if op.far_scale is not None:  # the column balance of the far part
+        F_far *= op.far_scale[None]
     qf, qb, qw = quadrature(mesh, level=6)
     qx = np.einsum("qm,qmk->qk", qb, mesh.vertices[mesh.faces[qf]])
     T_q = sample_atlas(atlas, model.T_rho, surface_to_uv(atlas, qf, qb)).astype(np.float64)
