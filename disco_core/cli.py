@@ -74,6 +74,8 @@ def _cmd_process(a) -> int:
     opts.mass_correction = not a.no_mass_correction
     opts.atlas_size = a.atlas_size
     opts.local.kernel_size = a.kernel_size
+    opts.local.kernel_pooling = a.kernel_pooling
+    opts.local.correction_strength = a.correction_strength
     opts.detail = not a.no_detail
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
@@ -174,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--atlas-size", type=int, default=512, help="texels per side of the texture atlas (default 512)")
     s.add_argument("--kernel-size", type=int, choices=[0, 5, 7, 9], default=7,
                    help="local filter kernels of this many texels (paper §7: 7); 0: no local term")
+    s.add_argument("--kernel-pooling", choices=["global", "texel"], default="global",
+                   help="one robust kernel shape everywhere (default) or every texel its own fit (paper §7.2)")
+    s.add_argument("--correction-strength", type=float, default=0.5,
+                   help="correction texture C = (measured C)^strength; 1 = the paper's C (§7.1), default 0.5")
     s.add_argument("--no-detail", action="store_true", help="no detail texture T_rho (§6.3)")
     s.set_defaults(func=_cmd_process)
 

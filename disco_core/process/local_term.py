@@ -87,6 +87,8 @@ class LocalOptions:
     kernel_pooling: str = "global"  # "texel": every texel its own interpolated fit (paper §7.2); "global": one
     #   robust kernel shape (the median of the measured texels' parameters) everywhere, C still per texel —
     #   measured better on the demo rig under all four held-out lights (docs/local-term.md)
+    correction_strength: float = 0.5  # C = (measured C)^strength: 1 = the paper's C (§7.1), 0 = none; the
+    #   per-texel mean log ratio is shrunk towards 1 like T_rho's (docs/local-term.md: 0.5 measured best)
 
     def check(self) -> None:
         if int(self.kernel_size) not in KERNEL_SIZES:
@@ -101,8 +103,10 @@ class LocalOptions:
             raise InputError(f"batch {self.batch}, max_fit_samples {self.max_fit_samples}, detail_max_frames "
                              f"{self.detail_max_frames}", "LocalOptions",
                              "need batch >= 1, max_fit_samples >= 16, detail_max_frames >= 1")
-        if not 0.0 <= self.detail_strength <= 1.0:
-            raise InputError(f"detail_strength = {self.detail_strength}", "LocalOptions", "give a number in [0, 1]")
+        for name in ("detail_strength", "correction_strength"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise InputError(f"{name} = {v}", "LocalOptions", "give a number in [0, 1]")
         if self.kernel_pooling not in KERNEL_POOLING:
             raise InputError(f"kernel_pooling {self.kernel_pooling!r}", "LocalOptions", f"use one of {KERNEL_POOLING}")
         if not 0.0 <= self.few_points_weight <= 1.0:
@@ -134,6 +138,17 @@ def pool_kernels(params: np.ndarray, flags: np.ndarray) -> tuple[np.ndarray, lis
     has = np.any(P != 0, axis=-1)
     out = np.where(has[..., None], med, P).astype(np.float32)
     return out, [float(v) for v in med]
+
+
+def shrink_correction(C: np.ndarray, strength: float) -> np.ndarray:
+    """``C ** strength`` (float32, 1 where C is not finite and positive): the per-texel mean log ratio of
+    §7.1 shrunk towards 0 (C = 1). Why (measured, docs/local-term.md): on the demo rig a texel's C averages
+    a few dozen spots whose fit residuals (beam blur, 0.7 mm pixels, the pooled shape) are of the size of the
+    surface detail, so the full C adds about as much speckle as detail; half of it (like T_rho's
+    ``detail_strength``) is the better estimate under every held-out light."""
+    C = np.asarray(C, np.float64)
+    ok = np.isfinite(C) & (C > 0)
+    return np.where(ok, np.exp(float(strength) * np.log(np.where(ok, C, 1.0))), 1.0).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------ the pass
@@ -469,6 +484,9 @@ def estimate_local(dataset, atlas, spots: dict, F: np.ndarray, options: LocalOpt
         params, flags, corr, kst = finish_kernels(kacc, graph, ids, seen, atlas)
         if options.kernel_pooling == "global":
             params, kst["pooled"] = pool_kernels(params, flags)
+        if options.correction_strength != 1.0:
+            corr = shrink_correction(corr, options.correction_strength)
+        kst["correction_strength"] = float(options.correction_strength)
         stats["kernels"] = kst
     tm["interpolate_s"] = time.perf_counter() - t
     t = time.perf_counter()

@@ -210,3 +210,18 @@ def test_pool_kernels_takes_the_median_of_measured_texels_only():
     assert np.all(out[3, 3] == 0)  # an empty texel stays empty
     same, none = pool_kernels(params, np.zeros_like(flags))
     assert none == [] and np.array_equal(same, params)
+
+
+def test_shrink_correction_is_a_power_in_log_and_never_breaks():
+    """LocalOptions.correction_strength: C^s (1 = the paper's C, 0 = none); bad values become 1."""
+    from disco_core.errors import InputError
+    from disco_core.process.local_term import LocalOptions, shrink_correction
+
+    C = np.array([[4.0, 0.25, 1.0], [0.0, np.nan, np.inf]], np.float32)
+    np.testing.assert_allclose(shrink_correction(C, 0.5)[0], [2.0, 0.5, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(shrink_correction(C, 1.0)[0], C[0], rtol=1e-6)
+    assert np.all(shrink_correction(C, 0.0) == 1) and np.all(shrink_correction(C, 0.5)[1] == 1)
+    assert LocalOptions().correction_strength == 0.5
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(InputError, match="correction_strength"):
+            LocalOptions(correction_strength=bad).check()
