@@ -192,7 +192,7 @@ def detail_frames(dacc: DetailAccumulator, dv: DetailView, F, mesh, spots: dict,
     for s in range(0, rb.size, 16):
         r = rb[s:s + 16]
         g = np.take(flat[s:s + 16], dv.stencil, axis=1).reshape(len(r), 4, m)
-        per = (1.0 / np.maximum(spots["ft_i"][r], 1e-6)).astype(np.float32)[:, None]
+        per = (spots["gain"][r] / np.maximum(spots["ft_i"][r], 1e-6)).astype(np.float32)[:, None]  # drift too
         t_uv = interpolate_stencils(g, dv.w4, gain_m, "log", floor)
         t_uv *= per
         sig = (np.float32(sigma_px * gain) * dv.nf)[None, :] * per

@@ -272,7 +272,7 @@ def _local_batch(vs: _ViewSpots, tv: TexelView, spots: dict, ci: int, rb: np.nda
     q = vs.pq[idx]
     vals, corners = stencil_values(flat, fr, tv.stencil[q], tv.w[q], tv.inv_ft[q], floor)
     r = rb[fr]
-    scale = gain / (np.maximum(spots["ft_i"][r].astype(np.float64), 1e-6))
+    scale = gain * spots["gain"][r] / (np.maximum(spots["ft_i"][r].astype(np.float64), 1e-6))  # and drift
     ok = np.ones(idx.size, bool)
     if sat is not None:
         ok &= corners.max(axis=1) < sat

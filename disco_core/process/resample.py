@@ -218,6 +218,7 @@ SPOT_FIELDS = {
     "peak_value": (np.float32, ()),  # frame value at the integer peak
     "specular": (bool, ()),  # mirror direction near the camera: a glint may sit at the spot
     "seen": (bool, ()),  # the spot itself is visible in the frame (False: a hidden spot, use_hidden_spots)
+    "gain": (np.float32, ()),  # the frame's drift correction (1 / the laser's relative power; 1 without)
 }
 
 
@@ -455,7 +456,8 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     a = a_idx.size
     st.spots.append(dict(view=np.full(a, pre.view), color=np.full(a, ci), laser=lasers[a_idx], face=fa, bary=ba,
                          point=pa, cos_i=cos_i, ft_i=ft_i, peak_uv=spots.peak_uv[a_idx],
-                         peak_value=spots.peak_value[a_idx], specular=spec, seen=vis[a_idx]))
+                         peak_value=spots.peak_value[a_idx], specular=spec, seen=vis[a_idx],
+                         gain=np.ones(a) if frame_gain is None else frame_gain[a_idx]))
 
     # samples: bilinear look-up at the usable vertices (one gather for the batch) or their hat projections
     # (one sparse product), Eq. 1 inverted: (a, n) conf_v * R_d * F_t,i * P_c

@@ -128,3 +128,42 @@ def test_on_object_references_correct_within_each_segment_only():
         assert np.allclose(est(c, ts), want, rtol=1e-9)
     with pytest.raises(CalibrationError, match="white target"):
         white_balance_from_reference(refs, [10, 10, 10])
+
+
+def test_the_local_pass_applies_the_correction_too(caps, tmp_path):
+    """The spot table carries each frame's drift gain, and the kernels and T_rho (the second pass reads the
+    frames again) follow F: the corrected capture's kernel colours are the drift-free capture's."""
+    from disco_core.model.bundle import load_bundle
+    from disco_core.process.local_term import LocalOptions
+    from disco_core.process.pipeline import ProcessOptions, process_capture
+    from disco_core.process.resample import resample_capture
+
+    cap = tmp_path / "cap"
+    shutil.copytree(caps["drift"], cap)
+    calibrate_drift(cap, update=True)
+    g = FrameGains.from_dataset(cap)
+    sp = resample_capture(cap).spots
+    for v in np.unique(sp["view"]):
+        for ci in range(3):
+            rows = np.flatnonzero((sp["view"] == v) & (sp["color"] == ci))
+            np.testing.assert_allclose(sp["gain"][rows], g(int(v), ci, sp["laser"][rows]), rtol=1e-6)
+    assert np.all(resample_capture(caps["drift"]).spots["gain"] == 1.0)
+
+    models = {}
+    for name, c in (("nodrift", caps["nodrift"]), ("drift", caps["drift"]), ("corrected", cap)):
+        process_capture(c, tmp_path / f"{name}.disco", ProcessOptions(atlas_size=128, local=LocalOptions(kernel_size=5)))
+        models[name] = load_bundle(tmp_path / f"{name}.disco")
+
+    def kernel_colours(m):  # the pooled kernel's c1, c2 (RGB) relative to green
+        p = m.kernel_params.reshape(-1, 8)[m.atlas.chart_texel.ravel()][0].astype(float)
+        return np.r_[p[2:5] / p[3], p[5:8] / p[6]]
+
+    def log_T(m):
+        return np.log(m.T_rho.reshape(-1, 3)[m.atlas.chart_texel.ravel()].astype(float))
+
+    k0 = kernel_colours(models["nodrift"])
+    # measured: colour ratios off by 5-6 % uncorrected, within 1 % corrected
+    assert np.max(np.abs(kernel_colours(models["drift"]) / k0 - 1)) > 0.03
+    np.testing.assert_allclose(kernel_colours(models["corrected"]), k0, rtol=0.02)
+    err = {n: np.sqrt(np.mean((log_T(models[n]) - log_T(models["nodrift"])) ** 2, axis=0)) for n in ("drift", "corrected")}
+    assert np.all(err["corrected"] < err["drift"]), err  # measured: 0.0012-0.0035 against 0.0033-0.0047
