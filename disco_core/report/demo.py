@@ -16,7 +16,7 @@ from ..fsutil import atomic_write_bytes, atomic_write_json
 #: texels per side of the demo model's atlas (see run_demo)
 DEMO_ATLAS_SIZE = 256
 #: ... and its kernel width in texels
-DEMO_KERNEL_SIZE = 5
+DEMO_KERNEL_SIZE = 7
 
 
 def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str, int, int], None] | None = None,
@@ -43,8 +43,8 @@ def run_demo(out: Path, scene_path: Path | None = None, progress: Callable[[str,
     stages["simulate"] = time.perf_counter() - t
     t = time.perf_counter()
     # the demo's 160x128 cameras see ~0.7 mm per pixel: a 256^2 atlas (0.53 mm texels) matches them, a
-    # 512^2 one (the paper's and `disco process`'s default) triples the local pass; 5x5 kernels of 0.53 mm
-    # texels span 2.7 mm, about the paper's 7x7 footprint on its objects (measured: docs/local-term.md)
+    # 512^2 one (the paper's and `disco process`'s default) triples the local pass; the 7x7 kernels (the
+    # paper's size) of 0.53 mm texels reach 2 mm from the entry point (measured: docs/local-term.md)
     opts = ProcessOptions(atlas_size=DEMO_ATLAS_SIZE, local=LocalOptions(kernel_size=DEMO_KERNEL_SIZE))
     proc = process_capture(capture, bundle, opts, progress=progress)
     stages["process"] = time.perf_counter() - t
