@@ -145,7 +145,7 @@ def shrink_correction(C: np.ndarray, strength: float) -> np.ndarray:
     §7.1 shrunk towards 0 (C = 1). Why (measured, docs/local-term.md): on the demo rig a texel's C averages
     a few dozen spots whose fit residuals (beam blur, 0.7 mm pixels, the pooled shape) are of the size of the
     surface detail, so the full C adds about as much speckle as detail; half of it (like T_rho's
-    ``detail_strength``) is the better estimate under every held-out light."""
+    ``detail_strength``) relights the held-out lights better (the back light does not depend on C)."""
     C = np.asarray(C, np.float64)
     ok = np.isfinite(C) & (C > 0)
     return np.where(ok, np.exp(float(strength) * np.log(np.where(ok, C, 1.0))), 1.0).astype(np.float32)

@@ -49,7 +49,7 @@ The balance takes that excess from the far part of the same source vertex: the g
 (``E_K,k``: the energy the kernels carry per unit flux entering in k's hat, the texel kernels' energies
 averaged with hat and area weights), so that kernel + far part carry F's column energy. It is a
 scaling of the global term's vertex flux (:meth:`LocalOperator.far_flux`), free at relight time.
-Measured on the demo cow (docs/local-term.md): smooth 0.0455 -> 0.0423, shadow_edge 0.0531 ->
+Measured on the demo cow (docs/rendering.md): smooth 0.0455 -> 0.0423, shadow_edge 0.0531 ->
 0.0524, back 0.233 -> 0.201. ``balance=False`` keeps the clamp alone (the contract's version).
 
 Speed: the operator of each channel is one CSR matrix ``(n_chart, n_chart)`` float32 with int32
@@ -132,8 +132,8 @@ class LocalOperator:
     chart texel ``t``, channel c (layout ``"exponentials"``: the two windowed exponentials, see
     ``src_weights``/``dst_weights``). ``near_F``: three CSR ``(N, N)`` float32 matrices ``dF`` (mm^-2)
     to subtract from F. ``texels (n_chart,) int64`` flat indices of the chart texels (rows/columns).
-    ``far_scale (N, 3) float64``: the column balance ``s`` (ones without it), applied to the global term's
-    vertex flux by :meth:`far_flux`.
+    ``far_scale (N, 3) float64 | None``: the column balance ``s`` (None without it), applied to the global
+    term's vertex flux by :meth:`far_flux`.
     ``stats``: counts (``nnz``, ``redirected``, ``off_atlas_offsets``, ``dropped_far``,
     ``negative_fraction``, ``near_F_clamped_fraction``, ``far_scale_median``, ``far_removed_fraction``)
     and ``build_s``.

@@ -18,7 +18,8 @@ light map convolved with the spatially varying kernels (:mod:`.local`) — and t
 ``F Phi`` of the light map's hat-projected vertex flux, Gouraud-interpolated and modulated by the
 detail texture T_rho when an image is made (:mod:`.image`). Where both terms are rendered the
 near part the kernels carry is taken out of F (``F - dF``, with the far part's column balance,
-:class:`~.local.LocalOperator`), so no energy is counted twice; ``terms=("global",)`` is the global term alone with the full F.
+:class:`~.local.LocalOperator`), so no energy is counted twice; ``terms=("global",)`` is the global
+term alone with the full F.
 With ``fresnel=False`` both Fresnel factors are 1 (a scene simulated without the ``fresnel``
 effect is relit consistently).
 

@@ -241,6 +241,7 @@ def bench_full_relight(scene=None, sizes=(256, 512), kernel_size: int = 7, reps:
 
         s_loc, tex = _best(local_step, reps)
         put(col, "local term (kernels x light map, 3 sparse products)", "ms", 1e3 * s_loc)
+
         def global_step():
             phi = op.far_flux(lm.vertex_flux)
             return apply_F_fast(m, phi) - op.near_apply(phi)

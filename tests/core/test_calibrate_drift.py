@@ -151,7 +151,8 @@ def test_the_local_pass_applies_the_correction_too(caps, tmp_path):
 
     models = {}
     for name, c in (("nodrift", caps["nodrift"]), ("drift", caps["drift"]), ("corrected", cap)):
-        process_capture(c, tmp_path / f"{name}.disco", ProcessOptions(atlas_size=128, local=LocalOptions(kernel_size=5)))
+        opts = ProcessOptions(atlas_size=128, local=LocalOptions(kernel_size=5))
+        process_capture(c, tmp_path / f"{name}.disco", opts)
         models[name] = load_bundle(tmp_path / f"{name}.disco")
 
     def kernel_colours(m):  # the pooled kernel's c1, c2 (RGB) relative to green
@@ -165,5 +166,6 @@ def test_the_local_pass_applies_the_correction_too(caps, tmp_path):
     # measured: colour ratios off by 5-6 % uncorrected, within 1 % corrected
     assert np.max(np.abs(kernel_colours(models["drift"]) / k0 - 1)) > 0.03
     np.testing.assert_allclose(kernel_colours(models["corrected"]), k0, rtol=0.02)
-    err = {n: np.sqrt(np.mean((log_T(models[n]) - log_T(models["nodrift"])) ** 2, axis=0)) for n in ("drift", "corrected")}
+    err = {n: np.sqrt(np.mean((log_T(models[n]) - log_T(models["nodrift"])) ** 2, axis=0))
+           for n in ("drift", "corrected")}
     assert np.all(err["corrected"] < err["drift"]), err  # measured: 0.0012-0.0035 against 0.0033-0.0047
