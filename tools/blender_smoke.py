@@ -39,63 +39,15 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULE = "bl_ext.user_default.disco"
-PEBBLE_SCENE = """# the smoke run's pebble: marble with a vein and a painted patch (tests/data/pebble_scene.toml)
-schema_version = 1
-name = "pebble"
-seed = 11
-effects = ["fresnel", "beam_footprint", "read_noise", "shot_noise", "dynamic_range"]
-
-[mesh]
-path = "{mesh}"
-unit = "mm"
-
-[material]
-base = "marble"
-
-[[material.veins]]
-material = "skin2"
-direction = [1.0, 0.2, 0.1]
-period_mm = 14.0
-width_mm = 3.0
-strength = 0.8
-
-[[material.patches]]
-center = [0.0, -12.0, 3.0]
-radius_mm = 4.0
-transmission = [0.3, 0.15, 0.1]
-
-[rig]
-turntable_deg = [0.0, 120.0, 240.0]
-frame_storage = "float"
-frame_compression = "zip"
-
-[rig.camera]
-width = 80
-height = 64
-fov_x_deg = 22.0
-
-[[rig.cameras]]
-position = [100.0, -30.0, 25.0]
-target = [0.0, 0.0, 0.0]
-
-[[rig.cameras]]
-position = [50.0, 70.0, 70.0]
-target = [0.0, 0.0, 0.0]
-
-[rig.projector]
-position = [110.0, 15.0, 40.0]
-target = [0.0, 0.0, 0.0]
-grid_step_mm = 2.0
-beam_radius_mm = 1.0
-
-[rig.camera_model]
-full_scale = 2.0
-"""
+#: the smoke run's pebble: marble with a vein and a painted patch, the end-to-end tests' scene (its mesh is
+#: made by build_pebble)
+PEBBLE_SCENE = ROOT / "tests" / "data" / "pebble_scene.toml"
 
 
 def build_pebble(work: Path, atlas_size: int = 128) -> Path:
     """Simulate and process the pebble in ``work``; returns the bundle (``work/pebble.disco``); the
-    truth is in ``work/capture.truth`` (the scene file names its mesh by absolute path)."""
+    truth is in ``work/capture.truth`` (the scene file names its mesh by absolute path: the truth folder keeps
+    a copy of it)."""
     import trimesh
 
     from disco_core.process.pipeline import ProcessOptions, process_capture
@@ -106,7 +58,10 @@ def build_pebble(work: Path, atlas_size: int = 128) -> Path:
     work.mkdir(parents=True, exist_ok=True)
     mesh = work / "pebble.ply"
     trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(mesh)
-    (work / "scene.toml").write_text(PEBBLE_SCENE.format(mesh=mesh.resolve().as_posix()))
+    text = PEBBLE_SCENE.read_text(encoding="utf-8")
+    if 'path = "pebble.ply"' not in text:
+        raise SystemExit(f"{PEBBLE_SCENE} no longer names its mesh path = \"pebble.ply\": update build_pebble")
+    (work / "scene.toml").write_text(text.replace('path = "pebble.ply"', f'path = "{mesh.resolve().as_posix()}"', 1))
     for p in (work / "capture", work / "capture.truth", work / "pebble.disco"):
         shutil.rmtree(p, ignore_errors=True)
     simulate_capture(load_scene(work / "scene.toml"), work / "capture")

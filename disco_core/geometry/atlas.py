@@ -119,7 +119,7 @@ class Atlas:
         P = sp.csr_matrix((np.ones(len(g)), (np.arange(len(g)), link[g])), shape=(len(g), S * S))
         if self.seam_uv is None or not len(g):
             return P
-        idx, w = _bilinear_taps(self.seam_uv.reshape(-1, 2)[g], S, (self.chart_texel | self.gutter_texel).ravel())
+        idx, w = bilinear_taps(self.seam_uv.reshape(-1, 2)[g], S, (self.chart_texel | self.gutter_texel).ravel())
         ok = w.sum(1) > 1e-12
         w = np.where(ok[:, None], w / np.maximum(w.sum(1, keepdims=True), 1e-12), 0.0)
         pos = np.full(S * S, -1, np.int64)
@@ -196,7 +196,7 @@ def _face_charts(uv_faces: np.ndarray, n_uv: int) -> np.ndarray:
     return lab[f[:, 0]].astype(np.int64)
 
 
-def _bilinear_taps(uv: np.ndarray, S: int, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def bilinear_taps(uv: np.ndarray, S: int, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(idx (n, 4) int64 flat texels, w (n, 4) float64)`` bilinear taps of ``uv (n, 2)`` (clipped to
     [0, 1]); taps on texels where ``valid (S*S,)`` is False get weight 0 (weights not renormalised)."""
     q = np.clip(np.asarray(uv, np.float64), 0.0, 1.0) * S - 0.5
@@ -380,7 +380,7 @@ def sampling_matrix(atlas: Atlas, uv: np.ndarray, seams: str = "smooth") -> sp.c
     S = atlas.size
     q = np.clip(np.asarray(uv, np.float64).reshape(-1, 2), 0.0, 1.0)
     n = len(q)
-    idx, w = _bilinear_taps(q, S, (atlas.chart_texel | atlas.gutter_texel).ravel())
+    idx, w = bilinear_taps(q, S, (atlas.chart_texel | atlas.gutter_texel).ravel())
     den = w.sum(1)
     w = w / np.maximum(den, 1e-12)[:, None]
     lost = np.flatnonzero(den <= 1e-12)  # four empty taps: the nearest chart texel

@@ -66,6 +66,8 @@ import scipy.sparse as sp
 
 from ..constants import (DETAIL_NORM_ITERATIONS, DETAIL_NORM_TOL, DETAIL_POLISH_LAMBDA, DETAIL_POLISH_MAX,
                          DETAIL_SNR_CAP, LOCAL_ALPHA1_DEFAULT)
+from ..geometry.atlas import bilinear_taps
+from .local_fit import kernel_for_texels
 
 
 def gouraud_matrix(mesh, face: np.ndarray, bary: np.ndarray) -> sp.csr_matrix:
@@ -220,14 +222,7 @@ def vertex_taps(atlas, vertex_points=None) -> tuple[np.ndarray, np.ndarray, np.n
     given."""
     S = int(atlas.size)
     uv = np.asarray(atlas.uv, np.float64)
-    x = np.clip(uv[:, 0] * S - 0.5, 0.0, S - 1.0)
-    y = np.clip(uv[:, 1] * S - 0.5, 0.0, S - 1.0)
-    j0 = np.minimum(np.floor(x).astype(np.int64), max(S - 2, 0))
-    i0 = np.minimum(np.floor(y).astype(np.int64), max(S - 2, 0))
-    fx, fy = x - j0, y - i0
-    j1, i1 = np.minimum(j0 + 1, S - 1), np.minimum(i0 + 1, S - 1)
-    taps = np.stack([i0 * S + j0, i0 * S + j1, i1 * S + j0, i1 * S + j1], 1)
-    w = np.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], 1)
+    taps, w = kernel_for_texels(uv, S)
     chart = np.asarray(atlas.chart).reshape(-1)
     ct = np.asarray(atlas.chart_texel).reshape(-1)
     face_chart = np.asarray(atlas.face_chart, np.int64)
@@ -286,15 +281,8 @@ def vertex_sampling_matrix(atlas, ids: np.ndarray) -> sp.csr_matrix:
     fill = sp.csr_matrix((np.r_[np.ones(T), Pg.data], (np.r_[ids, g[Pg.row]], np.r_[np.arange(T), Pg.col])),
                          shape=(S * S, T))
     q = np.clip(np.asarray(atlas.uv, np.float64), 0.0, 1.0) * S - 0.5
-    base = np.floor(q).astype(np.int64)
-    fr = q - base
-    valid = (np.asarray(atlas.chart_texel) | np.asarray(atlas.gutter_texel)).ravel()
     Va = len(q)
-    idx, w = np.empty((Va, 4), np.int64), np.empty((Va, 4))
-    for c, (di, dj) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
-        i, j = np.clip(base[:, 1] + di, 0, S - 1), np.clip(base[:, 0] + dj, 0, S - 1)
-        idx[:, c] = i * S + j
-        w[:, c] = np.where(valid[i * S + j], (fr[:, 1] if di else 1 - fr[:, 1]) * (fr[:, 0] if dj else 1 - fr[:, 0]), 0.0)
+    idx, w = bilinear_taps(atlas.uv, S, (np.asarray(atlas.chart_texel) | np.asarray(atlas.gutter_texel)).ravel())
     den = w.sum(axis=1)
     empty = den <= 1e-12
     r = np.clip(np.rint(q).astype(np.int64), 0, S - 1)

@@ -68,6 +68,7 @@ from ..optics.dipole import Material, dipole_rd, dipole_total_reflectance
 from ..simulate.material_field import MaterialField
 from ..simulate.truth_render import subdivision_bary
 from ..simulate.truth_throughput import triangle_rule
+from .relight import column_sums
 
 #: radial grid: first spacing (mm) and geometric growth of the spacing
 GRID_H0_MM = 0.002
@@ -392,21 +393,6 @@ def _fit_channel(W: sp.csr_matrix, grid: np.ndarray, meas: np.ndarray, eta: floa
     return float(a), float(b), float(np.sqrt(np.mean(best.fun ** 2)))
 
 
-def _column_sums(model: Model, cols: np.ndarray, observed_only: bool = True) -> np.ndarray:
-    """``(len(cols), 3)``: ``sum_r A_r F[r, k]`` of the measured F over the observed rows (or all),
-    reading row blocks of the (possibly memory-mapped) F."""
-    A = model.mesh.vertex_areas
-    out = np.zeros((len(cols), 3))
-    step = 256
-    for r0 in range(0, model.mesh.n_vertices, step):  # blocks of rows of the (possibly mapped) F
-        blk = np.asarray(model.F[r0:r0 + step][:, cols], np.float64)
-        blk = np.where(np.isfinite(blk), blk, 0.0)
-        if observed_only:
-            blk = blk * np.asarray(model.observed[r0:r0 + step][:, cols], bool)[..., None]
-        out += np.einsum("r,rkc->kc", A[r0:r0 + step], blk)
-    return out * float(model.F_scale)
-
-
 def fit_dipole(model: Model, n_per_bin: int = 1500, n_bins: int = 16, n_check_columns: int = 48,
                match_energy: bool = True, seed: int = 0, min_rel: float = DIPOLE_FIT_MIN_REL) -> DipoleFit:
     """Fit a homogeneous dipole material to ``model``'s observed F entries (see the module docstring).
@@ -441,8 +427,8 @@ def fit_dipole(model: Model, n_per_bin: int = 1500, n_bins: int = 16, n_check_co
     pool = np.flatnonzero(np.asarray(model.lit, bool) & obs[np.arange(N), np.arange(N)])
     pool = pool if len(pool) else np.arange(N)
     cc = np.sort(rng.choice(pool, size=min(n_check_columns, len(pool)), replace=False))
-    e_meas = _column_sums(model, cc)  # (m, 3), observed rows
-    e_all = _column_sums(model, cc, observed_only=False)
+    e_meas = column_sums(model, cc, observed_only=True)  # (m, 3), observed rows
+    e_all = column_sums(model, cc)
     E_all, E, _ = column_sum_weights(mesh, cc, grid, row_mask=obs[:, cc].T)  # (m, G) each
     eta = float(model.eta)
     ss, sa, rmse, n_used = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.int64)

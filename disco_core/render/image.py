@@ -28,7 +28,6 @@ Camera files (TOML)::
 from __future__ import annotations
 
 import io
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +40,7 @@ from ..geometry.frames import Camera, intrinsics, look_at
 from ..geometry.raycast import first_hits
 from ..model.bundle import Model
 from ..simulate.scene import CameraSpec, parse_camera_table
+from ..tomlio import read_toml
 from .relight import Relit, transmittance
 
 #: default percentile of object pixels mapped to white in previews
@@ -57,12 +57,7 @@ def load_camera(path: str | Path) -> Camera:
     """Read a camera TOML file (``[camera]`` table, see the module docstring) -> :class:`Camera`."""
     path = Path(path)
     where = str(path)
-    if not path.is_file():
-        raise InputError("camera file not found", where, "check the path given to --camera")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SchemaError(f"not valid TOML: {exc}", where) from exc
+    raw = read_toml(path, "camera file", "check the path given to --camera")
     if not isinstance(raw.get("camera"), dict):
         raise SchemaError("missing [camera] table", where, "add [camera] with position, target, width, height, fov_x_deg")
     return camera_from_spec(parse_camera_table(raw["camera"], where))

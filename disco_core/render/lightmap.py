@@ -180,7 +180,6 @@ def light_map_figure(path, lm: LightMap, atlas, light: int = 0, title: str | Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..fsutil import atomic_write_bytes
     from .image import srgb_encode
 
     if not 0 <= light < lm.n_lights:
@@ -203,13 +202,9 @@ def light_map_figure(path, lm: LightMap, atlas, light: int = 0, title: str | Non
     ax.set_yticks([])
     ax.set_xlabel("irradiance at chart texels (shadows by ray casting); gutter texels at half brightness",
                   fontsize=8)
-    import io
+    from ..report.figures import save_figure
 
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 __all__ = ["LightMap", "light_map", "light_map_figure", "chart_texels", "chart_position", "texel_geometry",

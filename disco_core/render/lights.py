@@ -56,7 +56,6 @@ a projector's ``texture`` path is relative to the light file.
 """
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +67,7 @@ from ..geometry.frames import look_at
 from ..geometry.mesh import Mesh
 from ..geometry.raycast import unoccluded_along, unoccluded_towards
 from ..simulate.scene import LIGHT_TYPES, SLIDE_PATTERNS, LightSpec, parse_light_table
+from ..tomlio import read_toml
 
 #: light types with a position (rejected inside a closed object)
 POSITIONED_TYPES = ("point", "spot", "projector")
@@ -84,12 +84,7 @@ def load_lights(path: str | Path) -> list[LightSpec]:
     """
     path = Path(path)
     where = str(path)
-    if not path.is_file():
-        raise InputError("light file not found", where, "check the path given to --lights")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SchemaError(f"not valid TOML: {exc}", where) from exc
+    raw = read_toml(path, "light file", "check the path given to --lights")
     if "lights" in raw:
         tables = raw["lights"]
         if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):

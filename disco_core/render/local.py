@@ -74,6 +74,7 @@ from ..constants import LOCAL_WINDOW_INNER, LOCAL_MAX_REACH
 from ..errors import InputError
 from ..model.kernels import ALPHA1, ALPHA2, C1, C2, C_CLAMP, N_PARAMS
 from .lightmap import check_atlas, chart_position, chart_texels, object_cache, texel_geometry
+from .relight import column_sums
 
 SPLITS = ("window", "residual")
 #: operator layouts: one matrix per channel, or (window split, fitted kernels only) the two exponentials
@@ -378,17 +379,6 @@ def _far_blocks(model, mats_dF, pair_t: np.ndarray, pair_u: np.ndarray) -> np.nd
     return Fb.reshape(len(pair_t), 9, 3).astype(np.float32)
 
 
-def _column_energy(model) -> np.ndarray:
-    """``(N, 3)``: ``E_F,k = sum_r A_r F[r, k]`` x F_scale (F read in row blocks; non-finite entries as 0)."""
-    A = np.asarray(model.mesh.vertex_areas, np.float64)
-    N = len(A)
-    out = np.zeros((N, 3))
-    for r0 in range(0, N, 256):  # row blocks of the (memory-mapped) F
-        blk = np.asarray(model.F[r0:r0 + 256], np.float64)
-        out += np.einsum("r,rkc->kc", A[r0:r0 + len(blk)], np.where(np.isfinite(blk), blk, 0.0))
-    return out * float(model.F_scale)
-
-
 def _far_balance(model, atlas, mats, near_F, area, layout, src_weights=(), dst_weights=None):
     """The column balance ``s (N, 3)`` of the module docstring and its stats."""
     from .lightmap import hat_matrix
@@ -404,7 +394,7 @@ def _far_balance(model, atlas, mats, near_F, area, layout, src_weights=(), dst_w
     H = hat_matrix(model.mesh, atlas)
     wsum = np.asarray(H @ a, np.float64)
     E_K = np.asarray(H @ (a[:, None] * e), np.float64) / np.maximum(wsum, 1e-300)[:, None]
-    E_F = _column_energy(model)
+    E_F = column_sums(model)
     E_dF = np.stack([np.asarray(A @ near_F[c], np.float64).ravel() for c in range(3)], axis=1)
     far = E_F - E_dF
     ok = (far > 1e-12 * max(float(np.abs(E_F).max(initial=0.0)), 1e-300)) & (wsum[:, None] > 0)

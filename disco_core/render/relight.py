@@ -69,6 +69,25 @@ def incident_flux(model: Model, lights, fresnel: bool = True) -> np.ndarray:
     return E * (ft * mesh.vertex_areas[None, :])[..., None]
 
 
+def column_sums(model: Model, cols=None, observed_only: bool = False) -> np.ndarray:
+    """``(len(cols), 3)`` (all N columns for ``cols=None``): ``E_k = sum_r A_r F[r, k]`` x F_scale, the
+    exitant power per unit flux entering in vertex k's hat, over all rows or (``observed_only``) the
+    measured ones. Reads F in blocks of ``ROW_BLOCK`` rows (it may be memory-mapped); non-finite entries
+    count as 0."""
+    A = model.mesh.vertex_areas
+    N = model.mesh.n_vertices
+    out = np.zeros((N if cols is None else len(cols), 3))
+    for r0 in range(0, N, ROW_BLOCK):  # blocks of rows of the (possibly mapped) F
+        blk = np.asarray(model.F[r0:r0 + ROW_BLOCK] if cols is None else model.F[r0:r0 + ROW_BLOCK][:, cols],
+                         np.float64)
+        blk = np.where(np.isfinite(blk), blk, 0.0)
+        if observed_only:
+            obs = model.observed[r0:r0 + ROW_BLOCK]
+            blk = blk * np.asarray(obs if cols is None else obs[:, cols], bool)[..., None]
+        out += np.einsum("r,rkc->kc", A[r0:r0 + ROW_BLOCK], blk)
+    return out * float(model.F_scale)
+
+
 def apply_F(F, phi, F_scale: float = 1.0, row_block: int = ROW_BLOCK) -> np.ndarray:
     """``B[l, r, c] = F_scale * sum_k F[r, k, c] phi[l, k, c]``.
 
@@ -265,5 +284,5 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     return Relit(finite_or_zero(B.astype(MODEL_DTYPE)), local, T, want, atlas, lm.names, sec)
 
 
-__all__ = ["transmittance", "incident_flux", "apply_F", "apply_F_fast", "relight_vertices", "radiance_towards",
+__all__ = ["transmittance", "incident_flux", "column_sums", "apply_F", "apply_F_fast", "relight_vertices", "radiance_towards",
            "relight_full", "Relit", "parse_terms", "has_local_term", "TERMS", "GLOBAL_FLUX", "ROW_BLOCK", "F_COPY_MAX_BYTES"]

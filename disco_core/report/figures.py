@@ -35,13 +35,22 @@ def _plt():
     return plt
 
 
-def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Render a matplotlib figure to PNG bytes and write them atomically; closes the figure."""
+def save_figure(fig, path: str | Path, dpi: int = 110, max_bytes: int | None = None) -> Path:
+    """Render a matplotlib figure to PNG bytes and write them atomically; closes the figure. Over
+    ``max_bytes`` (None: no limit) the PNG is re-encoded with a 256-colour palette."""
     plt = _plt()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    data = buf.getvalue()
+    if max_bytes is not None and len(data) > max_bytes:
+        from PIL import Image
+
+        img = Image.open(io.BytesIO(data)).convert("RGB").quantize(colors=256)
+        buf = io.BytesIO()
+        img.save(buf, format="PNG", optimize=True)
+        data = buf.getvalue()
+    atomic_write_bytes(path, data)
     return Path(path)
 
 

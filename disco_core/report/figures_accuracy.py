@@ -8,7 +8,7 @@ dimension; the Pareto front of each panel (no other point both cheaper and more 
 :func:`~disco_core.report.accuracy_bench.pareto_front`) is the staircase through the ringed points.
 An axis is logarithmic when its values span more than :data:`LOG_SPAN_X` (times) or
 :data:`LOG_SPAN_Y` (errors); overlapping labels move up or down. matplotlib, Agg backend; written
-atomically (palette PNG when large, :func:`~disco_core.report.figures_holefill._save`).
+atomically (palette PNG when large, :func:`~disco_core.report.figures.save_figure`).
 """
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .figures_holefill import _plt, _save
+from .figures import _plt, save_figure
+from .figures_holefill import DPI, MAX_PNG_BYTES
 
 #: colour per dimension (others: grey)
 COLORS = {"base": "black", "vertices": "tab:blue", "views": "tab:orange", "kernel": "tab:green",
@@ -100,7 +101,7 @@ def figure_pareto(path: str | Path, rows: list[dict]) -> Path:
     fig.suptitle("What accuracy costs (held-out lights and cameras; one dimension varied at a time)",
                  fontsize=10)
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_figure(fig, path, DPI, MAX_PNG_BYTES)
 
 
 __all__ = ["figure_pareto", "COLORS"]

@@ -18,13 +18,12 @@ palette when over ``MAX_PNG_BYTES``.
 """
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
-from ..fsutil import atomic_write_bytes
 from ..geometry.atlas import Atlas, fill_gutter
+from .figures import save_figure
 
 MAX_PNG_BYTES = 300_000  # texture-heavy panels; palette re-encoding bands the normal map
 DPI = 100
@@ -102,19 +101,7 @@ def figure_atlas(path: str | Path, atlas: Atlas, texture: np.ndarray | None = No
     fig.suptitle(title or (f"atlas {S}x{S}, gutter {atlas.gutter}: {int(info.get('charts', 0))} charts, "
                            f"texel {info.get('texel_mm', atlas.texel_mm):.2f} mm, "
                            f"{100 * info.get('used_fraction', 0):.0f}% of texels in charts"), fontsize=11)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    data = buf.getvalue()
-    if len(data) > MAX_PNG_BYTES:
-        from PIL import Image
-
-        img = Image.open(io.BytesIO(data)).convert("RGB").quantize(colors=256)
-        buf = io.BytesIO()
-        img.save(buf, format="PNG", optimize=True)
-        data = buf.getvalue()
-    atomic_write_bytes(path, data)
-    return Path(path)
+    return save_figure(fig, path, DPI, MAX_PNG_BYTES)
 
 
 def write_demo_atlas_figure(path: str | Path, size: int = 256, gutter: int = 5) -> dict:

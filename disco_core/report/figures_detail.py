@@ -7,12 +7,11 @@ panel shows the histogram of ``T_rho`` over the chart texels. matplotlib Agg; wr
 """
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
-from ..fsutil import atomic_write_bytes
+from .figures import save_figure
 
 DPI = 100
 
@@ -47,9 +46,4 @@ def detail_figure(path: str | Path, atlas, T_rho: np.ndarray, channel: int = 1, 
     ax[1].set_title(f"5/50/95 %: {q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f}")
     if title:
         fig.suptitle(title, fontsize=10)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    return save_figure(fig, path, DPI)

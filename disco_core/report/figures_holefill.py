@@ -24,14 +24,13 @@ stored as palette PNGs when that keeps them under :data:`MAX_PNG_BYTES`.
 """
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
-from ..fsutil import atomic_write_bytes, atomic_write_json
+from ..fsutil import atomic_write_json
 from ..render.image import pixel_hits
-from .figures import MISSING_RGB, _column_rgb, column_camera
+from .figures import MISSING_RGB, _column_rgb, column_camera, save_figure
 
 #: each figure's PNG stays below this size (docs/figures)
 MAX_PNG_BYTES = 200_000
@@ -47,24 +46,6 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def _save(fig, path: Path) -> Path:
-    """PNG at :data:`DPI`; re-encoded with a 256-colour palette when over :data:`MAX_PNG_BYTES`."""
-    plt = _plt()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    data = buf.getvalue()
-    if len(data) > MAX_PNG_BYTES:
-        from PIL import Image
-
-        img = Image.open(io.BytesIO(data)).convert("RGB").quantize(colors=256)
-        buf = io.BytesIO()
-        img.save(buf, format="PNG", optimize=True)
-        data = buf.getvalue()
-    atomic_write_bytes(path, data)
-    return path
 
 
 def figure_tradeoff(path: str | Path, rows: list[dict], default_iterations: int | None = None) -> Path:
@@ -116,7 +97,7 @@ def figure_tradeoff(path: str | Path, rows: list[dict], default_iterations: int 
         ax.legend(fontsize=8, loc="upper right", framealpha=0.9)
     fig.suptitle("Hole filling (§6.2): what accuracy costs in time", fontsize=11)
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_figure(fig, path, DPI, MAX_PNG_BYTES)
 
 
 def _crop(hit: np.ndarray, H: int, W: int, margin: int = 6) -> tuple[slice, slice]:
@@ -190,7 +171,7 @@ def figure_column_truth(path: str | Path, case, size: int = 260, floor_rel: floa
     fig.suptitle(f"F column of vertex {k} (light in at the star) before and after hole filling; log-RMSE of the "
                  f"filled rows {rms:.2f} ln units (floor {LOG_FLOOR_REL if floor_rel is None else floor_rel:g} "
                  "x peak)", fontsize=10)
-    return _save(fig, Path(path))
+    return save_figure(fig, path, DPI, MAX_PNG_BYTES)
 
 
 def write_holefill_figures(rows: list[dict], out_dir: str | Path, column=None) -> list[Path]:

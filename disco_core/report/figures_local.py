@@ -18,17 +18,16 @@ matplotlib with the Agg backend (selected inside the functions); files are writt
 """
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..constants import ETA_DEFAULT
-from ..fsutil import atomic_write_bytes
 from ..model.kernels import falloff
 from ..optics.color import RGB_TO_XYZ
 from ..optics.dipole import Material, dipole_rd
+from .figures import save_figure
 
 DPI = 100
 #: the demo figure's path, relative to the repository root
@@ -220,12 +219,7 @@ def figure8(path: str | Path, d_texel, d_peak, values, params, material: Materia
     axes[0].set_ylabel(r"luminance of $R_d$ (mm$^{-2}$)")
     if title:
         fig.suptitle(title, fontsize=10)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    return save_figure(fig, path, DPI)
 
 
 def write_figure8_demo(path: str | Path = DEMO_PATH, seed: int = 3) -> dict:

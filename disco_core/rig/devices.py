@@ -24,13 +24,13 @@ from __future__ import annotations
 import logging
 import math
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 from ..constants import RIG_POLL_S, RIG_REPLY_TIMEOUT_S, RIG_RETRIES, TURNTABLE_POSITION_TOL_DEG
 from ..errors import InputError, SchemaError
+from ..tomlio import read_toml, toml_value
 from .errors import DeviceError, DeviceTimeout
 from .errors import ProtocolError
 from .events import DeviceEvent
@@ -185,15 +185,7 @@ class RigConfig:
 
 
 def _toml(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    raise InputError(f"cannot write {v!r} ({type(v).__name__}) to rig.toml")
+    return toml_value(v, "rig.toml")
 
 
 def _section(cls, table, where: str, base: Path | None):
@@ -245,12 +237,7 @@ def rig_config_from_dict(d: dict, where: str = "rig.toml", base: Path | None = N
 def load_rig(path: str | Path) -> RigConfig:
     """Read and validate a rig.toml (:class:`~disco_core.errors.SchemaError` naming the key on a bad one)."""
     p = Path(path)
-    try:
-        d = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("rig description not found", str(p), "pass --rig PATH to an existing rig.toml") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise SchemaError(f"not valid TOML: {e}", str(p)) from None
+    d = read_toml(p, "rig description", "pass --rig PATH to an existing rig.toml")
     cfg = rig_config_from_dict(d, str(p), p.resolve().parent)
     cfg.source = p
     return cfg

@@ -29,7 +29,7 @@ from ..errors import InputError
 from .errors import (DeviceAlarm, DeviceDisconnected, DeviceError, DeviceRejected, DeviceReset, DeviceTimeout,
                      InterlockOpen, MalformedReply, PositionError, ProtocolError)
 from .events import DeviceEvent, EventLog
-from .transport import SerialTransport
+from .transport import SerialDriver, SerialTransport
 
 log = logging.getLogger("disco.rig")
 
@@ -195,7 +195,7 @@ def format_move(axis: str, deg: float, feed_deg_min: float | None = None) -> byt
 
 # ---------------------------------------------------------------------------------------- driver
 
-class GrblTurntable:
+class GrblTurntable(SerialDriver):
     """A GRBL-controlled turntable; implements :class:`disco_core.rig.devices.Turntable`.
 
     Angles are degrees in the frames convention (counter-clockwise about +Z seen from above, as
@@ -238,20 +238,7 @@ class GrblTurntable:
             self.t.drain(quiet_s=2 * self.poll_s)
             return self.status()
 
-    def close(self) -> None:
-        self.t.close()
-
-    def __enter__(self) -> "GrblTurntable":
-        self.open()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     # ----------------------------------------------------------------- low level
-    def _err(self, cls, what: str, command: str | None, fix: str | None = None, code: int | None = None):
-        return cls(what, device=self.name, port=self.t.port, command=command, fix=fix, code=code)
-
     def _handle(self, ln: GrblLine, command: str) -> None:
         """Raise for the lines that end a command abnormally; record feedback."""
         if ln.kind == "banner":

@@ -18,7 +18,6 @@ drift as its main colour artefact and assumes constant power, §4.4).
 from __future__ import annotations
 
 import hashlib
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 from ..constants import (ACQUISITION_FPS, CHANNELS, LASER_WAVELENGTHS_NM, SIM_CAMERA_MOVE_S,
                          SIM_LASER_WARMUP_S, SIM_TURNTABLE_MOVE_S)
 from ..errors import InputError
+from ..tomlio import toml_value
 from ..geometry.frames import Camera, Projector, intrinsics, look_at
 
 PLAN_FORMAT = "disco-plan"
@@ -292,23 +292,7 @@ class ScanPlan:
 
 
 def _t(v) -> str:
-    """A TOML value (floats with repr: exact round trip)."""
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        if not math.isfinite(f):
-            raise InputError(f"cannot write {f!r} to a plan")
-        return repr(f)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_t(x) for x in v) + "]"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    raise InputError(f"cannot write {v!r} ({type(v).__name__}) to a plan")
+    return toml_value(v, "a plan")
 
 
 # ------------------------------------------------------------------------------------------- from a scene

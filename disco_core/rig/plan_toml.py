@@ -6,15 +6,15 @@ never falls back to a default. The plan itself (layout in acquisition order, est
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from ..constants import (ACQUISITION_FPS, CHANNELS, ETA_DEFAULT, LASER_WAVELENGTHS_NM, SIM_CAMERA_MOVE_S,
                          SIM_LASER_WARMUP_S, SIM_TURNTABLE_MOVE_S)
-from ..errors import InputError, SchemaError
+from ..errors import SchemaError
 from ..fsutil import load_npy
+from ..tomlio import read_toml
 from ..geometry.frames import Camera, Projector, intrinsics, look_at, projector_looking_at
 from .plan import COMPRESSIONS, PLAN_FORMAT, PLAN_SCHEMA_VERSION, STORAGES, Pacing, PlanView, ScanPlan
 
@@ -215,12 +215,7 @@ def plan_from_dict(d: dict, where: str = "plan.toml", base: Path | None = None) 
 def load_plan(path: str | Path) -> ScanPlan:
     """Read and validate a plan TOML (:class:`SchemaError` naming the key on a bad one)."""
     p = Path(path)
-    try:
-        d = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("scan plan not found", str(p), "make one with `disco plan SCENE --out plan.toml`") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise SchemaError(f"not valid TOML: {e}", str(p)) from None
+    d = read_toml(p, "scan plan", "make one with `disco plan SCENE --out plan.toml`")
     plan = plan_from_dict(d, str(p), p.resolve().parent)
     plan.source = p
     return plan

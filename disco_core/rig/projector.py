@@ -35,7 +35,7 @@ from .errors import (ChecksumError, DeviceAlarm, DeviceDisconnected, DeviceError
                      DeviceTimeout, FrameLengthError, InterlockOpen, LaserFault, MalformedReply, PositionError,
                      ProtocolError)
 from .events import DeviceEvent, EventLog
-from .transport import SerialTransport
+from .transport import SerialDriver, SerialTransport
 
 log = logging.getLogger("disco.rig")
 
@@ -227,7 +227,7 @@ def parse_state(reply: Reply) -> ProjectorState:
 
 # ---------------------------------------------------------------------------------------- driver
 
-class GalvoProjector:
+class GalvoProjector(SerialDriver):
     """Driver of a ``disco-galvo/1`` projector; implements :class:`disco_core.rig.devices.LaserProjector`.
 
     Every command is absolute (idempotent), so transient faults (timeout, garbled reply, our request
@@ -262,16 +262,6 @@ class GalvoProjector:
         self._identify()
         return self.state(check=False)
 
-    def close(self) -> None:
-        self.t.close()
-
-    def __enter__(self) -> "GalvoProjector":
-        self.open()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def _identify(self) -> dict:
         r = self._transact("ID?", check_sid=False)
         f = dict(r.fields or {})
@@ -287,9 +277,6 @@ class GalvoProjector:
         return self.identity
 
     # ----------------------------------------------------------------- transactions
-    def _err(self, cls, what, command, fix=None, code=None):
-        return cls(what, device=self.name, port=self.t.port, command=command, fix=fix, code=code)
-
     def _await(self, seq: int, body: str, timeout: float, check_sid: bool) -> Reply:
         deadline = time.monotonic() + timeout
         while True:

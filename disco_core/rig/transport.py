@@ -227,3 +227,28 @@ class SerialTransport:
                 lines.append(line)
         self._buf.clear()
         return lines
+
+
+class SerialDriver:
+    """What the device drivers on a :class:`SerialTransport` share (``t``: the transport, ``name``: the
+    device): :meth:`close`, use as a context manager (``with`` opens with the driver's own ``open``), and
+    errors naming the device, the port and the command."""
+
+    t: SerialTransport
+    name: str
+
+    def open(self):
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.t.close()
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _err(self, cls, what: str, command: str | None, fix: str | None = None, code: int | None = None):
+        return cls(what, device=self.name, port=self.t.port, command=command, fix=fix, code=code)
