@@ -270,3 +270,19 @@ BLENDER_PROJECTOR_CONE_MARGIN = 1.01
 #: Cycles comparison (render.cycles_twin): pixels count where every render's alpha is at least this (the
 #: silhouette's partly covered pixels are left out)
 COMPARE_MIN_ALPHA = 0.999
+
+# --- environment lights (disco_core.specs; the renderer's render.lights, the truth's simulate.truth_lights) ---
+#: the model renderer integrates an environment over this many fixed Fibonacci-sphere directions (each a
+#: directional light of solid angle 4 pi / n, shadowed); on the demo cow (vertices) the irradiance differs from
+#: that of 4x the directions by 0.28 % RMS (uniform sky), 0.27 % / 0.44 % / 0.75 % (lobes, kappa = 4 / 8 / 16;
+#: docs/rendering.md): sharper lobes need more (``env_directions``)
+ENV_DIRECTIONS = 1024
+#: point x direction pairs per Embree call of the environment integration (bounded temporaries, ~250 MB)
+ENV_RAY_BLOCK = 2_000_000
+#: the ground truth integrates an environment over each point's own hemisphere: this many rings (Gauss-Legendre
+#: in cos theta, cosine-weighted) x angles (each ring turned by the golden ratio); on the demo cow its
+#: irradiance differs from that of 4x the directions by 0.35 % RMS (uniform sky), 0.55 % (a lobe, kappa = 8):
+#: the self-shadowing's edges dominate (exact for an unshadowed uniform sky)
+TRUTH_ENV_GRID = (16, 32)
+#: the truth's shadow rays start this far (mm) above the surface along its normal
+TRUTH_SHADOW_OFFSET_MM = 2e-3

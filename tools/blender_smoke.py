@@ -104,7 +104,7 @@ def setup_scene(bpy, disco, bundle: Path, tmp: Path, resolution: int, view=(-0.4
     from disco_core.model.bundle import load_bundle
     from disco_core.render.blender_compare import write_png
     from disco_core.render.blender_lights import MW_PER_W, blender_light
-    from disco_core.simulate.scene import LightSpec
+    from disco_core.specs.lights import LightSpec
 
     scene = bpy.context.scene
     scene.unit_settings.scale_length = 1.0  # one Blender unit = 1 m

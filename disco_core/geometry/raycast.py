@@ -44,6 +44,16 @@ def first_hits(mesh: Mesh, origins, directions) -> tuple[np.ndarray, np.ndarray,
     return face >= 0, face, point, bary
 
 
+def any_hit(mesh: Mesh, origins, directions) -> np.ndarray:
+    """``(n,) bool``: does each ray ``origins, directions (n, 3)`` hit the mesh at all? Occlusion only
+    (no hit point or distance), several times faster than :func:`first_hits`: for lights at infinity."""
+    o = np.ascontiguousarray(origins, dtype=np.float64)
+    d = np.ascontiguousarray(directions, dtype=np.float64)
+    if len(o) == 0:
+        return np.zeros(0, bool)
+    return np.asarray(_intersector(mesh).intersects_any(o, d), bool)
+
+
 def barycentric(mesh: Mesh, faces, points) -> np.ndarray:
     """Barycentric coordinates ``(n, 3)`` of ``points (n,3)`` in ``faces (n,)``, clipped to the triangle."""
     tri = mesh.vertices[mesh.faces[np.asarray(faces)]]

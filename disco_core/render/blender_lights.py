@@ -5,7 +5,7 @@ under the *same* lights, so a Blender light must mean in disco exactly what it m
 module is the one place that converts them (no ``bpy`` here: the extension reads a light object into
 a plain :class:`BlenderLight` and back). Checked against Cycles renders of a diffuse plane (the
 extension's tests): a point light of power ``P`` watts gives the irradiance ``P / (4 pi d^2)``, a sun
-of strength ``S`` gives ``S cos``, a spot's cone is :func:`disco_core.render.lights.spot_falloff`, and a
+of strength ``S`` gives ``S cos``, a spot's cone is :func:`disco_core.specs.emission.spot_falloff`, and a
 textured spot built by :func:`slide_mapping` projects its image as disco's projector does.
 
 **Axes.** A Blender light shines along its local -Z; local +Y is its up and +X its right (seen from
@@ -23,15 +23,16 @@ ellipse, which disco has not got).
   ``(x, y, z)`` as ``s = kx * x / (-z) + 1/2``, ``t = ky * y / (-z) + 1/2``; Blender's image
   coordinates, t = 0 the bottom row) -> ``projector``. disco's slide coordinates are
   ``u = (x / -z) / tan(fov/2)``, ``v = (y / -z) / tan(fov/2)`` with ``u`` in [-1, 1] over the full
-  horizontal field of view and ``v`` in [-1/aspect, 1/aspect] (:mod:`disco_core.render.lights`), so
+  horizontal field of view and ``v`` in [-1/aspect, 1/aspect] (:mod:`disco_core.specs.projector`), so
   ``kx = 1 / (2 tan(fov/2))`` and ``ky = aspect * kx`` (:func:`slide_mapping`); the image is disco's
   slide turned upside down (Blender stores the bottom row first, disco's slide the top row first).
   The spot's cone must cover the slide's frustum (``spot_size >=`` :func:`projector_spot_size`) and
   ``spot_blend`` must be 0, or Cycles would dim or cut the picture where disco does not.
-  Area lights are refused (disco has none).
+  Area lights are refused (disco has none). disco's ``environment`` light (a distant sky) is
+  Blender's world; :func:`blender_light` refuses it for now (the world is not exported yet).
 
 **Units.** Cycles knows no units: a point light of ``P`` "watts" gives ``P / (4 pi d^2)`` per
-Blender unit squared. disco works in mW and mm (:mod:`disco_core.render.lights`). We take a Blender
+Blender unit squared. disco works in mW and mm (:mod:`disco_core.specs.lights`). We take a Blender
 watt as a watt: intensity ``I = 1000 P / (4 pi)`` mW/sr per channel (times the light's colour and
 ``2^exposure``); a sun's strength ``S`` is ``S * 1000 / k^2`` mW/mm^2, ``k`` the millimetres per
 Blender unit (for a metre scene exactly W/m^2 -> mW/mm^2). Then disco's radiance in mW mm^-2 sr^-1
@@ -52,8 +53,8 @@ import numpy as np
 from ..constants import BLENDER_PROJECTOR_CONE_MARGIN, BLENDER_UNIFORM_SCALE_TOL
 from ..errors import InputError
 from ..geometry.blender_frames import TurntableFrame
-from ..simulate.scene import LightSpec
-from .lights import load_slide, projector_frame, slide_aspect
+from ..specs.lights import LightSpec
+from ..specs.projector import load_slide, projector_frame, slide_aspect, slide_value
 
 #: Blender light types this module converts
 BLENDER_TYPES = ("POINT", "SPOT", "SUN")
@@ -210,6 +211,10 @@ def _split(c: np.ndarray) -> tuple[np.ndarray, float]:
 def blender_light(spec: LightSpec, frame: TurntableFrame) -> BlenderLight:
     """Inverse of :func:`light_spec`: the Blender light showing ``spec`` (a projector's slide in
     Blender's row order, its cone :data:`BLENDER_PROJECTOR_CONE_MARGIN` times the frustum's)."""
+    if spec.type == "environment":
+        raise InputError(f"light {spec.name!r} is an environment light: its Blender counterpart is the world, "
+                         "which disco does not export yet", "blender lights",
+                         "set the Blender world by hand, or relight with point, spot, sun or projector lights")
     k = float(frame.mm_per_unit)
     c = np.asarray(spec.color, float)
     if spec.type == "directional":
@@ -237,8 +242,6 @@ def blender_light(spec: LightSpec, frame: TurntableFrame) -> BlenderLight:
         H = max(1, int(round(W / aspect)))
         u = (np.arange(W) + 0.5) / W * 2.0 - 1.0
         v = (1.0 - (np.arange(H) + 0.5) / H * 2.0) / aspect
-        from .lights import slide_value
-
         uu, vv = np.meshgrid(u, v)
         slide = slide_value(spec, np.stack([uu.ravel(), vv.ravel()], 1)).reshape(H, W, 3)
         aspect = W / H

@@ -39,9 +39,10 @@ from ..fsutil import atomic_write_bytes
 from ..geometry.frames import Camera, intrinsics, look_at
 from ..geometry.raycast import first_hits
 from ..model.bundle import Model
-from ..simulate.scene import CameraSpec, parse_camera_table
+from ..specs.cameras import CameraSpec, parse_camera_table
 from ..tomlio import read_toml
-from .relight import Relit, transmittance
+from .lights import transmittance
+from .relight import Relit
 
 #: default percentile of object pixels mapped to white in previews
 PREVIEW_PERCENTILE = 99.0

@@ -5,10 +5,11 @@ map" (§3.1); rendering "first render[s] an illumination map of the object" (§8
 
 - ``E (n_lights, S, S, 3)``: irradiance (mW/mm^2) at every CHART texel's surface point with its
   interpolated normal (``atlas.point``, ``atlas.normal``), shadows included — one call of
-  :func:`~disco_core.render.lights.irradiance_and_cosine` on the chart texels only (gutter texels
+  :func:`~disco_core.render.lights.irradiance_and_entering` on the chart texels only (gutter texels
   stand for points of other charts and own no area; empty texels are 0);
 - ``flux (n_lights, n_chart, 3)``: the flux entering through each chart texel,
-  ``Phi_t = E_t * Ft_i(cos_t, eta) * area_t`` (mW; ``atlas.area`` sums to the mesh area);
+  ``Phi_t = E_t * Ft_i(cos_t, eta) * area_t`` (mW; ``atlas.area`` sums to the mesh area; for an
+  environment light ``E_t Ft_i`` is summed over its directions);
 - ``vertex_flux (n_lights, N, 3)``: its hat projection onto the mesh vertices,
   ``Phi_k = sum_t b_k(t) Phi_t`` with ``b(t)`` the texel's barycentrics in its face — the flux the
   global term F multiplies (CONTRACTS3 §4). The projection matrix ``H (N x n_chart)`` is built once
@@ -29,8 +30,8 @@ import scipy.sparse as sp
 
 from ..dtypes import IMAGE_DTYPE, finite_or_zero
 from ..errors import InputError
-from .lights import irradiance_and_cosine, light_names
-from .relight import transmittance
+from ..specs.lights import light_names
+from .lights import irradiance_and_entering
 
 _CACHES: dict[int, tuple] = {}
 
@@ -159,10 +160,9 @@ def light_map(model, lights, fresnel: bool = True) -> LightMap:
     S = int(atlas.size)
     ids = chart_texels(atlas)
     P, Nrm, area = texel_geometry(atlas)
-    E, cos = irradiance_and_cosine(mesh, P, Nrm, lights)  # (nL, n_chart, 3), (nL, n_chart)
+    E, e_in = irradiance_and_entering(mesh, P, Nrm, lights, model.eta, fresnel)  # (nL, n_chart, 3) each
     nL = E.shape[0]
-    ft = transmittance(cos, model.eta, fresnel)
-    flux = finite_or_zero((E * (ft * area[None, :])[..., None]).astype(np.float32))
+    flux = finite_or_zero((e_in * area[None, :, None]).astype(np.float32))
     H = hat_matrix(mesh, atlas)
     X = np.ascontiguousarray(flux.transpose(1, 0, 2).reshape(len(ids), nL * 3))
     vflux = np.asarray(H @ X, np.float64).reshape(mesh.n_vertices, nL, 3).transpose(1, 0, 2)

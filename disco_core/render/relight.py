@@ -2,8 +2,9 @@
 
 Eq. 1 discretised with the Galerkin convention of §6 (hat functions at the vertices):
 
-- per-vertex irradiance ``E_k`` (vertex positions and normals, shadows by ray casting,
-  :mod:`disco_core.render.lights`);
+- per-vertex entering light ``E_k Ft_i`` (vertex positions and normals, shadows by ray casting,
+  :func:`disco_core.render.lights.entering_light`: ``E_k * Ft_i(cos_k, eta)`` for a light with one
+  direction, the sum over directions for an environment);
 - incident flux through vertex k's hat function ``Phi_k = E_k * Ft_i(cos_k, eta) * A_k``
   (``A_k`` = :attr:`Mesh.vertex_areas`, the hat-function integral);
 - radiosity at vertex r ``B_r = sum_k F[r, k] Phi_k`` per channel (F estimates the hat-weighted
@@ -36,8 +37,8 @@ import numpy as np
 from ..dtypes import MODEL_DTYPE, finite_or_zero
 from ..errors import InputError
 from ..model.bundle import Model
-from ..optics.fresnel import fresnel_transmittance
-from .lights import irradiance_and_cosine
+from ..specs.lights import light_names
+from .lights import entering_light, transmittance
 
 #: rows of F read at a time (a float32 block of 256 x N x 3 is 9 MB for N = 3000)
 ROW_BLOCK = 256
@@ -53,20 +54,11 @@ TERMS = ("local", "global")
 GLOBAL_FLUX = ("lightmap", "point")
 
 
-def transmittance(cos, eta: float, fresnel: bool = True) -> np.ndarray:
-    """``Ft(cos, eta)`` of the input's shape, or ones when ``fresnel`` is False. Zero where cos <= 0."""
-    cos = np.asarray(cos, dtype=np.float64)
-    if not fresnel:
-        return (cos > 0).astype(np.float64)
-    return np.where(cos > 0, fresnel_transmittance(cos, eta), 0.0)
-
-
 def incident_flux(model: Model, lights, fresnel: bool = True) -> np.ndarray:
     """``(n_lights, N, 3) float64`` Phi_k = E_k Ft_i(k) A_k in mW through each vertex's hat function."""
     mesh = model.mesh
-    E, cos = irradiance_and_cosine(mesh, mesh.vertices, mesh.vertex_normals, lights)
-    ft = transmittance(cos, model.eta, fresnel)
-    return E * (ft * mesh.vertex_areas[None, :])[..., None]
+    e_in = entering_light(mesh, mesh.vertices, mesh.vertex_normals, lights, model.eta, fresnel)
+    return e_in * mesh.vertex_areas[None, :, None]
 
 
 def column_sums(model: Model, cols=None, observed_only: bool = False) -> np.ndarray:
@@ -112,7 +104,7 @@ def apply_F(F, phi, F_scale: float = 1.0, row_block: int = ROW_BLOCK) -> np.ndar
 def relight_vertices(model: Model, lights, fresnel: bool = True) -> np.ndarray:
     """Radiosity at every vertex: ``(n_lights, N, 3) float32`` in mW/mm^2 (= pi x radiance / Ft_o).
 
-    ``lights``: one LightSpec or a list (:func:`~disco_core.render.lights.load_lights`).
+    ``lights``: one LightSpec or a list (:func:`~disco_core.specs.lights.load_lights`).
     """
     phi = incident_flux(model, lights, fresnel)
     return apply_F(model.F, phi, model.F_scale).astype(MODEL_DTYPE)
@@ -231,7 +223,6 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
 
     if global_flux not in GLOBAL_FLUX:
         raise InputError(f"global_flux {global_flux!r}", "relight_full", f"use one of {GLOBAL_FLUX}")
-    from .lights import light_names
     from .local import LocalOperator
 
     want = parse_terms(terms)

@@ -174,7 +174,8 @@ def bench_full_relight(scene=None, sizes=(256, 512), kernel_size: int = 7, reps:
     map) there. ~30 s on the demo cow (2 busy cores, both sizes)."""
     from ..geometry.atlas import build_atlas
     from ..model.bundle import Model
-    from ..simulate.scene import default_scene_path, load_scene, parse_light_table
+    from ..simulate.scene import default_scene_path, load_scene
+    from ..specs.lights import parse_light_table
     from .image import camera_from_spec, render_model_image
     from .lightmap import fill_index, light_map, light_map_figure
     from .local import LocalOperator

@@ -4,7 +4,7 @@
                            [--terms local,global | global | local]
 
 :func:`render_bundle` loads the bundle with F memory-mapped (float32 or float16; F is read in
-blocks of rows), reads every light of every light file (:func:`~disco_core.render.lights.load_lights`)
+blocks of rows), reads every light of every light file (:func:`~disco_core.specs.lights.load_lights`)
 and the camera file (:func:`~disco_core.render.image.load_camera`), relights the model
 (:func:`~disco_core.render.relight.relight_full`: the light map on the atlas, the local kernels, the
 global term ``F Phi`` with T_rho — the terms asked for; a schema-1 bundle without atlas relights its
@@ -32,7 +32,8 @@ import numpy as np
 from ..errors import DiscoError, InputError
 from ..model.bundle import load_bundle
 from .image import load_camera, render_model_image, write_exr_image, write_preview
-from .lights import check_lights, load_lights
+from ..specs.check import check_lights
+from ..specs.lights import load_lights
 from .relight import has_local_term, parse_terms, relight_full
 
 #: the values of ``--terms``

@@ -21,15 +21,17 @@ Schema (``docs/scene.md`` documents every key; :func:`load_scene` validates and 
                        the 120 dB floor), photons_at_full_scale
     [rig.drift]      amplitude (relative), period_s
     effects = ["fresnel", "beam_footprint", ...]   # only these are simulated
-    [[evaluate.lights]]  name, type = point|spot|directional|projector, position/direction, target,
-                         intensity/irradiance, cone_deg, blend; projector: up, fov_deg, texture or
-                         pattern = "edge" (angle_deg, offset) | "checker" (cells), aspect
+    [[evaluate.lights]]  name, type = point|spot|directional|projector|environment, position/direction,
+                         target, intensity/irradiance, cone_deg, blend; projector: up, fov_deg, texture or
+                         pattern = "edge" (angle_deg, offset) | "checker" (cells), aspect; environment:
+                         radiance, lobe_direction, lobe_sharpness (parsed by disco_core.specs.lights)
     [evaluate.lights.camera]  optional per-light camera (keys of [evaluate.camera]): the light is
                          scored from it instead of [evaluate.camera]
     [evaluate.camera]    position, target, width, height, fov_x_deg
 
 All positions are millimetres. The lab frame coincides with the world (turntable) frame at
-turntable angle 0.
+turntable angle 0. Lights and cameras are :mod:`disco_core.specs` (shared with the model's renderer);
+this module reads the rest.
 """
 from __future__ import annotations
 
@@ -44,6 +46,9 @@ from ..constants import ETA_DEFAULT, LASER_WAVELENGTHS_NM
 from ..errors import SchemaError
 from ..geometry.mesh import Mesh, load_mesh
 from ..optics.dipole import JENSEN_2001, Material
+from ..specs.cameras import CameraSpec, camera_spec
+from ..specs.lights import LightSpec, parse_light_table
+from ..specs.reader import TableReader, unit_vector
 from .material_field import Crack, MaterialField, Patch, Veins
 
 #: the shipped data package, named relative to this one (inside the Blender extension the top package is
@@ -54,15 +59,6 @@ SCHEMA_VERSION = 1
 #: every effect the virtual rig knows; a scene lists the ones to simulate
 KNOWN_EFFECTS = ("fresnel", "beam_footprint", "specular", "shot_noise", "read_noise", "dynamic_range",
                  "laser_drift", "interreflection")
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    position: np.ndarray  # (3,) lab mm
-    target: np.ndarray  # (3,)
-    width: int
-    height: int
-    fov_x_deg: float
 
 
 @dataclass(frozen=True)
@@ -83,47 +79,6 @@ class CameraModel:
     @property
     def value_per_radiance(self) -> float:
         return self.value_at_full_scale / self.full_scale
-
-
-#: light types; ``projector`` is a slide projector (a spot light with a texture, paper Figure 10)
-LIGHT_TYPES = ("point", "spot", "directional", "projector")
-#: procedural slides of a projector and their parameters (defaults)
-SLIDE_PATTERNS = {"edge": {"angle_deg": 0.0, "offset": 0.0}, "checker": {"cells": 8}}
-
-
-@dataclass(frozen=True)
-class LightSpec:
-    """A light for relighting. ``type`` is one of :data:`LIGHT_TYPES`.
-
-    point/spot/projector: ``position`` (mm), ``intensity`` in ``color`` (mW/sr per channel; for a
-    projector at slide value 1); spot adds ``target``, ``cone_deg`` (half angle) and ``blend``
-    (fraction of the cone that is soft). directional: ``direction`` (unit, pointing *from* the
-    light), ``irradiance`` in ``color`` (mW/mm^2 per channel).
-
-    projector (a slide projector, :mod:`disco_core.render.lights` documents the slide's
-    orientation): ``target`` (a point on the axis), ``up`` (world direction that is up on the slide,
-    default +Z; not parallel to the axis), ``fov_deg`` (full *horizontal* field of view; the
-    vertical one follows from the slide's aspect ratio), and one slide: ``texture`` (absolute path
-    of a PNG (sRGB) or EXR (linear) image; loaded once, then cached in ``_cache``) or ``pattern``
-    (a key of :data:`SLIDE_PATTERNS`) with ``pattern_params`` (``edge``: ``angle_deg``, ``offset``;
-    ``checker``: ``cells``; both: ``aspect`` = width / height, default 1).
-    """
-
-    name: str
-    type: str
-    color: np.ndarray  # (3,) intensity or irradiance per channel
-    position: np.ndarray | None = None
-    target: np.ndarray | None = None
-    direction: np.ndarray | None = None
-    cone_deg: float = 30.0
-    blend: float = 0.1
-    up: np.ndarray | None = None
-    fov_deg: float = 30.0
-    texture: str | None = None
-    pattern: str | None = None
-    pattern_params: dict = field(default_factory=dict)
-    #: slide images loaded from ``texture`` (filled by :mod:`disco_core.render.lights`, not compared)
-    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
 
 @dataclass
@@ -166,174 +121,18 @@ class Scene:
 
 # ---------------------------------------------------------------------------------------------- parsing
 
-class _Reader:
-    """Typed access to a TOML table with errors that name the file and the key."""
-
-    def __init__(self, d: dict, where: str, prefix: str = ""):
-        self.d, self.where, self.prefix = d, where, prefix
-
-    def _key(self, k):
-        return f"{self.prefix}{k}"
-
-    def get(self, k, default=...):
-        if k not in self.d:
-            if default is ...:
-                raise SchemaError(f"missing key {self._key(k)!r}", self.where)
-            return default
-        return self.d[k]
-
-    def num(self, k, default=..., lo=None, hi=None) -> float:
-        v = self.get(k, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise SchemaError(f"{self._key(k)} must be a number, got {v!r}", self.where)
-        v = float(v)
-        if (lo is not None and v < lo) or (hi is not None and v > hi) or not np.isfinite(v):
-            raise SchemaError(f"{self._key(k)} = {v} outside [{lo}, {hi}]", self.where)
-        return v
-
-    def vec(self, k, n=3, default=...) -> np.ndarray:
-        v = self.get(k, default)
-        try:
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            a = None
-        if a is None or a.shape != (n,) or not np.all(np.isfinite(a)):
-            raise SchemaError(f"{self._key(k)} must be a list of {n} numbers, got {v!r}", self.where)
-        return a
-
-    def table(self, k, default=...) -> "_Reader":
-        v = self.get(k, {} if default is ... else default)
-        if not isinstance(v, dict):
-            raise SchemaError(f"{self._key(k)} must be a table", self.where)
-        return _Reader(v, self.where, f"{self._key(k)}.")
-
-    def tables(self, k) -> list["_Reader"]:
-        v = self.get(k, [])
-        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
-            raise SchemaError(f"{self._key(k)} must be an array of tables ([[{self._key(k)}]])", self.where)
-        return [_Reader(x, self.where, f"{self._key(k)}[{i}].") for i, x in enumerate(v)]
-
-
 def _material(spec, where: str, key: str, eta: float) -> Material:
     if isinstance(spec, str):
         if spec.lower() not in JENSEN_2001:
             raise SchemaError(f"{key}: unknown material {spec!r}", where, f"use one of {sorted(JENSEN_2001)}")
         return Material.named(spec, eta)
     if isinstance(spec, dict):
-        r = _Reader(spec, where, f"{key}.")
+        r = TableReader(spec, where, f"{key}.")
         ss, sa = r.vec("sigma_s_prime"), r.vec("sigma_a")
         if np.any(ss <= 0) or np.any(sa <= 0):
             raise SchemaError(f"{key}: coefficients must be positive (mm^-1)", where)
         return Material(ss, sa, eta, str(spec.get("name", "custom")))
     raise SchemaError(f"{key} must be a material name or a table of coefficients", where)
-
-
-def _unit(v: np.ndarray, where: str, key: str) -> np.ndarray:
-    n = np.linalg.norm(v)
-    if n < 1e-12:
-        raise SchemaError(f"{key} must not be the zero vector", where)
-    return v / n
-
-
-def _camera_spec(r: _Reader, template: CameraSpec | None = None, posed: bool = True) -> CameraSpec:
-    """A camera table; ``posed`` cameras need a ``position`` (the ``[rig.camera]`` template has none)."""
-    w = int(r.num("width", template.width if template else ..., lo=8, hi=16384))
-    h = int(r.num("height", template.height if template else ..., lo=8, hi=16384))
-    fov = r.num("fov_x_deg", template.fov_x_deg if template else ..., lo=1, hi=170)
-    pos = r.vec("position") if posed else np.zeros(3)
-    tgt = r.vec("target") if "target" in r.d else np.zeros(3)
-    if posed and np.linalg.norm(pos - tgt) < 1e-9:
-        raise SchemaError(f"{r.prefix}position and target coincide", r.where, "the camera must look somewhere")
-    return CameraSpec(pos, tgt, w, h, fov)
-
-
-def parse_camera_table(d: dict, where: str, prefix: str = "camera.") -> CameraSpec:
-    """A posed camera from a TOML table (the ``[camera]`` of a camera file for ``disco render``):
-    ``position``, ``target`` (mm, world frame), ``width``, ``height`` (pixels, 8..16384) and
-    ``fov_x_deg`` (1..170), all required (a scene's ``[evaluate.camera]`` may leave out ``target``). Raises ``SchemaError`` naming
-    ``where`` and the key (``prefix`` + key)."""
-    if not isinstance(d, dict):
-        raise SchemaError(f"{prefix.rstrip('.') or 'camera'} must be a table", where,
-                          "give position, target, width, height, fov_x_deg")
-    r = _Reader(d, where, prefix)
-    for k in ("position", "target"):
-        if k not in d:
-            raise SchemaError(f"missing key {prefix + k!r}", where, "a camera needs a position and a target (mm)")
-    return _camera_spec(r)
-
-
-def _light(r: _Reader, base_dir: Path | None = None) -> LightSpec:
-    name = str(r.get("name"))
-    typ = str(r.get("type"))
-    if typ not in LIGHT_TYPES:
-        raise SchemaError(f"{r.prefix}type {typ!r} unknown", r.where, f"use one of {', '.join(LIGHT_TYPES)}")
-    if typ == "directional":
-        return LightSpec(name, typ, r.vec("irradiance", default=[1.0, 1.0, 1.0]),
-                         direction=_unit(r.vec("direction"), r.where, r.prefix + "direction"))
-    pos = r.vec("position")
-    color = r.vec("intensity", default=[1.0, 1.0, 1.0])
-    if np.any(color < 0):
-        raise SchemaError(f"{r.prefix}intensity {color.tolist()} is negative", r.where, "use intensities >= 0 (mW/sr)")
-    if typ == "projector":
-        return _projector(r, name, pos, color, base_dir)
-    tgt = r.vec("target") if typ == "spot" else None
-    if tgt is not None and np.linalg.norm(tgt - pos) < 1e-9:
-        raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the spot at a point away from it")
-    return LightSpec(name, typ, color, position=pos, target=tgt,
-                     cone_deg=r.num("cone_deg", 30.0, lo=0.1, hi=89.9), blend=r.num("blend", 0.1, lo=0, hi=1))
-
-
-def _projector(r: _Reader, name: str, pos: np.ndarray, color: np.ndarray, base_dir: Path | None) -> LightSpec:
-    """A ``type = "projector"`` table (see :class:`LightSpec`); ``texture`` is resolved against ``base_dir``."""
-    tgt = r.vec("target")
-    axis = tgt - pos
-    if np.linalg.norm(axis) < 1e-9:
-        raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the projector at a point away from it")
-    up = _unit(r.vec("up", default=[0.0, 0.0, 1.0]), r.where, r.prefix + "up")
-    if np.linalg.norm(np.cross(axis / np.linalg.norm(axis), up)) < 1e-6:
-        raise SchemaError(f"{r.prefix}up {up.tolist()} is parallel to the projector's axis (target - position)",
-                          r.where, "give an 'up' direction across the axis, e.g. [0, 1, 0] for a projector "
-                          "looking straight down")
-    fov = r.num("fov_deg", 30.0, lo=0.1, hi=170.0)
-    has_tex, has_pat = "texture" in r.d, "pattern" in r.d
-    if has_tex == has_pat:
-        raise SchemaError(f"projector light {name!r} needs exactly one slide: 'texture' or 'pattern'", r.where,
-                          f"texture = \"slide.png\" (PNG or EXR), or pattern = one of {sorted(SLIDE_PATTERNS)}")
-    texture, pattern, params = None, None, {}
-    if has_tex:
-        tex = Path(str(r.get("texture")))
-        if tex.suffix.lower() not in (".png", ".exr"):
-            raise SchemaError(f"{r.prefix}texture {str(tex)!r} of light {name!r} is neither .png nor .exr", r.where)
-        if not tex.is_absolute():
-            tex = (base_dir if base_dir is not None else Path.cwd()) / tex
-        if not tex.is_file():
-            raise SchemaError(f"slide texture {str(tex)!r} of projector light {name!r} not found", r.where,
-                              "texture paths are relative to the file that names them")
-        texture = str(tex)
-        if "aspect" in r.d:
-            raise SchemaError(f"{r.prefix}aspect: a texture slide takes its aspect from the image", r.where)
-    else:
-        pattern = str(r.get("pattern"))
-        if pattern not in SLIDE_PATTERNS:
-            raise SchemaError(f"{r.prefix}pattern {pattern!r} unknown", r.where, f"use one of {sorted(SLIDE_PATTERNS)}")
-        dflt = SLIDE_PATTERNS[pattern]
-        if pattern == "edge":
-            params = {"angle_deg": r.num("angle_deg", dflt["angle_deg"], lo=-360.0, hi=360.0),
-                      "offset": r.num("offset", dflt["offset"], lo=-1.0, hi=1.0)}
-        else:
-            params = {"cells": int(r.num("cells", dflt["cells"], lo=1, hi=4096))}
-        params["aspect"] = r.num("aspect", 1.0, lo=0.01, hi=100.0)
-    return LightSpec(name, "projector", color, position=pos, target=tgt, up=up, fov_deg=fov, texture=texture,
-                     pattern=pattern, pattern_params=params)
-
-
-def parse_light_table(d: dict, where: str, base_dir: str | Path | None = None) -> LightSpec:
-    """One light from a TOML table (also used by light files for ``disco render``). ``base_dir``: the
-    folder a projector's relative ``texture`` path is resolved against (the TOML file's folder;
-    default: the working directory). Raises ``SchemaError`` naming ``where`` and the key."""
-    if not isinstance(d, dict):
-        raise SchemaError("a light must be a table", where)
-    return _light(_Reader(d, where), None if base_dir is None else Path(base_dir))
 
 
 def _resolve_mesh_path(p: str, scene_dir: Path, where: str) -> Path:
@@ -353,7 +152,7 @@ def load_scene(path: str | Path) -> Scene:
         raw = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SchemaError(f"not valid TOML: {exc}", where) from exc
-    top = _Reader(raw, where)
+    top = TableReader(raw, where)
     if top.get("schema_version") != SCHEMA_VERSION:
         raise SchemaError(f"unknown schema_version {raw.get('schema_version')!r} (this disco reads "
                           f"{SCHEMA_VERSION})", where)
@@ -366,20 +165,20 @@ def load_scene(path: str | Path) -> Scene:
     eta = mat.num("eta", ETA_DEFAULT, lo=1.0, hi=3.0)
     base = _material(mat.get("base"), where, "material.base", eta)
     veins = tuple(Veins(_material(v.get("material"), where, v.prefix + "material", eta),
-                        _unit(v.vec("direction"), where, v.prefix + "direction"),
+                        unit_vector(v.vec("direction"), where, v.prefix + "direction"),
                         v.num("period_mm", 18.0, lo=0.1), v.num("width_mm", 2.5, lo=0.01),
-                        v.num("warp_mm", 0.0, lo=0), _unit(v.vec("warp_direction", default=[0, 0, 1.0]), where, "warp"),
+                        v.num("warp_mm", 0.0, lo=0), unit_vector(v.vec("warp_direction", default=[0, 0, 1.0]), where, "warp"),
                         v.num("warp_period_mm", 25.0, lo=0.1), v.num("strength", 1.0, lo=0, hi=1))
                   for v in mat.tables("veins"))
     patches = tuple(Patch(p.vec("center"), p.num("radius_mm", lo=0), np.clip(p.vec("transmission"), 1e-4, 1.0),
                           p.num("edge_mm", 1.0, lo=0)) for p in mat.tables("patches"))
-    cracks = tuple(Crack(c.vec("point"), _unit(c.vec("normal"), where, c.prefix + "normal"), c.num("radius_mm", lo=0),
+    cracks = tuple(Crack(c.vec("point"), unit_vector(c.vec("normal"), where, c.prefix + "normal"), c.num("radius_mm", lo=0),
                          c.num("transmission", 0.03, lo=0, hi=1)) for c in mat.tables("cracks"))
     field_ = MaterialField(base, veins, patches, cracks, eta)
 
     rig = top.table("rig")
-    cam_t = _camera_spec(rig.table("camera"), posed=False)
-    cams = [_camera_spec(c, cam_t) for c in rig.tables("cameras")]
+    cam_t = camera_spec(rig.table("camera"), posed=False)
+    cams = [camera_spec(c, cam_t) for c in rig.tables("cameras")]
     if not cams:
         raise SchemaError("rig.cameras is empty", where, "add at least one [[rig.cameras]] with position and target")
     tt = rig.get("turntable_deg", [0.0])
@@ -408,12 +207,12 @@ def load_scene(path: str | Path) -> Scene:
         raise SchemaError(f"rig.frame_compression {comp!r}", where, "use none, rle, zips, zip or piz")
     ev = top.table("evaluate")
     light_tables = ev.tables("lights")
-    lights = [_light(l, path.parent) for l in light_tables]
+    lights = [parse_light_table(l.d, where, path.parent, prefix=l.prefix) for l in light_tables]
     names = [l.name for l in lights]
     if len(set(names)) != len(names):
         raise SchemaError(f"evaluate.lights names repeat: {names}", where)
-    eval_cam = _camera_spec(ev.table("camera")) if "camera" in ev.d else None
-    light_cams = {l.name: _camera_spec(t.table("camera")) for l, t in zip(lights, light_tables) if "camera" in t.d}
+    eval_cam = camera_spec(ev.table("camera")) if "camera" in ev.d else None
+    light_cams = {l.name: camera_spec(t.table("camera")) for l, t in zip(lights, light_tables) if "camera" in t.d}
     return Scene(
         path=path, name=str(top.get("name", path.stem)), notes=str(top.get("notes", "")), mesh=mesh,
         material=field_, turntable_deg=[float(a) for a in tt], camera=cam_t, cameras=cams,

@@ -24,7 +24,7 @@ Two ways to evaluate it:
   edge does not line up with all rings). Each grid point is moved onto the surface by a ray cast
   from ``rho`` above the tangent plane back along ``-n`` (Embree); irradiance, shadows and the
   Fresnel factor are those of that surface point with its own (interpolated) normal — the same
-  E the far samples see. A grid point whose ray misses, lands farther than rho from the plane
+  E the far samples see (the truth's own light integration, :mod:`.truth_lights`). A grid point whose ray misses, lands farther than rho from the plane
   or on a facet facing away (a disk overhanging an ear's rim or a crease) falls back to
   ``E(x_o) Ft_i(x_o)``, the flat rule. The kernel itself stays the flat, locally homogeneous one
   (distances measured in the tangent plane, coefficients of x_o).
@@ -41,9 +41,8 @@ from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
 from ..geometry.raycast import first_hits
 from ..optics.dipole import dipole_rd
-from ..optics.fresnel import fresnel_transmittance
-from ..render.lights import irradiance_and_cosine
 from .material_field import MaterialField, PointParams
+from .truth_lights import ft, tangent_basis, truth_entering
 
 #: near-field evaluation modes of the truth renderer
 NEAR_FIELD_MODES = ("quadrature", "flat")
@@ -57,14 +56,6 @@ _NEAR_GL = 32
 _CUM_POINTS = 4096
 #: a projected grid point counts when its facet's normal has at least this cosine with the pixel's
 _MIN_COS_PROJECTED = 0.2
-
-
-def ft(cos, eta: float, fresnel: bool) -> np.ndarray:
-    """Fresnel transmittance of incidence cosines (0 where ``cos <= 0``); 1 where lit if not ``fresnel``."""
-    cos = np.asarray(cos, float)
-    if not fresnel:
-        return (cos > 0).astype(float)
-    return np.where(cos > 0, fresnel_transmittance(cos, eta), 0.0)
 
 
 def softened_r2(r2, rho: float) -> np.ndarray:
@@ -120,15 +111,6 @@ def radial_nodes(field: MaterialField, po: PointParams, rho: float, n_r: int) ->
     d_ref = _kernel_difference(r[:, None], ss[None], sa[None], field.eta, rho).mean(axis=1)
     # dW/dr = D_ref 2 pi r, so dr = total dt / (D_ref 2 pi r): weight of f(r_k) D_ref(r_k) 2 pi r_k dr
     return r, wt * total / np.maximum(d_ref, 1e-300)
-
-
-def tangent_basis(normals) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents ``(n, 3)`` each, orthogonal to the unit ``normals (n, 3)`` and to each other."""
-    n = np.asarray(normals, float)
-    a = np.where((np.abs(n[:, 2]) < 0.9)[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
-    t1 = np.cross(n, a)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return t1, np.cross(n, t1)
 
 
 def near_grid(field: MaterialField, xo, no, po: PointParams, rho: float, grid=NEAR_GRID
@@ -189,8 +171,7 @@ def near_field(mesh: Mesh, field: MaterialField, lights, xo, no, po: PointParams
         raise InputError(f"near_field = {mode!r}", fix=f"use one of {NEAR_FIELD_MODES}")
     xo = np.asarray(xo, float).reshape(-1, 3)
     no = np.asarray(no, float).reshape(-1, 3)
-    Eo, co = irradiance_and_cosine(mesh, xo, no, lights)
-    flat_in = Eo * ft(co, eta, fresnel)[..., None]  # (nL, P, 3) light entering at x_o
+    flat_in = truth_entering(mesh, xo, no, lights, eta, fresnel)  # (nL, P, 3) light entering at x_o
     if mode == "flat" or len(xo) == 0:
         return near_term(field, xo, po, rho)[None] * flat_in
     G = int(grid[0]) * int(grid[1])
@@ -204,8 +185,7 @@ def near_field(mesh: Mesh, field: MaterialField, lights, xo, no, po: PointParams
         ok, sp_, sn = project_to_surface(mesh, pts.reshape(-1, 3), nrep, rho, smooth_normals)
         E = np.zeros((len(lights), m * G, 3))
         if ok.any():
-            Eg, cg = irradiance_and_cosine(mesh, sp_[ok], sn[ok], lights)
-            E[:, ok] = Eg * ft(cg, eta, fresnel)[..., None]
+            E[:, ok] = truth_entering(mesh, sp_[ok], sn[ok], lights, eta, fresnel)
         if not ok.all():  # the flat rule where the disk leaves the surface
             pix = np.repeat(np.arange(m), G)[~ok]
             E[:, ~ok] = flat_in[:, sl][:, pix]

@@ -1,6 +1,8 @@
 """Ground-truth relighting from the material field, and the true throughput F (paper §3 Eq. 1, §6).
 
-This is what the model is scored against: the pipeline never sees it.
+This is what the model is scored against: the pipeline never sees it. Its lights are integrated by
+its own code (:mod:`.truth_lights`: shadows, cosines, Fresnel factors, environment directions), not
+by the model renderer's :mod:`disco_core.render.lights`.
 
 **Images** (:func:`truth_image`). For each pixel's own surface point ``x_o`` (one ray per pixel;
 the object is the smooth surface the mesh approximates, so normals are the interpolated vertex
@@ -66,11 +68,12 @@ from ..geometry.frames import Camera
 from ..geometry.mesh import Mesh, interpolated_normals
 from ..geometry.raycast import first_hits
 from ..optics.dipole import dipole_constants
-from ..render.lights import check_lights, irradiance_and_cosine
+from ..specs.check import check_lights
 from .material_field import MaterialField, PointParams
+from .truth_lights import ft as _ft
+from .truth_lights import truth_entering
 from .truth_near import NEAR_FIELD_MODES, NEAR_GRID, near_term, softened_r2
 from .truth_near import near_field as near_field_part
-from .truth_near import ft as _ft
 
 #: default number of surface samples for truth images (the demo cow: ~20k samples, ~0.4 mm^2 each)
 TRUTH_SAMPLES = 20000
@@ -174,8 +177,8 @@ def _entering(mesh: Mesh, samples: SurfaceSamples, q: int, lights, eta: float, f
     f = np.repeat(samples.face, q * q)
     p = np.einsum("nj,njk->nk", b, mesh.vertices[mesh.faces[f]])
     n = interpolated_normals(mesh, f, b) if smooth_normals else mesh.face_normals[f]
-    E, c = irradiance_and_cosine(mesh, p, n, lights)
-    e = (E * _ft(c, eta, fresnel)[..., None]).reshape(len(E), len(samples.points), q * q, 3)
+    e = truth_entering(mesh, p, n, lights, eta, fresnel)
+    e = e.reshape(len(e), len(samples.points), q * q, 3)
     return b, f, p, n, e
 
 
@@ -398,8 +401,7 @@ def truth_radiance_at(mesh: Mesh, field: MaterialField, lights, points, normals,
     if rho <= 0:
         raise InputError(f"near_radius_mm = {rho}, expected > 0")
     # light entering at the samples: E_j Ft_i(x_j) a_j tau_j, (3, S, n_lights) float32
-    Es, cs = irradiance_and_cosine(mesh, S.points, S.normals, lights)
-    e_in = Es * _ft(cs, eta, fresnel)[..., None]
+    e_in = truth_entering(mesh, S.points, S.normals, lights, eta, fresnel)
     S, e_in, _ = refine_at_edges(mesh, S, e_in, lights, eta, fresnel, int(edge_refine), smooth_normals)
     pi_ = field.params(S.points)
     w = e_in * S.weights[None, :, None] * pi_.tau[None]  # (nL, S, 3)

@@ -32,9 +32,10 @@ from disco_core.render.blender_lights import blender_light, light_spec, model_fr
 from disco_core.render.cycles_twin import twin_from_fit
 from disco_core.render.dipole_fit import fit_dipole
 from disco_core.render.image import render_model_image
-from disco_core.render.lights import irradiance, slide_uv
+from disco_core.render.lights import irradiance
 from disco_core.render.relight import relight_full
-from disco_core.simulate.scene import LightSpec
+from disco_core.specs.lights import LightSpec
+from disco_core.specs.projector import slide_uv
 
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = "bl_ext.user_default.disco"

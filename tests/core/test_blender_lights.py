@@ -9,8 +9,9 @@ from disco_core.errors import InputError
 from disco_core.geometry.blender_frames import TurntableFrame
 from disco_core.render.blender_lights import (BlenderLight, blender_light, fov_from_mapping, light_spec, model_frame,
                                               projector_spot_size, radiance_scale, slide_mapping)
-from disco_core.render.lights import projector_transmission, slide_aspect, spot_falloff
-from disco_core.simulate.scene import LightSpec
+from disco_core.specs.emission import spot_falloff
+from disco_core.specs.lights import LightSpec
+from disco_core.specs.projector import projector_transmission, slide_aspect
 
 
 def rot_x(deg):

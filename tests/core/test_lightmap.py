@@ -14,7 +14,7 @@ from disco_core.model.bundle import Model
 from disco_core.optics.fresnel import fresnel_transmittance
 from disco_core.render.lightmap import chart_texels, hat_matrix, light_map, light_map_figure
 from disco_core.render.relight import incident_flux
-from disco_core.simulate.scene import LightSpec
+from disco_core.specs.lights import LightSpec
 
 
 def model_of(mesh, atlas, eta=1.3) -> Model:

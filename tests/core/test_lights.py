@@ -7,8 +7,8 @@ import trimesh
 
 from disco_core.errors import DiscoError, InputError
 from disco_core.geometry.mesh import make_mesh
-from disco_core.render.lights import inside_mesh, irradiance, irradiance_and_cosine, load_lights, smoothstep
-from disco_core.simulate.scene import LightSpec
+from disco_core.render.lights import irradiance, irradiance_and_cosine
+from disco_core.specs import LightSpec, inside_mesh, load_lights, smoothstep
 from conftest import grid_plane
 
 

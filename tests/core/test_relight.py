@@ -17,7 +17,7 @@ from disco_core.render.image import (camera_from_spec, load_camera, render_model
 from disco_core.render.relight import apply_F, radiance_towards, relight_vertices
 from disco_core.capture.exr import read_rgb
 from disco_core.simulate.material_field import MaterialField, Veins
-from disco_core.simulate.scene import CameraSpec, LightSpec
+from disco_core.specs import CameraSpec, LightSpec
 from disco_core.simulate.truth_render import truth_image
 from disco_core.simulate.truth_throughput import truth_F
 

@@ -20,7 +20,7 @@ from disco_core.render.image import radiosity_at, render_model_image
 from disco_core.render.local import LocalOperator
 from disco_core.render.relight import Relit, parse_terms, relight_full, relight_vertices
 from disco_core.simulate.material_field import MaterialField
-from disco_core.simulate.scene import LightSpec
+from disco_core.specs.lights import LightSpec
 from disco_core.simulate.truth_render import truth_image, truth_radiance_at
 from disco_core.simulate.truth_throughput import truth_F
 

@@ -15,13 +15,14 @@ from disco_core.geometry.mesh import make_mesh
 from disco_core.model.bundle import Model, load_bundle, write_bundle
 from disco_core.optics.dipole import Material
 from disco_core.render.image import load_camera, pixel_hits, render_model_image
-from disco_core.render.lights import irradiance, load_lights
+from disco_core.render.lights import irradiance
 from disco_core.render.relight import relight_vertices
 from disco_core.render.render_cli import render_bundle
 from disco_core.simulate.material_field import MaterialField
-from disco_core.simulate.scene import default_scene_path, load_scene, parse_camera_table
+from disco_core.simulate.scene import default_scene_path, load_scene
 from disco_core.simulate.truth_render import truth_image
 from disco_core.simulate.truth_throughput import truth_F
+from disco_core.specs import load_lights, parse_camera_table
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 

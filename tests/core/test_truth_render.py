@@ -13,7 +13,7 @@ from disco_core.geometry.mesh import make_mesh
 from disco_core.optics.dipole import Material, dipole_rd, dipole_total_reflectance
 from disco_core.optics.fresnel import fresnel_transmittance
 from disco_core.simulate.material_field import Crack, MaterialField, Patch, Veins
-from disco_core.simulate.scene import LightSpec
+from disco_core.specs.lights import LightSpec
 from disco_core.simulate.truth_near import near_grid, near_term
 from disco_core.simulate.truth_render import (crack_factor, dipole_kernel, subdivision_bary, surface_samples, truth_image,
                                               truth_radiance_at)
