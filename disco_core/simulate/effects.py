@@ -1,22 +1,25 @@
-"""The effects of the virtual rig (issue #2; paper §3.2, §4.1, §4.2): only listed effects are computed.
+"""The effects of the virtual rig (paper §3.2, §4.1, §4.2): only listed effects are computed.
 
 Each effect is a small pure function (or, for interreflection, a once-per-scene precomputation) that the
-driver :mod:`disco_core.simulate.rig` calls only when the scene lists the effect; an unlisted effect costs
-nothing and consumes no random numbers.
+drivers (:mod:`disco_core.simulate.rig`, :mod:`disco_core.simulate.rig_frame`, :func:`apply_camera`) call
+only when the scene lists the effect: the branch is in the driver, so an unlisted effect's code is never
+entered, costs nothing and consumes no random numbers (``tests/core/test_simulate_effects_only.py``
+makes every function of an effect raise and simulates a capture without it).
 
 - ``fresnel``: :func:`transmittance` — exact unpolarised Fresnel transmittance in and out (η from the
-  material); otherwise 1.
+  material); without it the drivers use 1.
 - ``beam_footprint``: :func:`beam_subrays` — the Gaussian beam (§4.1: "about 2 mm") as a 7-point cubature
   of the 2D Gaussian (Stroud's degree-5 rule: the centre with weight 1/2 and six rays on the 1/e² radius
   with 1/12 each), realised as small angular offsets of the projector ray, so that each sub-ray hits the
-  real surface (foreshortening, partial misses at silhouettes). Without it: a single ray.
+  real surface (foreshortening, partial misses at silhouettes). Without it the driver casts a single ray.
 - ``specular``: :func:`specular_glints` — the laser's surface reflection. Power ``P F_r(θ_i)`` goes into a
   Gaussian lobe of width ``SPECULAR_LOBE_RAD`` around the mirror direction (a slightly rough surface);
   the camera sees the intensity in its direction as a point source at the hit point, blurred to a
   Gaussian of ``GLINT_SIGMA_PX`` pixels. The lobe is taken about the smooth (interpolated vertex) normal,
   the surface the mesh approximates, so glints do not jump from facet to facet. With the demo rig an
   aligned glint is about as bright as the subsurface peak (a few percent of the lasers glint per view).
-- ``shot_noise``, ``read_noise``, ``dynamic_range``: :func:`apply_camera` — Poisson photon noise
+- ``shot_noise``, ``read_noise``, ``dynamic_range``: :func:`shot_noise`, :func:`read_noise`,
+  :func:`quantise_lars`, applied in that order by :func:`apply_camera` — Poisson photon noise
   (``photons_at_full_scale`` photons at full scale), Gaussian read noise of ``read_noise * floor``, and the
   LARS III response (§4.2): clipping at full scale and a floating quantiser. The LARS pixel picks an
   exposure time among powers of two and digitises the charge; we model that as a float with
@@ -50,24 +53,29 @@ _BEAM_RULE = [(0.0, 0.0, 0.5)] + [(1.0, j * np.pi / 3.0, 1.0 / 12.0) for j in ra
 _LOBE_CUTOFF = 1e-6
 
 
-def transmittance(cos_theta, eta: float, enabled: bool) -> np.ndarray:
-    """Fresnel transmittance ``(n,)`` for cosines ``(n,)``; ones when the ``fresnel`` effect is off."""
-    c = np.asarray(cos_theta, dtype=np.float64)
-    return fresnel_transmittance(c, eta) if enabled else np.ones(c.shape)
+def transmittance(cos_theta, eta: float) -> np.ndarray:
+    """The ``fresnel`` effect: Fresnel transmittance ``(n,)`` for cosines ``(n,)`` (the drivers use 1
+    without it)."""
+    return fresnel_transmittance(np.asarray(cos_theta, dtype=np.float64), eta)
 
 
-def beam_subrays(directions: np.ndarray, distance_mm: np.ndarray, beam_radius_mm: float,
-                 enabled: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-rays of a Gaussian beam.
+def central_ray(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A beam without the ``beam_footprint`` effect: ``(directions (k, 1, 3), weights [1.0])``."""
+    return np.asarray(directions, dtype=np.float64)[:, None, :].copy(), np.ones(1)
+
+
+def beam_subrays(directions: np.ndarray, distance_mm: np.ndarray,
+                 beam_radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-rays of a Gaussian beam (the ``beam_footprint`` effect).
 
     ``directions (k, 3)`` unit central rays, ``distance_mm (k,)`` distance to their hit. Returns
     ``(sub (k, S, 3) unit directions, weights (S,) summing to 1)``; the ring rays are tilted by
     ``atan(beam_radius / distance)`` so that they land on the 1/e² radius in the plane normal to the beam.
-    ``S = 1`` (the central ray) when disabled or the radius is 0.
+    ``S = 1`` (the central ray) when the radius is 0.
     """
     d = np.asarray(directions, dtype=np.float64)
-    if not enabled or beam_radius_mm <= 0:
-        return d[:, None, :].copy(), np.ones(1)
+    if beam_radius_mm <= 0:
+        return central_ray(d)
     helper = np.where(np.abs(d[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
     u = np.cross(d, helper)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
@@ -149,24 +157,38 @@ def quantise_lars(radiance: np.ndarray, floor: float, full_scale: float,
     return x
 
 
+def shot_noise(radiance: np.ndarray, model: CameraModel, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """The ``shot_noise`` effect: Poisson photon noise, ``photons_at_full_scale`` photons at full scale.
+    Returns ``(radiance (new array, negatives clipped to 0), draws)``; only lit pixels draw (Poisson(0) is 0)."""
+    scale = model.photons_at_full_scale / model.full_scale
+    x = np.maximum(radiance, 0.0)
+    lit = x > 0
+    x[lit] = rng.poisson(x[lit] * scale) / scale
+    return x, int(lit.sum())
+
+
+def read_noise(radiance: np.ndarray, model: CameraModel, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """The ``read_noise`` effect: Gaussian noise of ``read_noise * floor`` on every pixel -> ``(radiance, draws)``."""
+    x = radiance + rng.normal(0.0, model.read_noise * model.floor, size=radiance.shape)
+    return x, x.size
+
+
 def apply_camera(radiance: np.ndarray, model: CameraModel, effects, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """Camera effects on radiance frames ``(..., P) float64`` (mW mm^-2 sr^-1) -> ``(radiance, draws)``
     (float32 after ``dynamic_range``, whose output has 10 significant bits; float64 otherwise).
 
-    Applies, in this order and only if listed: ``shot_noise``, ``read_noise``, ``dynamic_range``.
+    The driver of the camera effects: calls, in this order and only if listed, :func:`shot_noise`,
+    :func:`read_noise` (when ``model.read_noise > 0``) and :func:`quantise_lars` (``dynamic_range``).
     ``draws`` counts the random numbers taken from ``rng`` (0 when no noise is listed).
     """
     x = radiance
     draws = 0
     if "shot_noise" in effects:
-        scale = model.photons_at_full_scale / model.full_scale
-        x = np.maximum(x, 0.0)
-        lit = x > 0  # Poisson(0) is 0: only lit pixels draw
-        x[lit] = rng.poisson(x[lit] * scale) / scale
-        draws += int(lit.sum())
+        x, n = shot_noise(x, model, rng)
+        draws += n
     if "read_noise" in effects and model.read_noise > 0:
-        x = x + rng.normal(0.0, model.read_noise * model.floor, size=x.shape)
-        draws += x.size
+        x, n = read_noise(x, model, rng)
+        draws += n
     if "dynamic_range" in effects:
         x = quantise_lars(np.asarray(x, dtype=np.float32), model.floor, model.full_scale)
     return x, draws
@@ -245,9 +267,9 @@ class Interreflection:
         hit, _, hp, _ = first_hits(mesh, o, d)
         vis = ~(hit & (np.linalg.norm(hp - o, axis=1) < dist - VISIBILITY_TOL_MM))
         ia, ib, dist, ci, cj = ia[vis], ib[vis], dist[vis], ci[vis], cj[vis]
-        fres = scene.has("fresnel")
-        g = (area * area * ci * cj / (np.pi * np.maximum(dist * dist, area))
-             * transmittance(ci, scene.material.eta, fres) * transmittance(cj, scene.material.eta, fres))
+        g = area * area * ci * cj / (np.pi * np.maximum(dist * dist, area))
+        if scene.has("fresnel"):  # the light leaves through one boundary and enters through the other
+            g = g * transmittance(ci, scene.material.eta) * transmittance(cj, scene.material.eta)
         T = np.zeros((n, n))
         T[ia, ib] = g
         T[ib, ia] = g

@@ -130,7 +130,7 @@ def _laser_hits(scene: Scene, proj: Projector, grid: np.ndarray) -> _LaserHits:
     lasers = np.flatnonzero(hit).astype(np.int64)
     d_c, p_c = d[lasers], pt[lasers]
     dist = np.linalg.norm(p_c - proj.position, axis=1)
-    sub, w = fx.beam_subrays(d_c, dist, scene.beam_radius_mm, scene.has("beam_footprint"))
+    sub, w = fx.beam_subrays(d_c, dist, scene.beam_radius_mm) if scene.has("beam_footprint") else fx.central_ray(d_c)
     k, S = sub.shape[:2]
     if S == 1:
         s_hit, s_face, s_pt, s_bary = np.ones(k, bool), face[lasers], p_c, bary[lasers]
@@ -141,7 +141,7 @@ def _laser_hits(scene: Scene, proj: Projector, grid: np.ndarray) -> _LaserHits:
     smooth = interpolated_normals(mesh, s_face, s_bary)
     cos_i = np.clip(-np.einsum("ij,ij->i", sub.reshape(-1, 3), smooth), 0.0, 1.0)
     power = np.where(s_hit, np.broadcast_to(w, (k, S)).reshape(-1), 0.0)
-    entry = power * fx.transmittance(cos_i, scene.material.eta, scene.has("fresnel"))
+    entry = power * fx.transmittance(cos_i, scene.material.eta) if scene.has("fresnel") else power.copy()
     s_pt = np.where(s_hit[:, None], s_pt, np.repeat(p_c, S, axis=0))  # a missed sub-ray carries no power
     return _LaserHits(lasers, p_c, face[lasers], s_pt.reshape(k, S, 3), smooth.reshape(k, S, 3), sub,
                       power.reshape(k, S), entry.reshape(k, S), scene.material.params(s_pt))
@@ -163,8 +163,8 @@ def _pixels(scene: Scene, cam: Camera) -> _Pixels:
     idx = np.flatnonzero(hit)
     n = interpolated_normals(scene.mesh, face[idx], bary[idx])
     cos_o = np.clip(-np.einsum("ij,ij->i", d[idx], n), 0.0, 1.0)
-    return _Pixels(hit, idx, pt[idx], n, fx.transmittance(cos_o, scene.material.eta, scene.has("fresnel")),
-                   scene.material.params(pt[idx]))
+    exit_ = fx.transmittance(cos_o, scene.material.eta) if scene.has("fresnel") else np.ones(cos_o.shape)
+    return _Pixels(hit, idx, pt[idx], n, exit_, scene.material.params(pt[idx]))
 
 
 # ------------------------------------------------------------------------------------------- schedule

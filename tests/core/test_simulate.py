@@ -367,7 +367,7 @@ def test_interreflection_zero_on_convex_and_positive_on_concave(tmp_path, ball_d
 
 def test_beam_subrays_land_on_the_beam_radius():
     d = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
-    sub, w = fx.beam_subrays(d, np.array([100.0, 50.0]), 1.5, True)
+    sub, w = fx.beam_subrays(d, np.array([100.0, 50.0]), 1.5)
     assert sub.shape == (2, 7, 3) and w.sum() == pytest.approx(1.0)
     for k, D in enumerate([100.0, 50.0]):
         p = sub[k] * (D / (sub[k] @ d[k]))[:, None]  # points on the plane normal to the beam at distance D
@@ -375,8 +375,8 @@ def test_beam_subrays_land_on_the_beam_radius():
         assert r[0] == pytest.approx(0.0, abs=1e-9) and np.allclose(r[1:], 1.5)
     # second moment of the rule = that of a Gaussian with 1/e^2 radius 1.5 (E r^2 = w^2 / 2)
     assert (w[1:] * 1.5**2).sum() == pytest.approx(1.5**2 / 2)
-    one, w1 = fx.beam_subrays(d, np.array([100.0, 50.0]), 1.5, False)
-    assert one.shape == (2, 1, 3) and w1.tolist() == [1.0]
+    for one, w1 in (fx.central_ray(d), fx.beam_subrays(d, np.array([100.0, 50.0]), 0.0)):
+        assert one.shape == (2, 1, 3) and w1.tolist() == [1.0] and np.array_equal(one[:, 0], d)
 
 
 def test_fast_response_matches_the_material_field():
