@@ -31,6 +31,7 @@ import numpy as np
 
 from ..constants import ENV_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM, RAY_OFFSET_MM
 from ..dtypes import as_float_array
+from ..errors import InputError
 from ..geometry.mesh import Mesh
 from ..geometry.raycast import any_hit, unoccluded_along, unoccluded_towards
 from ..optics.fresnel import fresnel_transmittance
@@ -95,6 +96,8 @@ def _environments(mesh: Mesh, p: np.ndarray, n: np.ndarray, lights: list[LightSp
     """``(E (m, n, 3), entering (m, n, 3) or None without eta, mean cosine (m, n))`` of ``m``
     environment lights (module docstring); the shadow rays are cast once for all of them. The mean
     cosine is irradiance-weighted, ``sum L c^2 V / sum L c V`` (channel mean of L; 0 where unlit)."""
+    if int(n_dirs) < 1:
+        raise InputError(f"env_directions = {n_dirs}", fix=f"use at least 1 direction (default {ENV_DIRECTIONS})")
     dirs = fibonacci_directions(int(n_dirs))
     L = np.stack([environment_radiance(l, dirs) for l in lights]) * (4.0 * np.pi / len(dirs))  # (m, K, 3)
     lum = L.mean(axis=2)  # (m, K)
