@@ -167,13 +167,15 @@ def load_scene(path: str | Path) -> Scene:
     veins = tuple(Veins(_material(v.get("material"), where, v.prefix + "material", eta),
                         unit_vector(v.vec("direction"), where, v.prefix + "direction"),
                         v.num("period_mm", 18.0, lo=0.1), v.num("width_mm", 2.5, lo=0.01),
-                        v.num("warp_mm", 0.0, lo=0), unit_vector(v.vec("warp_direction", default=[0, 0, 1.0]), where, "warp"),
+                        v.num("warp_mm", 0.0, lo=0),
+                        unit_vector(v.vec("warp_direction", default=[0, 0, 1.0]), where, "warp"),
                         v.num("warp_period_mm", 25.0, lo=0.1), v.num("strength", 1.0, lo=0, hi=1))
                   for v in mat.tables("veins"))
     patches = tuple(Patch(p.vec("center"), p.num("radius_mm", lo=0), np.clip(p.vec("transmission"), 1e-4, 1.0),
                           p.num("edge_mm", 1.0, lo=0)) for p in mat.tables("patches"))
-    cracks = tuple(Crack(c.vec("point"), unit_vector(c.vec("normal"), where, c.prefix + "normal"), c.num("radius_mm", lo=0),
-                         c.num("transmission", 0.03, lo=0, hi=1)) for c in mat.tables("cracks"))
+    cracks = tuple(Crack(c.vec("point"), unit_vector(c.vec("normal"), where, c.prefix + "normal"),
+                         c.num("radius_mm", lo=0), c.num("transmission", 0.03, lo=0, hi=1))
+                   for c in mat.tables("cracks"))
     field_ = MaterialField(base, veins, patches, cracks, eta)
 
     rig = top.table("rig")

@@ -24,8 +24,9 @@ Two ways to evaluate it:
   edge does not line up with all rings). Each grid point is moved onto the surface by a ray cast
   from ``rho`` above the tangent plane back along ``-n`` (Embree); irradiance, shadows and the
   Fresnel factor are those of that surface point with its own (interpolated) normal — the same
-  E the far samples see (the truth's own light integration, :mod:`.truth_lights`). A grid point whose ray misses, lands farther than rho from the plane
-  or on a facet facing away (a disk overhanging an ear's rim or a crease) falls back to
+  E the far samples see (the truth's own light integration, :mod:`.truth_lights`). A grid point
+  whose ray misses, lands farther than rho from the plane or on a facet facing away (a disk
+  overhanging an ear's rim or a crease) falls back to
   ``E(x_o) Ft_i(x_o)``, the flat rule. The kernel itself stays the flat, locally homogeneous one
   (distances measured in the tangent plane, coefficients of x_o).
 

@@ -39,8 +39,8 @@ def camera_spec(r: TableReader, template: CameraSpec | None = None, posed: bool 
 def parse_camera_table(d: dict, where: str, prefix: str = "camera.") -> CameraSpec:
     """A posed camera from a TOML table (the ``[camera]`` of a camera file for ``disco render``):
     ``position``, ``target`` (mm, world frame), ``width``, ``height`` (pixels, 8..16384) and
-    ``fov_x_deg`` (1..170), all required (a scene's ``[evaluate.camera]`` may leave out ``target``). Raises ``SchemaError`` naming
-    ``where`` and the key (``prefix`` + key)."""
+    ``fov_x_deg`` (1..170), all required (a scene's ``[evaluate.camera]`` may leave out ``target``).
+    Raises ``SchemaError`` naming ``where`` and the key (``prefix`` + key)."""
     if not isinstance(d, dict):
         raise SchemaError(f"{prefix.rstrip('.') or 'camera'} must be a table", where,
                           "give position, target, width, height, fov_x_deg")

@@ -48,7 +48,8 @@ def check_lights(mesh: Mesh, lights) -> list[LightSpec]:
     pos_lights = [l for l in lights if l.type in POSITIONED_TYPES]
     for l in lights:
         if l.type not in LIGHT_TYPES:
-            raise InputError(f"light {l.name!r} has unknown type {l.type!r}", fix=f"use one of {', '.join(LIGHT_TYPES)}")
+            raise InputError(f"light {l.name!r} has unknown type {l.type!r}",
+                             fix=f"use one of {', '.join(LIGHT_TYPES)}")
         if l.type in POSITIONED_TYPES and (l.position is None or np.shape(l.position) != (3,)):
             raise InputError(f"light {l.name!r} ({l.type}) needs a position (3,)")
         if l.type in ("spot", "projector") and (l.target is None or np.shape(l.target) != (3,)

@@ -93,8 +93,8 @@ def test_entering_light_is_exactly_E_Ft_for_one_direction_lights():
                         cone_deg=15.0, blend=0.2),
               LightSpec("sun", "directional", np.array([1.0, 0.5, 0.2]), direction=np.array([0.0, 0.6, -0.8])),
               LightSpec("pr", "projector", np.full(3, 3000.0), position=np.array([0.0, -40.0, 10.0]),
-                        target=np.zeros(3), fov_deg=35.0, pattern="edge", pattern_params={"angle_deg": 30.0,
-                                                                                          "offset": 0.1, "aspect": 1.0})]
+                        target=np.zeros(3), fov_deg=35.0, pattern="edge",
+                        pattern_params={"angle_deg": 30.0, "offset": 0.1, "aspect": 1.0})]
     p, n = mesh.vertices, mesh.vertex_normals
     E, cos = irradiance_and_cosine(mesh, p, n, lights)
     for fresnel in (True, False):
@@ -105,8 +105,8 @@ def test_entering_light_is_exactly_E_Ft_for_one_direction_lights():
     model = Model(mesh, np.zeros((mesh.n_vertices, mesh.n_vertices, 3), np.float32),
                   np.ones((mesh.n_vertices,) * 2, bool), np.ones(mesh.n_vertices, bool),
                   np.ones(mesh.n_vertices, np.float32), 1.3)
-    np.testing.assert_allclose(incident_flux(model, lights), E * (transmittance(cos, 1.3) * mesh.vertex_areas)[..., None],
-                               rtol=1e-15, atol=0)
+    flux = E * (transmittance(cos, 1.3) * mesh.vertex_areas)[..., None]  # the flux before entering_light
+    np.testing.assert_allclose(incident_flux(model, lights), flux, rtol=1e-15, atol=0)
 
 
 def test_environment_entering_light_is_below_its_irradiance_and_cosine_in_range():
