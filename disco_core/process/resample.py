@@ -250,6 +250,7 @@ class _Stats:
         self.noise: list[float] = []
         self.sigma: list[float] = []
         self.spots: list[dict] = []  # accepted spots, one table per batch (Resampled.spots)
+        self.n_spots = 0  # rows in those tables so far
         self.t = dict(precompute_s=0.0, decode_s=0.0, process_s=0.0, finish_s=0.0)
 
     def add_errors(self, e: np.ndarray) -> None:
@@ -294,18 +295,20 @@ def _manifest_saturation(ds: CaptureDataset) -> float | None:
 
 def resample_capture(dataset, options: ResampleOptions | None = None,
                      progress: Callable[[int, int], object] | None = None,
-                     workdir: str | Path | None = None) -> Resampled:
+                     workdir: str | Path | None = None, mesh=None, sink=None) -> Resampled:
     """Resample a capture into F (§6.1). ``dataset``: a :class:`CaptureDataset` or its folder.
 
     ``progress(done_frames, total_frames)`` is called after every batch; returning ``False``
     cancels (``ProcessingError``). ``workdir``: memory-map the ``(N, N, 3)`` accumulator, which becomes
-    ``F``, as ``workdir/F.npy``. Returns :class:`Resampled`.
+    ``F``, as ``workdir/F.npy``. ``mesh``: resample onto this mesh instead of the capture's (a transport
+    mesh, :mod:`.transport`). ``sink``: a :class:`~.spot_samples.SpotSamples` that also receives every
+    accepted spot's samples (the prior-residual estimator, :mod:`.residual`). Returns :class:`Resampled`.
     """
     options = options or ResampleOptions()
     options.check()
     ds = dataset if isinstance(dataset, CaptureDataset) else CaptureDataset(dataset)
     man = ds.manifest
-    mesh = ds.mesh
+    mesh = ds.mesh if mesh is None else mesh
     N = mesh.n_vertices
     eta, beam_r = effective_optics(man)
     vpr = float(man.value_per_radiance)
@@ -362,6 +365,7 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
                     acc.noise_row[ci] = sigma * ctx["noise_row"]
                 _process_batch(ds, mesh, options, st, lasers, frames,
                                frame_gain=None if drift_gain is None else drift_gain(view.index, ci, lasers),
+                               sink=None if sink is None else (sink, ctx["sigma"] * ctx["noise_row"]),
                                **{k: v for k, v in ctx.items() if k not in ("sigma", "noise_row")})
                 st.t["process_s"] += time.perf_counter() - t2
                 done += len(lasers)
@@ -372,6 +376,8 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
         t3 = time.perf_counter()
         glob.flush(acc, pre.idx, pre.conf[pre.idx])
         st.t["process_s"] += time.perf_counter() - t3
+    if sink is not None:
+        sink.close()
     t4 = time.perf_counter()
     F, weight, censored, cst = glob.finish(options.censor_statistic if options.censor else None,
                                            options.detect_sigma)
@@ -390,9 +396,10 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
 def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frames, *, pre: ViewPrecompute,
                    ci: int, w4: tuple, gain: np.ndarray, stencil: np.ndarray, power: float, sat,
                    acc: ViewAccumulator, lit: np.ndarray, view, eta: float, floor: float, window: int,
-                   frame_gain: np.ndarray | None = None) -> None:
+                   frame_gain: np.ndarray | None = None, sink=None) -> None:
     """Spot, hit, samples and splatting for one batch ``frames (b, H, W)`` of laser positions ``lasers``;
-    ``frame_gain (b,)``: the drift correction of each frame (multiplies its samples), None for none."""
+    ``frame_gain (b,)``: the drift correction of each frame (multiplies its samples), None for none;
+    ``sink``: ``(SpotSamples, noise_row (n,))`` — the samples also go there, per spot."""
     b = len(lasers)
     st.c["frames_read"] += b
     k = np.searchsorted(pre.lasers, lasers)
@@ -454,6 +461,8 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
     a_idx, fa, ba, pa, cos_i, ft_i, spec = (x[ok] for x in (a_idx, fa, ba, pa, cos_i, ft_i, spec))
     st.c["frames_accepted"] += int(a_idx.size)
     a = a_idx.size
+    first_spot = st.n_spots
+    st.n_spots += a
     st.spots.append(dict(view=np.full(a, pre.view), color=np.full(a, ci), laser=lasers[a_idx], face=fa, bary=ba,
                          point=pa, cos_i=cos_i, ft_i=ft_i, peak_uv=spots.peak_uv[a_idx],
                          peak_value=spots.peak_value[a_idx], specular=spec, seen=vis[a_idx],
@@ -500,6 +509,15 @@ def _process_batch(ds, mesh, options: ResampleOptions, st: _Stats, lasers, frame
         else:
             vals[~mask] = 0.0
     st.c["samples"] += int(a * n - (0 if mask is None else (~mask).sum()))
+    if sink is not None:  # per spot: R_d = vals / (conf_v F_t,i P_c) x drift gain; sigma likewise
+        store, noise_row = sink
+        spot_factor = 1.0 / (np.maximum(ft_i, EPS_DIV) * power)
+        if frame_gain is not None:
+            spot_factor = spot_factor * frame_gain[a_idx]
+        inv_conf = 1.0 / np.maximum(conf_v, EPS_DIV)
+        store.add(pre.view, ci, first_spot + np.arange(a), pre.idx, conf_v,
+                  vals * (inv_conf[None, :] * spot_factor[:, None]).astype(np.float32), mask,
+                  noise_row * inv_conf, spot_factor)
 
     # splat over the three vertices of the hit face: W^T (|U| x a) sparse, 3 entries per frame
     fv = mesh.faces[fa]  # (a, 3)

@@ -1,0 +1,261 @@
+"""A physical prior for the global term: the homogeneous dipole, hat-averaged on the mesh (paper §6.2).
+
+The paper fills F by filtering ``ln F`` on the mesh and calls function fitting inappropriate for
+heterogeneous objects (§6.2). On a sparse scan that filter has too little to work with: a column whose
+vertex the laser never reached is interpolated from neighbours whose responses peak somewhere else,
+and it comes out dark (on a cow with 2.9 mm spots and 2k vertices its energy was half the truth's).
+Here a smooth physical model carries what the data cannot — where light enters, the shape of the
+near field, the energy — and the measurement carries what the model cannot: F = prior x residual,
+and only the residual is filtered (:mod:`.residual`). Where no data is near, F degrades to the fitted
+material, not to darkness.
+
+The prior is the dipole of Jensen et al. 2001 with one ``(sigma_s', sigma_a)`` per channel, fitted to
+the scan (:mod:`.prior_fit`). This module evaluates it in the two representations the global term
+needs, both with the hat averaging of §6 (:mod:`disco_core.geometry.fan_quadrature`):
+
+- :func:`vertex_prior` — the model's entries ``P[r, k] = avg_k R(|y - x_r|)``: light entering through
+  vertex k's hat, leaving at vertex r (the convention of the true F, row values nodal);
+- :func:`spot_prior` — what a laser spot's frame measures: light entering at the spot's beam
+  (a Gaussian of the capture's ``beam_radius_mm``, seven sub-rays of the degree-5 rule cast onto the
+  mesh), leaving through row r's hat (resampling's hat projection of the pixels, §6.1).
+
+The ratio ``measured / spot_prior`` is the spot's residual; transferred to nearby vertices and
+multiplied by ``vertex_prior`` it is a column of F centred on the vertex, without the beam's blur and
+without the offset between spot and vertex that biases a sparse scan (:mod:`.residual`).
+
+Far pairs (the point beyond ``FAR_FAN_RADII`` fan radii of the vertex) use the second-moment
+expansion of the hat average, ``f(r) + (f''(r) n^T C n + f'(r)/r (tr C - n^T C n)) / 2`` with ``C``
+the fan's hat-weighted covariance (plus the beam's), which is within 0.1 % of the quadrature there and
+costs three kernel evaluations instead of a fan's worth.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.fan_quadrature import DUNAVANT7, hat_average, vertex_fans
+from ..geometry.mesh import Mesh
+from ..geometry.raycast import first_hits
+from ..optics.dipole import dipole_rd
+
+#: a pair is "far" when the point is beyond this many fan radii of the vertex (moment expansion)
+FAR_FAN_RADII = 4.0
+#: ... and only where the fan is small against the decay: sigma_tr x fan radius below this (the expansion's
+#: relative error grows like (sigma_tr rho)^4 / 24; quadrature with Dunavant's rule otherwise)
+FAR_MAX_DECAY = 0.6
+#: finite-difference step (mm) of the far expansion's radial derivatives
+_FD_STEP_MM = 0.02
+#: the degree-5 rule of a circular Gaussian beam: the centre with weight 1/2, six points on the 1/e^2
+#: radius (= 2 sigma) with 1/12 each (moments up to the fourth match the Gaussian's)
+BEAM_RULE = ((0.0, 0.0, 0.5),) + tuple((1.0, j * np.pi / 3.0, 1.0 / 12.0) for j in range(6))
+#: pairs per block of the far expansion
+_PAIR_BLOCK = 1 << 20
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A homogeneous dipole material, per channel R, G, B (mm^-1), and the relative index ``eta``."""
+
+    sigma_s_prime: np.ndarray
+    sigma_a: np.ndarray
+    eta: float
+
+    def radial(self, d) -> np.ndarray:
+        """``R_d(d) (len(d), 3)`` mm^-2 for distances ``d (q,)`` mm."""
+        d = np.asarray(d, np.float64).reshape(-1, 1)
+        return dipole_rd(d, self.sigma_s_prime[None, :], self.sigma_a[None, :], self.eta)
+
+    @property
+    def diffusion_length_mm(self) -> np.ndarray:
+        s = self.sigma_a * (self.sigma_a + self.sigma_s_prime)
+        return 1.0 / np.sqrt(3.0 * s)
+
+
+@dataclass(frozen=True, eq=False)
+class FanMoments:
+    """Per vertex: the hat-weighted mean offset ``mu (N, 3)`` of its fan from ``x_k``, the covariance
+    about that mean ``cov (N, 3, 3)`` (mm^2) and the fan radius ``radius (N,)`` (farthest fan corner)."""
+
+    mu: np.ndarray
+    cov: np.ndarray
+    radius: np.ndarray
+
+
+def fan_moments(mesh: Mesh) -> FanMoments:
+    """The hat-function moments of every vertex fan (Dunavant's rule is exact for them), cached per mesh."""
+    return _fan_moments_cached(mesh)
+
+
+@lru_cache(maxsize=8)
+def _fan_moments_cached(mesh: Mesh) -> FanMoments:
+    X = mesh.vertices
+    indptr, fan_face, fan_corner = vertex_fans(mesh)
+    k = np.repeat(np.arange(mesh.n_vertices), np.diff(indptr))
+    tri = X[mesh.faces[fan_face]]  # (m, 3, 3)
+    b, w = DUNAVANT7
+    pts = np.einsum("qj,mjk->mqk", b, tri) - X[k][:, None, :]  # offsets from x_k
+    hat = (w[None, :] * b[:, fan_corner].T) * mesh.face_areas[fan_face][:, None]  # (m, q)
+    A = mesh.vertex_areas
+    mu = np.zeros((mesh.n_vertices, 3))
+    M2 = np.zeros((mesh.n_vertices, 3, 3))
+    np.add.at(mu, k, np.einsum("mq,mqd->md", hat, pts))
+    np.add.at(M2, k, np.einsum("mq,mqd,mqe->mde", hat, pts, pts))
+    mu /= A[:, None]
+    cov = M2 / A[:, None, None] - mu[:, :, None] * mu[:, None, :]
+    radius = np.zeros(mesh.n_vertices)
+    np.maximum.at(radius, k, np.linalg.norm(tri - X[k][:, None, :], axis=2).max(axis=1))
+    return FanMoments(mu, cov, radius)
+
+
+def _far_average(prior: Prior, d_vec: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """The second-moment hat average for offsets ``d_vec (n, 3)`` = fan mean - point, ``cov (n, 3, 3)``."""
+    r = np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)
+    n = d_vec / r[:, None]
+    h = _FD_STEP_MM
+    f0, fp, fm = prior.radial(r), prior.radial(r + h), prior.radial(np.maximum(r - h, 0.0))
+    d1 = (fp - fm) / (2 * h)
+    d2 = (fp - 2 * f0 + fm) / (h * h)
+    nCn = np.einsum("ni,nij,nj->n", n, cov, n)
+    tr = np.trace(cov, axis1=1, axis2=2)
+    return f0 + 0.5 * (d2 * nCn[:, None] + (d1 / r[:, None]) * (tr - nCn)[:, None])
+
+
+def hat_prior(prior: Prior, mesh: Mesh, points, vertices, point_faces=None, point_bary=None,
+              extra_cov=None) -> np.ndarray:
+    """``(n, 3)`` the prior's hat average ``avg_k R(|y - p|)`` for pairs ``(points[e], vertices[e])``:
+    quadrature (:func:`~disco_core.geometry.fan_quadrature.hat_average`) for near pairs, the moment
+    expansion for far ones. ``extra_cov (n, 3, 3)``: a spread of the point itself (a beam) added to the
+    fan's covariance in the far expansion (near pairs must pass their spread as sub-points)."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    K = np.asarray(vertices, np.int64).reshape(-1)
+    fm = fan_moments(mesh)
+    d_vec = mesh.vertices[K] + fm.mu[K] - P
+    s_tr = float(np.max(1.0 / prior.diffusion_length_mm))
+    far = (np.linalg.norm(d_vec, axis=1) > FAR_FAN_RADII * fm.radius[K]) & (s_tr * fm.radius[K] < FAR_MAX_DECAY)
+    out = np.zeros((len(K), 3))
+    fi = np.flatnonzero(far)
+    for p0 in range(0, len(fi), _PAIR_BLOCK):
+        ii = fi[p0:p0 + _PAIR_BLOCK]
+        cov = fm.cov[K[ii]] if extra_cov is None else fm.cov[K[ii]] + np.asarray(extra_cov)[ii]
+        out[ii] = _far_average(prior, d_vec[ii], cov)
+    ni = np.flatnonzero(~far)
+    if ni.size:
+        pf = None if point_faces is None else np.asarray(point_faces, np.int64).reshape(-1)[ni]
+        pb = None if point_bary is None else np.asarray(point_bary, np.float64).reshape(-1, 3)[ni]
+        out[ni] = hat_average(mesh, prior.radial, P[ni], K[ni], pf, pb, channels=3,
+                              far_factor=np.inf if s_tr * float(fm.radius[K].max()) >= FAR_MAX_DECAY else 5.0)
+    return out
+
+
+def vertex_prior(prior: Prior, mesh: Mesh, rows) -> np.ndarray:
+    """``(len(rows), N, 3)`` the model-side prior ``P[r, k] = avg_k R(|y - x_r|)`` for vertex ``rows``
+    against every column k."""
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    N = mesh.n_vertices
+    pts = np.repeat(mesh.vertices[rows], N, axis=0)
+    cols = np.tile(np.arange(N), len(rows))
+    return hat_prior(prior, mesh, pts, cols).reshape(len(rows), N, 3)
+
+
+@dataclass(frozen=True)
+class BeamHits:
+    """The sub-rays of laser spots on the mesh: ``points (S, B, 3)``, ``faces (S, B)`` (-1: the sub-ray
+    missed or landed on another part of the surface), ``bary (S, B, 3)``, ``weights (S, B)`` (the beam
+    rule's, renormalised over the sub-rays that land), ``cov (S, 3, 3)`` the beam's spread on the surface
+    (for the far expansion)."""
+
+    points: np.ndarray
+    faces: np.ndarray
+    bary: np.ndarray
+    weights: np.ndarray
+    cov: np.ndarray
+
+
+def beam_hits(mesh: Mesh, points, faces, bary, origins, radius_mm: float) -> BeamHits:
+    """Cast each spot's beam sub-rays (:data:`BEAM_RULE` on the 1/e^2 ``radius_mm``, parallel to the
+    central ray from ``origins (S, 3)`` — the projector — to ``points (S, 3)``) onto the mesh. A
+    sub-ray is kept when it lands within three beam radii of the spot (else it met another part of
+    the surface: resampling rejects such split beams anyway)."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    S = len(P)
+    d = P - np.asarray(origins, np.float64).reshape(-1, 3)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    a = np.cross(d, np.array([0.0, 0.0, 1.0]))
+    bad = np.linalg.norm(a, axis=1) < 1e-6
+    a[bad] = np.cross(d[bad], np.array([1.0, 0.0, 0.0]))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(d, a)
+    rule = np.asarray(BEAM_RULE)
+    R = float(radius_mm)
+    off = R * rule[:, 0][None, :, None] * (np.cos(rule[:, 1])[None, :, None] * a[:, None, :]
+                                           + np.sin(rule[:, 1])[None, :, None] * b[:, None, :])  # (S, B, 3)
+    B = len(rule)
+    pts = np.broadcast_to(P[:, None, :], (S, B, 3)).copy()
+    fcs = np.broadcast_to(np.asarray(faces, np.int64).reshape(-1, 1), (S, B)).copy()
+    bry = np.broadcast_to(np.asarray(bary, np.float64).reshape(-1, 1, 3), (S, B, 3)).copy()
+    ok = np.ones((S, B), bool)
+    if R > 0:
+        ring = np.flatnonzero(rule[:, 0] > 0)
+        back = 4.0 * R + 1.0  # start the sub-rays a little in front of the surface
+        o = (P[:, None, :] + off[:, ring] - back * d[:, None, :]).reshape(-1, 3)
+        hit, f, p, bb = first_hits(mesh, o, np.repeat(d, len(ring), axis=0))
+        p = p.reshape(S, len(ring), 3)
+        good = hit.reshape(S, len(ring)) & (np.linalg.norm(p - P[:, None, :], axis=2) < 3.0 * R)
+        pts[:, ring] = np.where(good[..., None], p, P[:, None, :])
+        fcs[:, ring] = np.where(good, f.reshape(S, len(ring)), -1)
+        bry[:, ring] = np.where(good[..., None], bb.reshape(S, len(ring), 3), 0.0)
+        ok[:, ring] = good
+    w = np.where(ok, rule[None, :, 2], 0.0)
+    w /= w.sum(axis=1, keepdims=True)
+    rel = pts - P[:, None, :]
+    cov = np.einsum("sb,sbi,sbj->sij", w, rel, rel)
+    return BeamHits(pts, np.where(ok, fcs, -1), bry, w, cov)
+
+
+def spot_prior(prior: Prior, mesh: Mesh, beams: BeamHits, spots, rows) -> np.ndarray:
+    """``(len(spots), len(rows), 3)`` what the prior says spot ``s`` measures in row r's hat: the hat
+    average over r's fan of R from the beam's sub-ray hits (near rows) or from the spot with the beam's
+    spread (far rows). ``spots``: indices into ``beams``; ``rows``: vertex indices."""
+    spots = np.asarray(spots, np.int64).reshape(-1)
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    if spots.size == 0 or rows.size == 0:
+        return np.zeros((spots.size, rows.size, 3))
+    fm = fan_moments(mesh)
+    centre = beams.points[spots, 0]  # the centre sub-ray is the spot itself
+    d = np.linalg.norm(mesh.vertices[rows][None, :, :] + fm.mu[rows][None] - centre[:, None, :], axis=2)
+    reach = (FAR_FAN_RADII * fm.radius[rows])[None, :] + 3.0 * np.sqrt(np.trace(beams.cov[spots], axis1=1,
+                                                                                  axis2=2))[:, None]
+    far = d > reach
+    out = np.zeros((spots.size, rows.size, 3))
+    si, ri = np.nonzero(far)
+    if si.size:
+        out[si, ri] = hat_prior(prior, mesh, centre[si], rows[ri], extra_cov=beams.cov[spots[si]])
+    si, ri = np.nonzero(~far)
+    if si.size:
+        B = beams.points.shape[1]
+        ss = np.repeat(spots[si], B)
+        bb = np.tile(np.arange(B), si.size)
+        w = beams.weights[ss, bb]
+        keep = w > 0
+        vals = hat_prior(prior, mesh, beams.points[ss, bb][keep], np.repeat(rows[ri], B)[keep],
+                         beams.faces[ss, bb][keep], beams.bary[ss, bb][keep])
+        acc = np.zeros((si.size * B, 3))
+        acc[keep] = vals * w[keep, None]
+        out[si, ri] = acc.reshape(si.size, B, 3).sum(axis=1)
+    return out
+
+
+def check_prior(prior: Prior, where: str = "prior") -> Prior:
+    """Raise ``InputError`` unless the coefficients are positive and finite (3,) arrays."""
+    for name in ("sigma_s_prime", "sigma_a"):
+        v = np.asarray(getattr(prior, name), float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+            raise InputError(f"{where}: {name} = {v.tolist()}", fix="positive coefficients (mm^-1) per channel")
+    return prior
+
+
+__all__ = ["Prior", "FanMoments", "fan_moments", "hat_prior", "vertex_prior", "BeamHits", "beam_hits",
+           "spot_prior", "check_prior", "BEAM_RULE", "FAR_FAN_RADII"]

@@ -1,0 +1,194 @@
+"""The prior-residual global term: F = prior x residual (paper §6.1 resampling, §6.2 interpolation).
+
+**Why.** The paper splats each spot's response onto the three vertices of its triangle and fills the
+rest by filtering ``ln F`` (§6.1, §6.2). That is right when spots are dense. A real scan has fewer
+spots than a fine mesh has vertices, and then each measured column is the response of a spot that sits
+up to an edge away from its vertex — on the side of the vertex's *lit* neighbours, so a lit column reads
+high at lit rows and low at unlit ones — and the columns the laser never reached are interpolated from
+those, their near peak and their energy lost (a cow with 2.9 mm spots on 2k vertices: never-lit columns
+carried half the truth's energy; the relit images were blotchy and lost to a homogeneous fit).
+
+**How.** Each accepted spot's samples are divided by what a physical prior predicts for that very spot
+— its exact point of entry and its beam (:func:`.prior.spot_prior`):
+
+    q_sr = y_sr / P_spot(s, r)          (the spot's residual at row r; ~1 where the prior is right)
+
+The residual varies slowly with where the light enters (the prior carries the steep part), so it is
+moved to the vertices near the spot with a Gaussian weight of the distance (bandwidth ``h``: half the
+scan's median spot spacing, out to ``reach`` bandwidths, across surfaces whose normals agree) — each
+vertex's column is a weighted mean of its nearby spots' residuals (confidence-weighted like §6.1's
+splat: viewing and incidence cosines). Entries whose mean lies below ``detect_sigma`` noise sigmas are
+censored (as in :mod:`.resample`). The residual matrix is then hole-filled with the paper's own filters
+(§6.2, :func:`.holefill.fill_holes`: symmetrised, columns, never-reached columns by far, diagonal and
+close-point interpolation) — in ``ln q``, which is smooth where ``ln F`` is not — and the model is
+
+    F[r, k] = P_vertex(r, k) * q[r, k]          (:func:`.prior.vertex_prior`)
+
+symmetrised. Where no data reaches, ``q`` comes from the neighbourhood and F is the fitted material
+shaped by it; the beam's blur and the spot's offset are gone, because the prior predicted both.
+
+The paper's splat-and-filter estimator stays selectable (``ProcessOptions.global_estimator =
+"paper"``): the cost and gain of the departure are measured in docs/processing.md.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from ..constants import DETECT_SIGMA
+from ..errors import InputError
+from ..geometry.mesh import Mesh, interpolated_normals
+from .holefill import FillOptions, fill_holes
+from .prior import BeamHits, Prior, spot_prior, vertex_prior
+
+#: rows per block when forming F = P_vertex x q
+_ROW_BLOCK = 128
+
+
+@dataclass
+class ResidualOptions:
+    """The transfer of spot residuals to vertices (module docstring)."""
+
+    bandwidth_mm: float | None = None  # Gaussian bandwidth h (mm); None: half the median spot spacing
+    reach: float = 2.0  # vertices within reach * h of a spot receive its residual
+    min_normal_cos: float = 0.5  # ... and only where the vertex normal agrees with the spot's
+    detect_sigma: float = DETECT_SIGMA  # censoring threshold (noise sigmas of the mean)
+
+    def check(self) -> None:
+        if self.bandwidth_mm is not None and not (self.bandwidth_mm > 0 and np.isfinite(self.bandwidth_mm)):
+            raise InputError(f"bandwidth_mm = {self.bandwidth_mm}", "ResidualOptions", "give a length > 0 (mm)")
+        if not (self.reach > 0 and np.isfinite(self.reach)):
+            raise InputError(f"reach = {self.reach}", "ResidualOptions", "give a number of bandwidths > 0")
+
+
+def spot_spacing_mm(points: np.ndarray) -> float:
+    """Median nearest-neighbour distance (mm) between the distinct spot points ``(n, 3)``."""
+    u = np.unique(np.round(np.asarray(points, float), 4), axis=0)
+    if len(u) < 2:
+        return 0.0
+    d, _ = cKDTree(u).query(u, k=2)
+    return float(np.median(d[:, 1]))
+
+
+@dataclass
+class ResidualResult:
+    """``F (N, N, 3) float32`` mm^-2, the residual ``q`` it was formed from, ``known (N, N)`` entries with
+    a measured residual, ``reached (N,)`` columns some spot's residual reached, ``stats``."""
+
+    F: np.ndarray
+    q: np.ndarray
+    known: np.ndarray
+    reached: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+def transfer_weights(mesh: Mesh, points, normals, conf, h: float, reach: float, min_cos: float) -> sp.csr_matrix:
+    """``(n_spots, N)`` weights ``conf_s exp(-d^2 / 2 h^2)`` of the vertices within ``reach h`` of each spot
+    whose normals agree (``n_s . n_j >= min_cos``)."""
+    X = mesh.vertices
+    tree = cKDTree(X)
+    P = np.asarray(points, float).reshape(-1, 3)
+    lists = tree.query_ball_point(P, reach * h)
+    cnt = np.array([len(l) for l in lists], np.int64)
+    rows = np.repeat(np.arange(len(P)), cnt)
+    cols = np.concatenate([np.asarray(l, np.int64) for l in lists]) if cnt.sum() else np.zeros(0, np.int64)
+    d = np.linalg.norm(X[cols] - P[rows], axis=1)
+    w = np.exp(-0.5 * (d / h) ** 2) * np.asarray(conf, float)[rows]
+    ok = np.einsum("ij,ij->i", mesh.vertex_normals[cols], np.asarray(normals, float)[rows]) >= min_cos
+    return sp.csr_matrix((w[ok], (rows[ok], cols[ok])), shape=(len(P), mesh.n_vertices))
+
+
+def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions,
+               h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """``(num, den, nsg)`` each ``(N, N, 3) float32`` — the confidence-weighted sums of residuals, of
+    weights and of the residuals' noise sigmas, ``[r, k]`` = row r, column k — and statistics."""
+    N = mesh.n_vertices
+    num = np.zeros((N, N, 3), np.float32)
+    den = np.zeros((N, N, 3), np.float32)
+    nsg = np.zeros((N, N, 3), np.float32)
+    nrm = interpolated_normals(mesh, spots["face"], spots["bary"])
+    T = transfer_weights(mesh, spots["point"], nrm, spots["cos_i"], h, options.reach, options.min_normal_cos)
+    st = {"prior_seconds": 0.0, "transfer_seconds": 0.0, "samples": 0}
+    views = sorted({b.view for b in samples.blocks})
+    for v in views:  # one prior evaluation per view: its spots x its rows, all colours
+        blocks = [b for b in samples.blocks if b.view == v]
+        rows = blocks[0].rows
+        vs = np.unique(np.concatenate([b.spots for b in blocks]))
+        t0 = time.perf_counter()
+        P = spot_prior(prior, mesh, beams, vs, rows).astype(np.float32)  # (len(vs), n, 3)
+        st["prior_seconds"] += time.perf_counter() - t0
+        t1 = time.perf_counter()
+        for b in blocks:
+            if not np.array_equal(b.rows, rows):
+                raise InputError(f"view {v}: colours with different usable rows", "spot samples")
+            c = b.color
+            Pc = np.maximum(P[np.searchsorted(vs, b.spots), :, c], np.float32(1e-30))
+            m = np.ones(b.values.shape, np.float32) if b.mask is None else b.mask.astype(np.float32)
+            w_rows = b.conf[None, :] * m  # (a, n)
+            Tb = T[b.spots]  # (a, N) sparse
+            cols = np.unique(Tb.indices)
+            if cols.size == 0:
+                continue
+            Tc = Tb[:, cols].T.tocsr()  # (|cols|, a)
+            q = b.values / Pc
+            qs = b.sigma() / Pc
+            ix = np.ix_(rows, cols)
+            num[ix + (c,)] += np.asarray(Tc @ (q * w_rows)).T
+            den[ix + (c,)] += np.asarray(Tc @ w_rows).T
+            nsg[ix + (c,)] += np.asarray(Tc @ (qs * w_rows)).T
+            st["samples"] += int(m.sum())
+        st["transfer_seconds"] += time.perf_counter() - t1
+    return num, den, nsg, st
+
+
+def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions | None = None,
+             fill: FillOptions | None = None, progress=None) -> ResidualResult:
+    """The prior-residual F of a capture (module docstring)."""
+    options = options or ResidualOptions()
+    options.check()
+    t0 = time.perf_counter()
+    spacing = spot_spacing_mm(spots["point"])
+    h = float(options.bandwidth_mm) if options.bandwidth_mm is not None else 0.5 * max(spacing, 1e-3)
+    num, den, nsg, st = accumulate(mesh, samples, spots, beams, prior, options, h)
+    N = mesh.n_vertices
+    seen = den > 0
+    q = np.where(seen, num / np.maximum(den, 1e-30), 0.0).astype(np.float32)
+    censored = seen & (num < np.float32(options.detect_sigma) * nsg)
+    bound = np.where(seen, np.float32(options.detect_sigma) * nsg / np.maximum(den, 1e-30), 0.0).astype(np.float32)
+    del num, nsg
+    known = seen.all(axis=2) & ~censored.any(axis=2)
+    partial = seen.all(axis=2) & censored.any(axis=2) & ~censored.all(axis=2)
+    reached = known.any(axis=0)
+    t1 = time.perf_counter()
+    res = fill_holes(np.where(known[..., None], q, 0.0).astype(np.float32), known, reached, mesh,
+                     weight=np.where(known, den.min(axis=2), 0.0).astype(np.float32), options=fill or FillOptions(),
+                     progress=progress)
+    t_fill = time.perf_counter() - t1
+    Q = res.F
+    # partly censored entries: the measured channels win, the censored ones stay below their bound
+    pr, pk = np.nonzero(partial)
+    if pr.size:
+        meas = ~censored[pr, pk]
+        Q[pr, pk] = np.where(meas, q[pr, pk], np.minimum(Q[pr, pk], bound[pr, pk]))
+    cr, ck = np.nonzero(censored.all(axis=2))
+    if cr.size:
+        Q[cr, ck] = np.minimum(Q[cr, ck], bound[cr, ck])
+    del bound
+    t2 = time.perf_counter()
+    F = np.empty((N, N, 3), np.float32)
+    for r0 in range(0, N, _ROW_BLOCK):  # F = P_vertex x q, in blocks of rows
+        r1 = min(N, r0 + _ROW_BLOCK)
+        F[r0:r1] = vertex_prior(prior, mesh, np.arange(r0, r1)) * Q[r0:r1]
+    F = 0.5 * (F + F.transpose(1, 0, 2))
+    st.update(spot_spacing_mm=spacing, bandwidth_mm=h, reached_fraction=float(reached.mean()),
+              known_fraction=float(known.mean()), censored_fraction=float(censored.any(axis=2).mean()),
+              fill=res.stats, fill_seconds=t_fill, form_seconds=time.perf_counter() - t2,
+              seconds=time.perf_counter() - t0)
+    return ResidualResult(F.astype(np.float32), Q, known | known.T, reached, st)
+
+
+__all__ = ["ResidualOptions", "ResidualResult", "estimate", "accumulate", "transfer_weights", "spot_spacing_mm"]
