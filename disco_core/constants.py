@@ -138,9 +138,26 @@ LOCAL_C_NOISE_REL = 1e-3
 DIPOLE_FIT_MIN_REL = 3e-4
 
 # --- texture atlas (§7: border, bounded stretch; disco_core.geometry.atlas) ----------------------------
-#: xatlas ChartOptions.max_cost values tried in turn until the L-infinity stretch meets the bound
-#: (2.0 is xatlas's default; lower values give smaller, flatter charts)
-ATLAS_MAX_COSTS = (2.0, 1.0, 0.5, 0.25, 0.125)
+#: the chart ladder: xatlas ChartOptions tried in turn until the L-infinity stretch meets the bound
+#: (xatlas's defaults, then max_cost 1: smaller, flatter charts). On a scanned horse and the shipped
+#: figure no setting measured meets a bound of 2 (docs/atlas.md); max_cost 1 leaves the fewest faces
+#: over it (2-7 of 16k) for the splitting that follows, a third rung bought < 3 % of used texels
+#: for ~1-2 s more
+ATLAS_CHART_LADDER = ({}, {"max_cost": 1.0})
+#: when no rung meets the bound, faces over it become charts of their own in at most this many
+#: rounds of splitting and packing again ...
+ATLAS_SPLIT_ROUNDS = 4
+#: ... while their padded charts take at most this fraction of the atlas (the rest stays over the
+#: bound, with a warning) ...
+ATLAS_SPLIT_BUDGET = 0.05
+#: ... and a one-triangle chart that packing pushed over the bound is laid out at most this many
+#: times larger than the atlas's texel scale
+ATLAS_SPLIT_MAX_GROW = 8.0
+#: the worker aims at the bound less this fraction (float32 uv must not tip a face over it)
+ATLAS_STRETCH_MARGIN = 1e-3
+#: meshes whose smallest triangle is below this area (file units^2, a mesh in metres) are scaled up
+#: for xatlas, which drops faces under FLT_EPSILON of area as degenerate
+ATLAS_MIN_FACE_AREA = 1e-4
 #: barycentric tolerance of the texel-centre-in-triangle test (centres on shared edges go to one face)
 ATLAS_BARY_EPS = 1e-9
 #: most (triangle, texel) candidate pairs tested at once by the rasteriser (bounded temporaries)

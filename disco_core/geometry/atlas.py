@@ -7,7 +7,9 @@ non-boundary texel in a different map of the atlas that is used instead of the b
 filtering" (§7.2). Here:
 
 - :func:`build_atlas` charts and packs the mesh with xatlas in a subprocess (:mod:`.atlas_build`,
-  stretch bounded, measured after Sander et al. 2001), then gives every texel its meaning
+  stretch bounded by splitting charts further, measured after Sander et al. 2001; where even that
+  cannot meet the bound, the best atlas found with ``info["stretch_warning"]``, or
+  :class:`~disco_core.errors.MeshError` with ``strict_stretch``), then gives every texel its meaning
   (:mod:`.atlas_raster`): a **chart texel** (centre inside a chart triangle) owns a surface point
   (face, barycentrics, point, interpolated vertex normal) and an area; a **gutter texel** (not in a
   chart, within ``gutter`` texels of one, chessboard distance) is the nearest chart's uv map
@@ -183,6 +185,9 @@ class Atlas:
         kw["seam_uv"] = None if su is None else np.asarray(su, np.float32)
         kw["stretch"] = {k[8:]: float(np.asarray(v)) for k, v in d.items() if k.startswith("stretch_")}
         kw["info"] = {k[5:]: float(np.asarray(v)) for k, v in d.items() if k.startswith("info_")}
+        msg = stretch_warning(kw["info"], kw["stretch"].get("linf_max", 1.0))
+        if msg:
+            kw["info"]["stretch_warning"] = msg
         return Atlas(**kw)
 
 
@@ -233,14 +238,18 @@ def _claim_lost_charts(face, bary, tri, a_uv, fch, ctrue, S):
 
 
 def build_atlas(mesh: Mesh, size: int = 512, gutter: int = 5, max_stretch: float = 2.0,
-                timeout_s: float = 300.0) -> Atlas:
+                timeout_s: float = 300.0, strict_stretch: bool = False) -> Atlas:
     """Chart, pack and rasterise ``mesh`` into a ``size`` x ``size`` atlas with ``gutter``-texel borders.
 
     xatlas runs in a subprocess (a crash or a hang raises :class:`~disco_core.errors.MeshError`, the
-    caller survives); its L-infinity stretch is bounded by ``max_stretch``. See the module docstring.
+    caller survives); its L-infinity stretch is bounded by ``max_stretch``: charts are split further
+    until it holds (:mod:`.atlas_worker`). Where even that cannot meet it, the best atlas found is
+    returned and ``info["stretch_warning"]`` says so (``info["stretch_ok"] == 0``); with
+    ``strict_stretch`` a :class:`~disco_core.errors.MeshError` is raised instead. See the module
+    docstring.
     """
     S, G = int(size), int(gutter)
-    un = unwrap(mesh, S, G, max_stretch, timeout_s)
+    un = unwrap(mesh, S, G, max_stretch, timeout_s, strict_stretch=strict_stretch)
     V, faces = mesh.vertices, np.asarray(mesh.faces, np.int64)
     uvf = un.uv_faces.astype(np.int64)
     X = un.uv.astype(np.float64) * S - 0.5
@@ -306,6 +315,7 @@ def build_atlas(mesh: Mesh, size: int = 512, gutter: int = 5, max_stretch: float
         "chart_gap_min": float(gaps.min(initial=2 * S)), "seconds_xatlas": float(un.info["seconds_xatlas"]),
         "max_cost": float(un.info.get("max_cost", 0.0)), "charts_sharing_a_texel": float(len(extra_fl)),
     })
+    info.update(_stretch_info(per_face[:, 1], a3, float(max_stretch), un.info))
     if "link_err_mm_max" in info:
         info["link_err_texels_p99"] = info["link_err_mm_p99"] / max(texel_mm, 1e-12)
     sh = (S, S)
@@ -318,6 +328,36 @@ def build_atlas(mesh: Mesh, size: int = 512, gutter: int = 5, max_stretch: float
         area=area.reshape(sh).astype(np.float32), chart=chart.reshape(sh).astype(np.int32),
         stretch=summary, face_stretch=per_face.astype(np.float32), info=info,
         seam_uv=seam_uv.reshape(sh + (2,)).astype(np.float32))
+
+
+def _stretch_info(linf: np.ndarray, a3: np.ndarray, bound: float, worker: dict) -> dict:
+    """The stretch bound's part of ``info``: the bound, whether it holds, what is over it, what the
+    retry ladder did, and the warning text when it does not hold."""
+    over = linf > bound
+    d = {"stretch_bound": bound, "stretch_ok": float(not over.any()), "faces_over_bound": float(over.sum()),
+         "area_over_bound_fraction": float(a3[over].sum() / max(float(a3.sum()), 1e-300)),
+         "chart_tries": float(worker.get("chart_tries", 0)), "chart_rung": float(worker.get("rung", 0)),
+         "split_faces": float(worker.get("split_faces", 0)), "split_rounds": float(worker.get("split_rounds", 0)),
+         "split_footprint": float(worker.get("split_footprint", 0.0)),
+         "pack_tries": float(worker.get("pack_tries", 0))}
+    d.update({k: float(worker[k]) for k in ("seconds_charting", "seconds_packing", "seconds_splitting") if k in worker})
+    msg = stretch_warning(d, float(linf.max(initial=1.0)))
+    if msg:
+        d["stretch_warning"] = msg
+    return d
+
+
+def stretch_warning(info: dict, linf_max: float) -> str:
+    """The warning for an atlas whose stretch misses its bound (``""`` when it holds), from the
+    numbers in ``info`` (so an atlas read back from its arrays says the same)."""
+    if info.get("stretch_ok", 1.0) or "stretch_bound" not in info:
+        return ""
+    return (f"texture stretch {linf_max:.2f} exceeds max_stretch {info['stretch_bound']:g} at "
+            f"{int(info.get('faces_over_bound', 0))} faces ({100 * info.get('area_over_bound_fraction', 0):.2g} % "
+            f"of the surface) after {int(info.get('chart_tries', 0))} chart settings and "
+            f"{int(info.get('split_faces', 0))} faces split into charts of their own: the local term and "
+            f"the detail texture are coarser there (paper §7 asks for a bound of about 2) — use a larger "
+            f"atlas or remesh the surface for the bound, or strict_stretch to refuse such an atlas")
 
 
 # --------------------------------------------------------------------------------------------- use it

@@ -11,9 +11,14 @@ Arrays cross as ``.npy`` files in a private temporary folder (no pickles).
 
 Departures from the paper, and why:
 
-- xatlas has no stretch bound of its own. The worker charts with xatlas's defaults and, when the
-  measured L-infinity stretch of the result exceeds ``max_stretch``, charts again with a lower
-  ``max_cost`` (smaller, flatter charts) until it does not; if none does, ``unwrap`` raises.
+- xatlas has no stretch bound of its own. The worker charts with a short ladder of xatlas settings
+  and, when none meets ``max_stretch`` (measured, L-infinity), splits the faces over it out of their
+  charts into charts of one flat triangle each and packs again (:mod:`.atlas_worker`). On scans
+  xatlas leaves a few faces of otherwise good charts far over any bound whatever its options; the
+  splitting meets the bound for a few tiny charts. Only where the split charts would take more than
+  ``split_budget`` of the atlas does the bound stay missed: then ``unwrap`` returns the best atlas
+  found with ``info["stretch_ok"] = False`` (the caller warns; the paper's guarantee is weakened at
+  those faces only, whose texels are coarser), or raises with ``strict_stretch``.
 - The atlas is square with exactly ``size`` texels per side: the worker searches xatlas's
   ``texels_per_unit`` (a bracketing secant on the packed side) for the largest scale whose single
   packed atlas fits; the texel size in mm is an output, not an input.
@@ -42,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..constants import ATLAS_MAX_COSTS, EPS_AREA_MM2
+from ..constants import ATLAS_CHART_LADDER, ATLAS_SPLIT_BUDGET, EPS_AREA_MM2
 from ..errors import MeshError, ProcessingError
 from ..fsutil import load_npy, read_json
 
@@ -92,7 +97,8 @@ def texture_stretch(points, uv, faces) -> tuple[np.ndarray, dict]:
 class Unwrap:
     """xatlas's result: ``uv (Va, 2) float32`` in [0, 1] of the square atlas, ``uv_faces (F, 3) int32``
     (rows of ``uv``, the mesh's face order), ``vmap (Va,) int32`` mesh vertex of each atlas vertex;
-    ``info``: charts, texels_per_mm, max_cost, packed side, tries and seconds."""
+    ``info``: charts, texels_per_mm, the rung of the chart ladder used, split faces, ``stretch_ok``,
+    packed side, tries and seconds."""
 
     uv: np.ndarray
     uv_faces: np.ndarray
@@ -108,19 +114,25 @@ def _signal_name(rc: int) -> str:
 
 
 def unwrap(mesh, size: int = 512, gutter: int = 5, max_stretch: float = 2.0, timeout_s: float = 300.0,
-           max_costs: tuple[float, ...] = ATLAS_MAX_COSTS) -> Unwrap:
+           ladder: tuple[dict, ...] = ATLAS_CHART_LADDER, strict_stretch: bool = False,
+           split_budget: float = ATLAS_SPLIT_BUDGET) -> Unwrap:
     """Chart and pack ``mesh`` into a ``size`` x ``size`` atlas with xatlas in a child process.
 
-    Raises :class:`MeshError` if the worker crashes, times out, or cannot meet ``max_stretch``;
-    :class:`ProcessingError` if xatlas is not installed.
+    ``ladder``: the xatlas ``ChartOptions`` tried in turn; ``split_budget``: the fraction of the atlas
+    that faces split into charts of their own may take (:mod:`.atlas_worker`). When the bound is
+    still not met, the best atlas found is returned with ``info["stretch_ok"] = False`` — or, with
+    ``strict_stretch``, :class:`MeshError` is raised. Raises :class:`MeshError` if the worker crashes
+    or times out; :class:`ProcessingError` if xatlas is not installed.
     """
     where = f"atlas of {getattr(mesh, 'name', 'mesh')}"
     if int(size) < 16:
         raise MeshError(f"atlas size {size} is too small", where, "use at least 16 texels per side")
     if int(gutter) < 1 or 4 * int(gutter) >= int(size):
         raise MeshError(f"gutter {gutter} does not fit an atlas of {size}", where, "use 1 <= gutter < size / 4")
+    if not float(max_stretch) >= 1.0:
+        raise MeshError(f"max_stretch {max_stretch} is below 1 (an isometry)", where, "use max_stretch >= 1")
     opts = {"size": int(size), "padding": int(gutter) - 1, "max_stretch": float(max_stretch),
-            "max_costs": [float(c) for c in max_costs]}
+            "ladder": [dict(r) for r in ladder], "split_budget": float(split_budget)}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="disco-atlas-") as tmp:
         d = Path(tmp)
@@ -147,11 +159,12 @@ def unwrap(mesh, size: int = 512, gutter: int = 5, max_stretch: float = 2.0, tim
             msg = " | ".join(tail) or f"exit status {res.returncode}"
             raise MeshError(f"xatlas worker failed: {msg}", where, "repair or remesh the mesh")
         info = read_json(d / "result.json")
-        if not info.get("stretch_ok", False):
-            best = min((t["linf_max"] for t in info.get("tries", [])), default=float("inf"))
-            raise MeshError(f"texture stretch {best:.2f} (the best tried) exceeds max_stretch "
-                            f"{max_stretch:g} for every chart setting tried", where,
-                            "pass a larger max_stretch or remesh the surface")
+        if strict_stretch and not info.get("stretch_ok", False):
+            raise MeshError(f"texture stretch {info.get('linf_max', float('inf')):.2f} exceeds max_stretch "
+                            f"{max_stretch:g} at {info.get('faces_over', 0)} faces after {len(ladder)} chart "
+                            f"settings and splitting {info.get('split_faces', 0)} faces into charts of their own",
+                            where, "leave strict_stretch off (disco process without --atlas-strict-stretch) "
+                            "to go on with a warning, raise max_stretch or the atlas size, or remesh the surface")
         uv = load_npy(d / "uv.npy").astype(np.float64)
         idx = load_npy(d / "indices.npy").astype(np.int64)
         vmap = load_npy(d / "vmap.npy").astype(np.int64)

@@ -387,8 +387,13 @@ def test_bad_arguments_raise(sphere):
         build_atlas(m, size=8)
     with pytest.raises(MeshError):
         build_atlas(m, size=64, gutter=20)
-    with pytest.raises(MeshError, match="exceeds max_stretch"):  # a sphere cannot be flattened isometrically
-        build_atlas(m, size=64, max_stretch=1.0001)
+    with pytest.raises(MeshError, match="below 1"):  # no map meets a bound under an isometry's
+        build_atlas(m, size=64, max_stretch=0.9)
+    # a sphere cannot be flattened isometrically: the best atlas found, with a warning; strict refuses it
+    a = build_atlas(m, size=64, max_stretch=1.0001)
+    assert a.info["stretch_ok"] == 0 and "exceeds max_stretch" in a.info["stretch_warning"]
+    with pytest.raises(MeshError, match="exceeds max_stretch .* strict_stretch off"):
+        build_atlas(m, size=64, max_stretch=1.0001, strict_stretch=True)
 
 
 def test_round_trip_through_plain_arrays(sphere, tmp_path):
