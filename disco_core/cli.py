@@ -73,12 +73,15 @@ def _cmd_process(a) -> int:
     opts.resample.sampling = a.sampling
     opts.mass_correction = not a.no_mass_correction
     opts.atlas_size = a.atlas_size
+    opts.atlas_strict_stretch = a.atlas_strict_stretch
     opts.local.kernel_size = a.kernel_size
     opts.local.kernel_pooling = a.kernel_pooling
     opts.local.correction_strength = a.correction_strength
     opts.detail = not a.no_detail
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
+    if stats.get("atlas", {}).get("stretch_warning"):
+        print(f"warning: {stats['atlas']['stretch_warning']}", file=sys.stderr)
     return 0
 
 
@@ -174,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--f-dtype", choices=["float32", "float16"], default="float32")
     s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
     s.add_argument("--atlas-size", type=int, default=512, help="texels per side of the texture atlas (default 512)")
+    s.add_argument("--atlas-strict-stretch", action="store_true",
+                   help="fail if the atlas's texture stretch misses the bound of 2 (paper §7) even after splitting "
+                        "charts; default: use the best atlas and warn")
     s.add_argument("--kernel-size", type=int, choices=[0, 5, 7, 9], default=7,
                    help="local filter kernels of this many texels (paper §7: 7); 0: no local term")
     s.add_argument("--kernel-pooling", choices=["global", "texel"], default="global",

@@ -50,6 +50,9 @@ class ProcessOptions:
     mass_correction: bool = True
     #: texels per side of the texture atlas (the local term and T_rho live on it)
     atlas_size: int = 512
+    #: refuse an atlas whose texture stretch misses the paper's bound (§7, about 2) even after its
+    #: charts were split further; by default such an atlas is used and ``stats["atlas"]`` warns
+    atlas_strict_stretch: bool = False
     #: the local term (§7); ``local.kernel_size = 0`` turns it off
     local: LocalOptions = field(default_factory=LocalOptions)
     #: the detail texture T_rho (§6.3)
@@ -193,7 +196,8 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
 
             t = time.perf_counter()
             atlas = build_atlas(mesh, size=int(options.atlas_size),
-                                gutter=max(5, int(options.local.kernel_size) // 2 + 1))
+                                gutter=max(5, int(options.local.kernel_size) // 2 + 1),
+                                strict_stretch=bool(options.atlas_strict_stretch))
             stages["atlas"] = time.perf_counter() - t
             t = time.perf_counter()
             lres = estimate_local(ds, atlas, res.spots, F, options.local, options.detail,
@@ -213,8 +217,7 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
         "mass_correction": mass_stats,
     }
     if atlas is not None:
-        stats["atlas"] = {"size": int(atlas.size), "gutter": int(atlas.gutter), "chart_texels": int(atlas.n_chart),
-                          "texel_mm": float(atlas.texel_mm), "stretch": dict(atlas.stretch)}
+        stats["atlas"] = _atlas_stats(atlas)
         stats["local"] = lres.stats
     diagnostics = {"columns_before": columns_before, "columns_observed": observed_before,
                    "columns_index": cols.astype(np.int64)}
@@ -241,6 +244,18 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     stages["total"] = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
     return {"stages": stages, **stats}
+
+
+def _atlas_stats(atlas) -> dict:
+    """``stats["atlas"]``: size, texels, charts, stretch, and ``stretch_warning`` when the bound was missed."""
+    i = atlas.info
+    d = {"size": int(atlas.size), "gutter": int(atlas.gutter), "chart_texels": int(atlas.n_chart),
+         "texel_mm": float(atlas.texel_mm), "stretch": dict(atlas.stretch), "charts": int(i.get("charts", 0)),
+         "used_fraction": float(i.get("used_fraction", 0.0)), "split_faces": int(i.get("split_faces", 0)),
+         "stretch_ok": bool(i.get("stretch_ok", 1.0))}
+    if i.get("stretch_warning"):
+        d["stretch_warning"] = str(i["stretch_warning"])
+    return d
 
 
 def _local_figures(folder: Path, atlas, lres: LocalResult, local: LocalOptions) -> None:
