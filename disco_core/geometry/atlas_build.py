@@ -174,7 +174,10 @@ def unwrap(mesh, size: int = 512, gutter: int = 5, max_stretch: float = 2.0, tim
         raise MeshError(f"xatlas returned {idx.shape} faces for {nf}", where, "repair the mesh")
     if not np.array_equal(vmap[idx], np.asarray(mesh.faces)):
         raise MeshError("xatlas reordered the faces", where, "repair the mesh (duplicate faces?)")
-    info["seconds_xatlas"] = round(time.perf_counter() - t0, 3)
     S = float(size)
+    if uv.size and (uv.min() < -1e-3 or uv.max() > S + 1e-3):
+        raise MeshError(f"xatlas packed the charts into {info.get('packed_side')} texels, not {size}", where,
+                        "repair or remesh the mesh")
+    info["seconds_xatlas"] = round(time.perf_counter() - t0, 3)
     uvn = np.clip(uv / S, 0.0, 1.0).astype(np.float32)  # the worker returns texel units
     return Unwrap(uvn, idx.astype(np.int32), vmap.astype(np.int32), info)

@@ -14,7 +14,7 @@ For tests only: the environment variable ``DISCO_ATLAS_WORKER_FAULT=abort`` make
 The retry ladder (each step only when the one before missed the L-infinity bound ``max_stretch``):
 
 1. **charting**: ``xatlas.Atlas.generate`` with each rung of ``ladder`` (xatlas ``ChartOptions``; the
-   default ladder is xatlas's defaults, ``max_cost = 1``, ``normal_deviation_weight = 4``), measured
+   default ladder ``ATLAS_CHART_LADDER`` is xatlas's defaults, then ``max_cost = 1``), measured
    after Sander et al. (2001). The first rung that meets the bound is packed (step 3) and done;
 2. **splitting** (when no rung does): of the rung with the fewest faces over the bound, those faces
    leave their chart and become charts of one triangle each, laid out isometrically at the atlas's
@@ -31,9 +31,9 @@ The retry ladder (each step only when the one before missed the L-infinity bound
 Why the splitting and not more xatlas options: on a scanned horse and the shipped thin-limbed figure
 no ``ChartOptions`` setting tried (max_cost 2 ... 0.125, max_iterations 2 and 4, fix_winding, the
 normal deviation, roundness, straightness and seam weights, max_chart_area A/16 ... A/64,
-max_boundary_length sqrt(A)/2, /4, with up to 917 charts) met a bound of 2: every one leaves 1-22
-faces at L-infinity 2.2-19 inside otherwise good charts (docs/atlas.md). Splitting exactly those
-faces out fixes them at the cost of a few tiny charts.
+max_boundary_length sqrt(A)/2, /4, with up to 917 charts) met a bound of 2: every one leaves faces
+at L-infinity 2.2-19 inside otherwise good charts, most settings 2-22 of 16k (docs/atlas.md).
+Splitting exactly those faces out fixes them at the cost of a few tiny charts.
 
 Meshes whose smallest triangle is under ``ATLAS_MIN_FACE_AREA`` (a file in metres) are scaled up
 for xatlas, which drops faces under FLT_EPSILON of area as degenerate; stretch is scale-free.
@@ -185,8 +185,8 @@ def _repair(xatlas, p64, faces, base, per, t_ref: float, S: int, pad: int, bound
         room = budget * S * S - float(_footprints(p64, faces, split, g[split], r["tpu"], pad).sum())
         cost = np.cumsum(_footprints(p64, faces, new, g[new], r["tpu"], pad))
         take = new[: int(np.searchsorted(cost, room, side="right"))]
-        if not len(take) and not len(grown):
-            break  # nothing left to change within the budget
+        if rounds and not len(take) and not len(grown):
+            break  # nothing left to change within the budget (the first round packs to size anyway)
         split = np.union1d(split, take)
         grow = g[split]
         uv, idx, vmap = _split_mesh(p64, faces, base, split, grow, t_ref)

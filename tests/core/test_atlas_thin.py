@@ -160,3 +160,12 @@ def test_disco_process_completes_on_the_figure_and_warns(small_figure, tmp_path,
     assert np.asarray(m.T_rho)[m.atlas.chart_texel].min() > 0
     args = build_parser().parse_args(["process", "c", "--out", "o", "--atlas-strict-stretch"])
     assert args.atlas_strict_stretch is True
+
+
+def test_no_budget_for_splitting_still_fits_the_atlas(small_figure):
+    from disco_core.geometry.atlas_build import unwrap
+
+    u = unwrap(small_figure, size=128, gutter=5, max_stretch=1.1, split_budget=0.0)
+    assert not u.info["stretch_ok"] and u.info["split_faces"] == 0 and u.info["faces_over"] > 0
+    assert u.info["packed_side"] <= 128 and u.uv.min() >= 0.0 and u.uv.max() <= 1.0
+    assert u.info["packed_side"] >= 128 * 0.97  # packed to size, not left at the probe's scale
