@@ -136,6 +136,25 @@ LOCAL_C_NOISE_REL = 1e-3
 #: the homogeneous-dipole fit uses F entries above this times the median observed diagonal (per
 #: channel): on the demo rig entries under ~2e-5 mm^-2 are at the camera's noise floor
 DIPOLE_FIT_MIN_REL = 3e-4
+#: ... and above this times the measured floor (the quantile below of the positive entries; a floored
+#: or censored F piles its far entries up there)
+DIPOLE_FIT_FLOOR_FACTOR = 3.0
+DIPOLE_FIT_FLOOR_QUANTILE = 0.01
+#: the default fit mode: ``"joint"`` (entries and energy), ``"shape"`` (entries) or ``"match_energy"``
+DIPOLE_FIT_MODE = "joint"
+#: the joint fit's weight of the energy term against the mean robust cost of one entry ...
+DIPOLE_FIT_ENERGY_WEIGHT = 1.0
+#: ... and the scale of its robust (soft_l1) loss, natural log: energy residuals under ~5 % count fully
+DIPOLE_FIT_ENERGY_SCALE = 0.05
+#: a fitted parameter within this (natural log, i.e. ~5 %) of its bound is "at its bound": a warning
+DIPOLE_FIT_BOUND_TOL_LOG = 0.05
+#: warn when a diffusion length exceeds this times the largest row-column distance among the fitted
+#: entries (the fall-off is not resolved)
+DIPOLE_FIT_WARN_LENGTH_REACH = 1.0
+#: warn when the fit misses the measured energy by more than this fraction
+DIPOLE_FIT_WARN_ENERGY = 0.1
+#: warn when the RMS log residual of the entries (natural log) exceeds this: far from homogeneous
+DIPOLE_FIT_WARN_LOG_RESIDUAL = 0.5
 
 # --- texture atlas (§7: border, bounded stretch; disco_core.geometry.atlas) ----------------------------
 #: xatlas ChartOptions.max_cost values tried in turn until the L-infinity stretch meets the bound

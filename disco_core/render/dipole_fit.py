@@ -60,7 +60,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import brentq, least_squares
 
-from ..constants import DIPOLE_FIT_MIN_REL, EPS_DIV
+from ..constants import (CHANNELS, DIPOLE_FIT_BOUND_TOL_LOG, DIPOLE_FIT_ENERGY_SCALE, DIPOLE_FIT_ENERGY_WEIGHT,
+                         DIPOLE_FIT_FLOOR_FACTOR, DIPOLE_FIT_FLOOR_QUANTILE,
+                         DIPOLE_FIT_MIN_REL, DIPOLE_FIT_MODE, DIPOLE_FIT_WARN_ENERGY, DIPOLE_FIT_WARN_LENGTH_REACH,
+                         DIPOLE_FIT_WARN_LOG_RESIDUAL, EPS_DIV)
 from ..errors import InputError, ProcessingError
 from ..geometry.mesh import Mesh
 from ..model.bundle import Model
@@ -68,7 +71,6 @@ from ..optics.dipole import Material, dipole_rd, dipole_total_reflectance
 from ..simulate.material_field import MaterialField
 from ..simulate.truth_render import subdivision_bary
 from ..simulate.truth_throughput import triangle_rule
-from .relight import column_sums
 
 #: radial grid: first spacing (mm) and geometric growth of the spacing
 GRID_H0_MM = 0.002
@@ -84,9 +86,12 @@ STRANG3_BARY = np.array([[2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1
 #: s, graded towards the corner where R_d peaks within z_r, x POLAR_T points in the angle t
 POLAR_PANELS = (0.0, 1e-3, 1e-2, 0.1, 0.4, 1.0)
 POLAR_S, POLAR_T = 6, 10
-#: bounds of the fit parameters: 1 - alpha' and the diffusion length 1/sigma_tr (mm)
+#: bounds of the fit parameters: 1 - alpha' and the diffusion length 1/sigma_tr (mm); Jensen et al. 2001's
+#: materials span 2.7e-5 (cream, R) to 0.6 and 0.4 mm (ketchup, B) to 15 mm (cream, R)
 ONE_MINUS_ALBEDO_RANGE = (1e-6, 0.95)
-DIFFUSION_LENGTH_RANGE_MM = (0.05, 500.0)
+DIFFUSION_LENGTH_RANGE_MM = (0.05, 100.0)
+#: the fit's modes (module docstring, "The fit"): entries and energy / entries alone / energy tied
+MODES = ("joint", "shape", "match_energy")
 #: the robust loss's scale (natural-log units: ~20 % residuals count fully)
 LOSS_SCALE_LOG = 0.2
 #: (quadrature point, entry) pairs per block when building the radial weights
@@ -207,23 +212,32 @@ def column_sum_weights(mesh: Mesh, cols, grid: np.ndarray | None = None, row_mas
     """``(E (len(cols), G) float64, grid)``: ``sum_r A_r F[r, k] ≈ E[i] @ R_d(grid)`` for ``k = cols[i]``
     (the total diffuse reflectance of column k on the mesh, as a linear map of a radial R_d).
     With ``row_mask (len(cols), N) bool``: ``(E, E_masked, grid)``, the second summing over the rows
-    the mask marks only (one pass for both)."""
+    the mask marks only (one pass for both); with ``row_mask (len(cols), N, C)``, ``E_masked`` is
+    ``(len(cols), C, G)``, one mask per channel."""
     cols = np.asarray(cols, np.int64).ravel()
     N = mesh.n_vertices
     rows, cc = _check_entries(mesh, np.tile(np.arange(N), len(cols)), np.repeat(cols, N))
     grid = default_grid(mesh) if grid is None else np.asarray(grid, np.float64)
-    G = len(grid)
-    A = np.broadcast_to(mesh.vertex_areas, (len(cols), N)).ravel()
-    Am = None if row_mask is None else A * np.asarray(row_mask, bool).reshape(len(cols), N).ravel()
-    E = np.zeros(len(cols) * G)
-    Em = np.zeros(len(cols) * G)
+    G, m = len(grid), len(cols)
+    A = np.broadcast_to(mesh.vertex_areas, (m, N)).ravel()
+    Am = None
+    if row_mask is not None:
+        mask = np.asarray(row_mask, bool)
+        if mask.shape[:2] != (m, N) or mask.ndim not in (2, 3):
+            raise InputError(f"row_mask has shape {mask.shape}; expected ({m}, {N}) or ({m}, {N}, C)")
+        Am = A[:, None] * mask.reshape(m * N, -1)  # (m N, C)
+    E = np.zeros(m * G)
+    Em = None if Am is None else np.zeros((Am.shape[1], m * G))
     for e, g, w in _radial_blocks(mesh, rows, cc, grid):  # accumulate without building W
         idx = (e // N) * G + g
         E += np.bincount(idx, weights=w * A[e], minlength=len(E))
-        if Am is not None:
-            Em += np.bincount(idx, weights=w * Am[e], minlength=len(E))
-    E = E.reshape(len(cols), G)
-    return (E, grid) if Am is None else (E, Em.reshape(len(cols), G), grid)
+        for c in range(0 if Am is None else Am.shape[1]):
+            Em[c] += np.bincount(idx, weights=w * Am[e, c], minlength=len(E))
+    E = E.reshape(m, G)
+    if Am is None:
+        return E, grid
+    Em = Em.reshape(-1, m, G).transpose(1, 0, 2)  # (m, C, G)
+    return E, (Em[:, 0] if mask.ndim == 2 else Em), grid
 
 
 def coefficients(a, b) -> tuple[np.ndarray, np.ndarray]:
@@ -245,13 +259,20 @@ def parameters(sigma_s_prime, sigma_a) -> tuple[np.ndarray, np.ndarray]:
 class DipoleFit:
     """A fitted homogeneous material. Arrays are ``(3,)`` per channel R, G, B.
 
-    ``log_rmse``: RMS of the natural-log residuals over the ``n_entries`` entries of the final fit;
+    ``log_rmse``: the shape residual, RMS of the natural-log residuals ``ln F_fit - ln F`` over the
+    ``n_entries`` entries of the final fit;
     ``energy_observed_F`` / ``energy_observed_fit``: mean over ``n_check_columns`` lit columns of
     ``sum_r A_r F[r, k]`` over the column's observed rows, for the measured F / for the fitted dipole
-    on the same mesh (equal when the fit matched the energy);
+    on the same mesh; ``energy_residual``: their ratio minus 1 (0 when the fit matched the energy);
     ``total_reflectance_F`` / ``total_reflectance_mesh``: the same over all rows (the model's F with
     its hole-filled entries / the fitted dipole);
-    ``total_reflectance_halfspace``: the fit's ``dipole_total_reflectance`` (a flat half-space).
+    ``total_reflectance_halfspace``: the fit's ``dipole_total_reflectance`` (a flat half-space);
+    ``threshold``: the entry threshold (mm^-2), the larger of ``min_rel`` x the median diagonal and
+    ``DIPOLE_FIT_FLOOR_FACTOR`` x ``noise_floor`` (the measured floor, mm^-2); ``reach_mm``: the largest
+    distance between row and column vertex among the fitted entries;
+    ``mode``: the fit's mode (:data:`MODES`); ``warnings``: one line per suspicious result (a
+    parameter at/near its bound, a diffusion length longer than the object, a large energy or shape
+    residual; module docstring, "Warnings"), empty for a sound fit — data, never Python warnings.
     ``material_field``: the homogeneous field to relight with (:func:`relight_dipole`)."""
 
     sigma_a: np.ndarray
@@ -261,10 +282,16 @@ class DipoleFit:
     n_entries: np.ndarray
     energy_observed_F: np.ndarray
     energy_observed_fit: np.ndarray
+    energy_residual: np.ndarray
     total_reflectance_F: np.ndarray
     total_reflectance_mesh: np.ndarray
     total_reflectance_halfspace: np.ndarray
     n_check_columns: int
+    threshold: np.ndarray
+    noise_floor: np.ndarray
+    reach_mm: np.ndarray
+    mode: str
+    warnings: list[str]
     seconds: float
     material_field: MaterialField = field(repr=False)
 
@@ -277,15 +304,24 @@ class DipoleFit:
         """``1 / sigma_tr`` (mm) per channel."""
         return 1.0 / np.sqrt(3.0 * self.sigma_a * (self.sigma_a + self.sigma_s_prime))
 
+    @property
+    def one_minus_albedo(self) -> np.ndarray:
+        """``1 - alpha' = sigma_a / (sigma_a + sigma_s')`` per channel."""
+        return self.sigma_a / (self.sigma_a + self.sigma_s_prime)
+
     def metrics(self, prefix: str = "dipole") -> dict:
-        """Flat dotted keys (``dipole.sigma_a.r``, ...) of plain floats/ints, for ``metrics.json``."""
+        """Flat dotted keys for ``metrics.json``: plain floats/ints per channel (``dipole.sigma_a.r``,
+        ...), ``dipole.mode`` (str), ``dipole.n_warnings`` (int) and ``dipole.warnings`` (str: the
+        warnings joined by ``" | "``, empty for a sound fit)."""
         out: dict = {f"{prefix}.eta": float(self.eta), f"{prefix}.seconds_fit": float(self.seconds),
-                     f"{prefix}.n_check_columns": int(self.n_check_columns)}
+                     f"{prefix}.n_check_columns": int(self.n_check_columns), f"{prefix}.mode": str(self.mode),
+                     f"{prefix}.n_warnings": len(self.warnings), f"{prefix}.warnings": " | ".join(self.warnings)}
         for name in ("sigma_a", "sigma_s_prime", "log_rmse", "n_entries", "energy_observed_F",
-                     "energy_observed_fit", "total_reflectance_F",
-                     "total_reflectance_mesh", "total_reflectance_halfspace", "diffusion_length_mm"):
+                     "energy_observed_fit", "energy_residual", "total_reflectance_F", "total_reflectance_mesh",
+                     "total_reflectance_halfspace", "diffusion_length_mm", "one_minus_albedo", "threshold",
+                     "noise_floor", "reach_mm"):
             v = np.asarray(getattr(self, name))
-            for c, ch in enumerate("rgb"):
+            for c, ch in enumerate(CHANNELS):
                 out[f"{prefix}.{name}.{ch}"] = int(v[c]) if v.dtype.kind in "iu" else float(v[c])
         return out
 
@@ -319,12 +355,6 @@ def _stratified_entries(mesh: Mesh, observed, n_per_bin: int, n_bins: int, rng
     return r[pick], k[pick], d[pick]
 
 
-def _robust_cost(res: np.ndarray, scale: float = LOSS_SCALE_LOG) -> np.ndarray:
-    """soft_l1 cost summed over the first axis (least_squares' definition, times scale^2)."""
-    z = (res / scale) ** 2
-    return (2.0 * (np.sqrt(1.0 + z) - 1.0)).sum(axis=0)
-
-
 def _bounds() -> tuple[np.ndarray, np.ndarray]:
     lo = np.log([ONE_MINUS_ALBEDO_RANGE[0], DIFFUSION_LENGTH_RANGE_MM[0]])
     hi = np.log([ONE_MINUS_ALBEDO_RANGE[1], DIFFUSION_LENGTH_RANGE_MM[1]])
@@ -346,19 +376,45 @@ def _albedo_for_energy(e_row: np.ndarray, target: float, b: float, grid: np.ndar
     return float(brentq(f, lo[0], hi[0], xtol=1e-10))
 
 
-def _fit_channel(W: sp.csr_matrix, grid: np.ndarray, meas: np.ndarray, eta: float, e_row: np.ndarray | None = None,
-                 e_target: float = 0.0, x0=None, n_grid: int = 18, n_search: int = 4000, rng=None
-                 ) -> tuple[float, float, float]:
-    """``(a, b, log_rmse)`` for one channel by robust least squares in log space.
+def _rho(res: np.ndarray, scale: float) -> np.ndarray:
+    """The soft_l1 cost of each residual, ``2 s^2 (sqrt(1 + (res / s)^2) - 1)`` (``res^2`` for small ones,
+    ``2 s |res|`` for large ones); ``scale = inf``: plain ``res^2``."""
+    if not np.isfinite(scale):
+        return np.square(res)
+    return 2.0 * scale * scale * (np.sqrt(1.0 + np.square(res / scale)) - 1.0)
 
-    With ``e_row (G,)`` (the mean column sum as a linear map of R_d on the grid) and ``e_target``
-    (the measured mean column sum), the albedo is tied to the diffusion length so that the energy
-    matches exactly (:func:`_albedo_for_energy`) and only ``b`` is fitted; else ``(a, b)`` are both
-    free. Starts: ``x0``, or the three best points of a grid (``n_grid`` values of b, times
-    ``n_grid`` of a when free) scored on ``n_search`` random entries."""
+
+def _root(res: np.ndarray, scale: float) -> np.ndarray:
+    """Residuals whose squares are the costs :func:`_rho` (signed, smooth through 0): linear least
+    squares on these minimises the robust cost."""
+    return np.sign(res) * np.sqrt(_rho(res, scale))
+
+
+def _cost(res: np.ndarray, res_energy, energy_weight: float, energy_scale: float) -> np.ndarray:
+    """The joint fit's objective per candidate: the mean robust cost of the entries' log residuals
+    ``res (n, ...)`` plus ``energy_weight`` times the robust cost of the log energy residual ``(...)``."""
+    out = _rho(res, LOSS_SCALE_LOG).mean(axis=0)
+    return out + energy_weight * _rho(np.asarray(res_energy), energy_scale) if energy_weight > 0 else out
+
+
+def _fit_channel(W: sp.csr_matrix, grid: np.ndarray, meas: np.ndarray, eta: float, e_row: np.ndarray,
+                 e_target: float, mode: str, energy_weight: float, energy_scale: float, x0=None,
+                 n_grid: int = 18, n_search: int = 4000, rng=None) -> tuple[float, float, float]:
+    """``(a, b, log_rmse)`` for one channel (module docstring, "The fit").
+
+    ``e_row (G,)``: the mean column sum of the lit check columns as a linear map of R_d on the grid;
+    ``e_target``: the measured mean column sum. ``mode``: ``"joint"`` minimises the mean robust cost
+    of the log residuals of the entries plus ``energy_weight`` times the robust cost (scale
+    ``energy_scale``) of the log energy residual ``ln(e_row @ R_d / e_target)``, over (a, b);
+    ``"shape"``: the entries alone; ``"match_energy"``: the albedo tied to the diffusion length so that
+    the energy matches exactly (:func:`_albedo_for_energy`), only ``b`` fitted to the entries. Starts:
+    ``x0``, or the three best points of a grid (``n_grid`` values of b, times ``n_grid`` of a unless
+    tied) scored on ``n_search`` random entries."""
     lo, hi = _bounds()
     lm = np.log(meas)
-    tied = e_row is not None
+    tied = mode == "match_energy"
+    w_e = energy_weight if mode == "joint" else 0.0
+    le = np.log(max(e_target, EPS_DIV))
 
     def ab(p):
         return (_albedo_for_energy(e_row, e_target, p[0], grid, eta), p[0]) if tied else (p[0], p[1])
@@ -374,84 +430,166 @@ def _fit_channel(W: sp.csr_matrix, grid: np.ndarray, meas: np.ndarray, eta: floa
             P = np.column_stack([A.ravel(), B.ravel()])
         ss, sa = coefficients(P[:, 0], P[:, 1])
         R = dipole_rd(grid[:, None], ss[None, :], sa[None, :], eta)  # (G, candidates)
-        cost = _robust_cost(np.log(np.maximum(W[sub] @ R, EPS_DIV)) - lm[sub, None])
+        lp = np.log(np.maximum(W[sub] @ R, EPS_DIV))
+        cost = _cost(lp - lm[sub, None], np.log(np.maximum(e_row @ R, EPS_DIV)) - le, w_e, energy_scale)
         starts = [P[i, 1:] if tied else P[i] for i in np.argsort(cost)[:3]]
     else:
         starts = [np.asarray(x0, float)[1:] if tied else np.asarray(x0, float)]
 
-    def resid(p):
-        return np.log(np.maximum(W @ dipole_rd(grid, *coefficients(*ab(p)), eta), EPS_DIV)) - lm
+    def log_pred(p):
+        rd = dipole_rd(grid, *coefficients(*ab(p)), eta)
+        return np.log(np.maximum(W @ rd, EPS_DIV)), float(np.log(max(float(e_row @ rd), EPS_DIV)))
+
+    if tied:
+        def resid(p):
+            return log_pred(p)[0] - lm
+        kw = {"loss": "soft_l1", "f_scale": LOSS_SCALE_LOG}
+    else:
+        inv_n = 1.0 / np.sqrt(len(lm))
+
+        def resid(p):
+            lp, lE = log_pred(p)
+            r = _root(lp - lm, LOSS_SCALE_LOG) * inv_n
+            return np.r_[r, np.sqrt(w_e) * _root(np.atleast_1d(lE - le), energy_scale)] if w_e > 0 else r
+        kw = {"loss": "linear"}
 
     blo, bhi = (lo[1:], hi[1:]) if tied else (lo, hi)
     best = None
     for x in starts:
-        sol = least_squares(resid, np.clip(x, blo + 1e-9, bhi - 1e-9), bounds=(blo, bhi), loss="soft_l1",
-                            f_scale=LOSS_SCALE_LOG)
+        sol = least_squares(resid, np.clip(x, blo + 1e-9, bhi - 1e-9), bounds=(blo, bhi), **kw)
         if best is None or sol.cost < best.cost:
             best = sol
     a, b = ab(best.x)
-    return float(a), float(b), float(np.sqrt(np.mean(best.fun ** 2)))
+    return float(a), float(b), float(np.sqrt(np.mean((log_pred(best.x)[0] - lm) ** 2)))
+
+
+def _noise_floor(meas: np.ndarray) -> np.ndarray:
+    """``(3,)`` the measured floor per channel: the ``DIPOLE_FIT_FLOOR_QUANTILE`` quantile of the positive
+    entries of the stratified subset ``meas (n, 3)`` (0 without any). A floored or censored F piles
+    its far entries up at (censored: just above) the floor, so the quantile finds it; a clean F's
+    smallest entries are far below any threshold, so it changes nothing there."""
+    out = np.zeros(meas.shape[1])
+    for c in range(meas.shape[1]):
+        pos = meas[meas[:, c] > 0, c]
+        out[c] = float(np.quantile(pos, DIPOLE_FIT_FLOOR_QUANTILE)) if len(pos) else 0.0
+    return out
+
+
+def _check_warnings(a: np.ndarray, b: np.ndarray, log_rmse: np.ndarray, energy_residual: np.ndarray,
+                    reach_mm: np.ndarray) -> list[str]:
+    """The fit's warnings (module docstring, "Report"): one line per condition, naming the channels."""
+    lo, hi = _bounds()
+    oma, ell = np.exp(a), np.exp(b)
+    tol = DIPOLE_FIT_BOUND_TOL_LOG
+    g = lambda v: ", ".join(f"{x:.3g}" for x in v)
+    checks = []  # (per-channel flag, text before the channels, text after them given the flagged channels)
+    for name, p, v, i, unit in (("albedo", a, oma, 0, ""), ("diffusion length", b, ell, 1, " mm")):
+        sym = "1 - alpha'" if i == 0 else "1 / sigma_tr"
+        for side, edge in (("lower", lo[i]), ("upper", hi[i])):
+            checks.append((np.abs(p - edge) <= tol, f"{name} at its {side} bound",
+                           lambda m, v=v, sym=sym, edge=edge, unit=unit:
+                           f"{sym} = {g(v[m])}{unit} (bound {np.exp(edge):.3g}{unit}): the data ask for a material "
+                           f"outside the physical range, the fit is degenerate"))
+    checks.append((ell > DIPOLE_FIT_WARN_LENGTH_REACH * reach_mm, "diffusion length beyond the fitted entries' reach",
+                   lambda m: f"{g(ell[m])} mm against {g(reach_mm[m])} mm: the fall-off is not resolved"))
+    checks.append((np.abs(energy_residual) > DIPOLE_FIT_WARN_ENERGY,
+                   f"energy residual over {100 * DIPOLE_FIT_WARN_ENERGY:g} %",
+                   lambda m: f"{', '.join(f'{100 * x:+.0f}' for x in energy_residual[m])} % (fit / measured - 1 on "
+                             f"the measured rows of the check columns)"))
+    checks.append((log_rmse > DIPOLE_FIT_WARN_LOG_RESIDUAL, f"shape residual over {DIPOLE_FIT_WARN_LOG_RESIDUAL:g}",
+                   lambda m: f"{', '.join(f'{x:.2f}' for x in log_rmse[m])} (RMS, natural log): the object is far "
+                             f"from homogeneous, or F far from a diffusion profile"))
+    out = []
+    for flag, head, tail in checks:
+        m = np.asarray(flag, bool)
+        if m.any():
+            chans = ", ".join(ch for ch, f in zip(CHANNELS, m) if f)
+            out.append(f"{head} in channel{'s' if m.sum() > 1 else ''} {chans}: {tail(m)}")
+    return out
 
 
 def fit_dipole(model: Model, n_per_bin: int = 1500, n_bins: int = 16, n_check_columns: int = 48,
-               match_energy: bool = True, seed: int = 0, min_rel: float = DIPOLE_FIT_MIN_REL) -> DipoleFit:
+               mode: str = DIPOLE_FIT_MODE, energy_weight: float = DIPOLE_FIT_ENERGY_WEIGHT,
+               energy_scale: float = DIPOLE_FIT_ENERGY_SCALE, seed: int = 0,
+               min_rel: float = DIPOLE_FIT_MIN_REL) -> DipoleFit:
     """Fit a homogeneous dipole material to ``model``'s observed F entries (see the module docstring).
 
     ``n_per_bin`` x ``n_bins``: the stratified subset (at most ~24k entries by default);
     ``min_rel``: entries below this times the median observed diagonal (per channel) are left out;
-    ``n_check_columns``: lit columns whose total reflectance ``sum_r A_r F[r, k]`` is checked and, with
-    ``match_energy``, matched exactly (their mean fixes the albedo for each diffusion length; without,
-    albedo and diffusion length both come from the log entries). Raises ``ProcessingError`` when a channel has
-    fewer than 10 usable entries (nothing observed above the noise).
+    ``n_check_columns``: lit columns whose total reflectance ``sum_r A_r F[r, k]`` over the observed
+    rows is the energy (their mean: checked in every mode, fitted in ``"joint"``, matched exactly in
+    ``"match_energy"``). ``mode``: one of :data:`MODES` (``"joint"``: entries and energy, both
+    parameters free; ``"shape"``: the entries alone; ``"match_energy"``: the albedo tied to the
+    diffusion length so that the energy is matched exactly); ``energy_weight``, ``energy_scale``: the
+    joint fit's weight of the energy term against the mean entry and its robust loss's scale (natural
+    log). Raises ``InputError`` for an unknown mode, ``ProcessingError`` when a channel has fewer than
+    10 usable entries (nothing observed above the noise).
     """
     t0 = time.perf_counter()
     mesh = model.mesh
     N = mesh.n_vertices
+    if mode not in MODES:
+        raise InputError(f"unknown dipole fit mode {mode!r}", "fit_dipole", f"use one of {MODES}")
+    if not (np.isfinite(energy_weight) and energy_weight >= 0 and energy_scale > 0):
+        raise InputError(f"energy_weight {energy_weight!r} / energy_scale {energy_scale!r}", "fit_dipole",
+                         "give a finite weight >= 0 and a scale > 0 (inf: a plain square)")
     if np.shape(model.F) != (N, N, 3) or np.shape(model.observed) != (N, N):
         raise InputError(f"F {np.shape(model.F)} / observed {np.shape(model.observed)} do not match {N} vertices")
     rng = np.random.default_rng(seed)
     obs = np.asarray(model.observed, bool)
-    r, k, _ = _stratified_entries(mesh, obs, n_per_bin, n_bins, rng)
+    r, k, dist = _stratified_entries(mesh, obs, n_per_bin, n_bins, rng)
     order = np.lexsort((k, r))  # sorted gathers read the memory map in order
-    r, k = r[order], k[order]
+    r, k, dist = r[order], k[order], dist[order]
     meas = np.asarray(model.F[r, k], np.float64) * float(model.F_scale)  # (n, 3)
     meas = np.where(np.isfinite(meas), meas, 0.0)
     dg = np.arange(N)[obs[np.arange(N), np.arange(N)]]
     diag = np.asarray(model.F[dg, dg], np.float64) * float(model.F_scale) if len(dg) else np.zeros((0, 3))
     peak = np.median(diag, axis=0) if len(dg) else np.percentile(meas, 99.9, axis=0)
-    thr = np.maximum(min_rel * peak, EPS_DIV)
+    floor = _noise_floor(meas)
+    thr = np.maximum(np.maximum(min_rel * peak, DIPOLE_FIT_FLOOR_FACTOR * floor), EPS_DIV)
     grid = default_grid(mesh)
     W, _ = radial_weights(mesh, r, k, grid)
-    # the energy rows: total reflectance of a few lit columns, measured and as a linear map of R_d
-    # (on the observed rows only: like with like, whatever hole filling put into the others)
+    # the energy: total reflectance of a few lit columns over their observed rows above the threshold
+    # (the measurable light, like with like: what hole filling put into the other rows, and a floor
+    # or censored noise under the threshold, do not enter), measured and as a linear map of R_d
     pool = np.flatnonzero(np.asarray(model.lit, bool) & obs[np.arange(N), np.arange(N)])
     pool = pool if len(pool) else np.arange(N)
     cc = np.sort(rng.choice(pool, size=min(n_check_columns, len(pool)), replace=False))
-    e_meas = column_sums(model, cc, observed_only=True)  # (m, 3), observed rows
-    e_all = column_sums(model, cc)
-    E_all, E, _ = column_sum_weights(mesh, cc, grid, row_mask=obs[:, cc].T)  # (m, G) each
+    Fc = np.asarray(model.F[:, cc, :], np.float64) * float(model.F_scale)  # (N, m, 3): one gather
+    Fc = np.where(np.isfinite(Fc), Fc, 0.0)
+    counted = obs[:, cc, None] & (Fc > thr)  # (N, m, 3)
+    A = mesh.vertex_areas
+    e_all = np.einsum("r,rkc->kc", A, Fc)  # (m, 3), all rows (the hole-filled ones too)
+    e_meas = np.einsum("r,rkc->kc", A, Fc * counted)
+    E_all, E, _ = column_sum_weights(mesh, cc, grid, row_mask=counted.transpose(1, 0, 2))  # (m, G), (m, 3, G)
+    e_row = E.mean(axis=0)  # (3, G)
     eta = float(model.eta)
-    ss, sa, rmse, n_used = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.int64)
+    a_c, b_c, rmse, reach, n_used = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, np.int64)
     for c in range(3):  # channels are independent
         use = meas[:, c] > thr[c]
         if use.sum() < 10:
-            raise ProcessingError(f"channel {'rgb'[c]}: only {int(use.sum())} observed F entries above "
+            raise ProcessingError(f"channel {CHANNELS[c]}: only {int(use.sum())} observed F entries above "
                                   f"{thr[c]:.3g} mm^-2", "fit_dipole", "check the model: F looks empty")
-        args = (eta, E.mean(axis=0), float(e_meas[:, c].mean())) if match_energy else (eta,)
+        args = (eta, e_row[c], float(e_meas[:, c].mean()), mode, float(energy_weight), float(energy_scale))
         a, b, _ = _fit_channel(W[use], grid, meas[use, c], *args, rng=rng)
         pred = W @ dipole_rd(grid, *coefficients(a, b), eta)
         use2 = (pred > thr[c]) & (meas[:, c] > 0)  # second pass: select on the prediction
         if use2.sum() >= 10:
             use = use2
-        a, b, rm = _fit_channel(W[use], grid, meas[use, c], *args, x0=(a, b))
-        s1, s2 = coefficients(a, b)
-        ss[c], sa[c], rmse[c], n_used[c] = float(s1), float(s2), rm, int(use.sum())
+        a_c[c], b_c[c], rmse[c] = _fit_channel(W[use], grid, meas[use, c], *args, x0=(a, b))
+        n_used[c], reach[c] = int(use.sum()), float(dist[use].max())
+    ss, sa = coefficients(a_c, b_c)
     rd = dipole_rd(grid[:, None], ss[None, :], sa[None, :], eta)
+    e_obs_F, e_obs_fit = np.mean(e_meas, axis=0), np.einsum("cg,gc->c", e_row, rd)
+    e_res = e_obs_fit / np.maximum(e_obs_F, EPS_DIV) - 1.0
     mat = Material(ss, sa, eta, "dipole_fit")
-    return DipoleFit(sa, ss, eta, rmse, n_used, np.mean(e_meas, axis=0), np.mean(E @ rd, axis=0),
-                     np.mean(e_all, axis=0), np.mean(E_all @ rd, axis=0),
-                     np.asarray(dipole_total_reflectance(ss, sa, eta)), len(cc), time.perf_counter() - t0,
-                     MaterialField(base=mat, eta=eta))
+    return DipoleFit(sigma_a=sa, sigma_s_prime=ss, eta=eta, log_rmse=rmse, n_entries=n_used,
+                     energy_observed_F=e_obs_F, energy_observed_fit=e_obs_fit, energy_residual=e_res,
+                     total_reflectance_F=np.mean(e_all, axis=0), total_reflectance_mesh=np.mean(E_all @ rd, axis=0),
+                     total_reflectance_halfspace=np.asarray(dipole_total_reflectance(ss, sa, eta)),
+                     n_check_columns=len(cc), threshold=thr, noise_floor=floor, reach_mm=reach, mode=mode,
+                     warnings=_check_warnings(a_c, b_c, rmse, e_res, reach),
+                     seconds=time.perf_counter() - t0, material_field=MaterialField(base=mat, eta=eta))
 
 
 def relight_dipole(fit: DipoleFit, mesh: Mesh, lights, camera, fresnel: bool = True, **kwargs):
@@ -467,4 +605,4 @@ def relight_dipole(fit: DipoleFit, mesh: Mesh, lights, camera, fresnel: bool = T
 
 
 __all__ = ["DipoleFit", "fit_dipole", "relight_dipole", "radial_weights", "coefficients", "parameters",
-           "column_sum_weights", "default_grid", "polar_rule", "DIPOLE_FIT_MIN_REL"]
+           "column_sum_weights", "default_grid", "polar_rule", "MODES", "DIPOLE_FIT_MIN_REL"]
