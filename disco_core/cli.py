@@ -94,7 +94,7 @@ def _cmd_evaluate(a) -> int:
     from .render.evaluate import evaluate
     from .simulate.scene import load_scene
 
-    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out))
+    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out), log=lambda s: print(s, file=sys.stderr, flush=True))
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -106,6 +106,8 @@ def _cmd_demo(a) -> int:
     keys = [k for k in report if k.startswith(("F.", "relight.")) and k.endswith(("fraction", "rel_rmse", "_filled", "_observed"))]
     for k in sorted(keys):
         print(f"{k:40s} {report[k]:.4g}")
+    for w in filter(None, str(report.get("dipole.warnings", "")).split(" | ")):
+        print(f"dipole baseline ({report.get('dipole.mode')} fit): warning: {w}", file=sys.stderr)
     print(f"{'stages.total':40s} {report['stages']['total']:.1f} s")
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0

@@ -150,7 +150,7 @@ DIPOLE_FIT_ENERGY_SCALE = 0.05
 DIPOLE_FIT_BOUND_TOL_LOG = 0.05
 #: warn when a diffusion length exceeds this times the largest row-column distance among the fitted
 #: entries (the fall-off is not resolved)
-DIPOLE_FIT_WARN_LENGTH_REACH = 1.0
+DIPOLE_FIT_WARN_LENGTH_REACH = 1.5
 #: warn when the fit misses the measured energy by more than this fraction
 DIPOLE_FIT_WARN_ENERGY = 0.1
 #: warn when the RMS log residual of the entries (natural log) exceeds this: far from homogeneous

@@ -240,7 +240,7 @@ def figure_baselines(path, truth, full, baselines: dict, mask, title: str = "") 
 
 def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
              progress: Callable[[str, int, int], None] | None = None, n_samples: int = TRUTH_SAMPLES,
-             figures: bool = True, baselines: bool = True) -> dict:
+             figures: bool = True, baselines: bool = True, log: Callable[[str], None] | None = None) -> dict:
     """Relight the model at ``model_path`` and the truth under ``scene.eval_lights`` from
     ``scene.eval_camera`` (a light with its own ``[evaluate.lights.camera]`` from that camera:
     ``scene.camera_for(name)``); score F on ``columns`` random columns (seeded by ``scene.seed``).
@@ -254,7 +254,9 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     ``baselines`` (default True) adds, per light, ``relight.<light>.global_only.*`` and
     ``relight.<light>.dipole.*`` (``rel_rmse``, ``psnr_db``, ``mean_ratio``) and their ratios to the
     full model's rel. RMSE (``..._over_full``), the fit's ``dipole.*`` keys and ``seconds_baselines``
-    (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit).
+    (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit). ``log(line)``
+    receives one line per warning of the dipole fit (:attr:`~disco_core.render.dipole_fit.DipoleFit.warnings`:
+    a parameter at its bound, a large energy or shape residual), which ``dipole.warnings`` also holds.
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -323,6 +325,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         step("images", i + 1, len(lights))
     if baselines:
         metrics.update(fit.metrics() if not isinstance(fit, str) else {"dipole.error": fit})
+        for w in ([] if isinstance(fit, str) or log is None else fit.warnings):
+            log(f"dipole baseline ({fit.mode} fit): warning: {w}")
         metrics["seconds_baselines"] = float(sum(t_base.values()))
     metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
     step("F", 1, 1)
