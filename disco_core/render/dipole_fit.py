@@ -24,27 +24,56 @@ Dunavant's 7-point rule elsewhere — within 0.15 % of a converged quadrature (t
 
 **The fit** (per channel, independent): parameters ``a = ln(1 - alpha')`` and ``b = ln(1/sigma_tr)``
 (albedo and diffusion length; ``sigma_t = sigma_tr / sqrt(3 (1 - alpha'))``, ``sigma_s' = alpha' sigma_t``,
-``sigma_a = (1 - alpha') sigma_t``). Residuals are ``ln F_model - ln F_measured`` on a random subset
-of observed entries stratified by distance (equal numbers per distance bin: the near peak and the
-far tail both count), robust (``soft_l1``) least squares from the best points of a grid. With
-``match_energy`` (default) the albedo is tied to the diffusion length so that the fit returns
-exactly the measured energy — the mean over a few lit columns of ``sum_r A_r F[r, k]`` over each
-column's *observed* rows, against the dipole's same sums (whatever hole filling put in the other
-rows does not enter) — and only b is fitted to the shape. A homogeneous material cannot match a
-heterogeneous object's fall-off and brightness at once; matching the brightness gives the better
-images (demo cow: rel. RMSE 0.17 / 0.16 / 0.14 against 0.18 / 0.18 / 0.16 with both parameters
-free, under the smooth, spot_flank and back lights). ``match_energy=False`` fits (a, b) to the
-entries alone: the far-field amplitude ~ alpha' (z_r + z_v) ∝ 1/sigma_t and the decay sigma_tr fix
-both even where the mesh cannot resolve z_r. Two passes: entries are first selected on their *measured* value
-(above ``DIPOLE_FIT_MIN_REL`` x the median observed diagonal: the measurement is meaningful
-there), then on the first fit's *predicted* value (a selection independent of the noise, so the
-tail near the threshold is not biased upwards) and refitted.
+``sigma_a = (1 - alpha') sigma_t``), within the bounds ``ONE_MINUS_ALBEDO_RANGE`` and
+``DIFFUSION_LENGTH_RANGE_MM`` (1e-6-0.99 and 0.05-100 mm: Jensen et al. 2001's measured materials lie
+within 3e-5-0.98 and 0.4-18 mm).
+Two measurements fix them:
 
-**Check.** :class:`DipoleFit` reports the matched energy (``energy_observed_*``), the total diffuse
-reflectance over all rows of the model's F and of the fit on the same mesh (``total_reflectance_F``,
-``total_reflectance_mesh``: these agree when hole filling is consistent with the observed rows) and
-the half-space ``dipole_total_reflectance`` (a closed, curved object returns a little more: light
-leaving far away is counted on the mesh, not lost in a plane).
+- the *shape*: ``ln F_dipole - ln F`` on a random subset of observed entries stratified by distance
+  (equal numbers per distance bin: the near peak and the far tail both count), under a robust
+  ``soft_l1`` loss of scale 0.2; the far-field amplitude ~ alpha' (z_r + z_v) ∝ 1/sigma_t and the
+  decay sigma_tr fix both parameters even where the mesh cannot resolve z_r, F being absolutely
+  calibrated;
+- the *energy*: the mean over a few lit columns of ``sum_r A_r F[r, k]`` over each column's observed
+  rows above the entry threshold, against the dipole's sums over the same rows (like with like:
+  what hole filling put into the other rows, and a floor or censored noise under the threshold, do
+  not enter).
+
+``mode`` says how they combine. ``"joint"`` (the default, :data:`~disco_core.constants.DIPOLE_FIT_MODE`)
+minimises the mean robust cost of the entries plus ``DIPOLE_FIT_ENERGY_WEIGHT`` (1: the energy
+counts as much as all entries together) times a robust (soft_l1, scale ``DIPOLE_FIT_ENERGY_SCALE``
+= 0.05) cost of the log energy residual, over both parameters: an energy the shape agrees with is
+matched to about a percent, an energy the shape does not share (single scattering, a biased or
+blurred F, a heterogeneous object) pulls with a bounded force and cannot drag the parameters to a
+bound. ``"shape"`` uses the entries alone. ``"match_energy"`` ties the albedo to the diffusion
+length so that the energy is returned exactly and fits only b to the shape — when energy and shape
+disagree this tie drives the albedo to its bound (``1 - alpha' = 1e-6``) and the diffusion length
+to 100 mm, which :attr:`DipoleFit.warnings` then says. Why energy at all: a relit image under broad
+light is, by reciprocity, the rows' energy, so a fit that misses it by 10 % renders 10 % dark; why
+not only energy: a homogeneous material with a diffusion length of 100 mm is not a baseline for
+marble. Measured on synthetic scans and the demo cow: ``docs/baselines.md``.
+
+Starts: the three best of an 18 x 18 grid over the bounds (18 values of b when tied), refined by
+``least_squares`` (the robust costs written as squared residuals). Two passes: entries are first
+selected on their *measured* value, then on the first fit's *predicted* value (a selection
+independent of the noise, so the tail near the threshold is not biased upwards) and refitted. The
+threshold is the larger of ``DIPOLE_FIT_MIN_REL`` x the median observed diagonal and
+``DIPOLE_FIT_FLOOR_FACTOR`` (3) x the measured floor — the 1 % quantile of the positive entries of
+the subset: a floored F piles its far entries up at the floor, a censored one just above it, and a
+clean F's smallest entries lie far below the other bound, so the floor changes nothing there.
+
+**Report.** :class:`DipoleFit` reports the shape residual (``log_rmse``: RMS of the log residuals of
+the fitted entries), the energy residual (``energy_residual``, fit / measured - 1, with both
+energies), the total diffuse reflectance over all rows of the model's F and of the fit on the same
+mesh (``total_reflectance_F``, ``total_reflectance_mesh``: these agree when hole filling is
+consistent with the observed rows), the half-space ``dipole_total_reflectance`` (a closed, curved
+object returns a little more: light leaving far away is counted on the mesh, not lost in a plane),
+the threshold, floor and reach of the fitted entries, and ``warnings`` — plain strings, one per
+condition naming the channels, never Python warnings: a parameter within ``DIPOLE_FIT_BOUND_TOL_LOG``
+(5 %) of its bound (a degenerate fit), a diffusion length over ``DIPOLE_FIT_WARN_LENGTH_REACH`` (1.5)
+x the largest distance among the fitted entries (unresolved), an energy residual over
+``DIPOLE_FIT_WARN_ENERGY`` (10 %), a shape residual over ``DIPOLE_FIT_WARN_LOG_RESIDUAL`` (0.5: far
+from homogeneous — the demo cow's 0.7-1.3 says so).
 
 Departures: all selected entries weigh alike in log space (the bundle stores no per-entry noise);
 a bundle's ``observed`` mask counts censored entries (at the noise floor) as observed, and the
@@ -87,8 +116,8 @@ STRANG3_BARY = np.array([[2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1
 POLAR_PANELS = (0.0, 1e-3, 1e-2, 0.1, 0.4, 1.0)
 POLAR_S, POLAR_T = 6, 10
 #: bounds of the fit parameters: 1 - alpha' and the diffusion length 1/sigma_tr (mm); Jensen et al. 2001's
-#: materials span 2.7e-5 (cream, R) to 0.6 and 0.4 mm (ketchup, B) to 15 mm (cream, R)
-ONE_MINUS_ALBEDO_RANGE = (1e-6, 0.95)
+#: materials span 3e-5 (cream, R) to 0.98 (ketchup, B) and 0.39 mm (ketchup, B) to 18 mm (skim milk, R)
+ONE_MINUS_ALBEDO_RANGE = (1e-6, 0.99)
 DIFFUSION_LENGTH_RANGE_MM = (0.05, 100.0)
 #: the fit's modes (module docstring, "The fit"): entries and energy / entries alone / energy tied
 MODES = ("joint", "shape", "match_energy")
@@ -262,8 +291,9 @@ class DipoleFit:
     ``log_rmse``: the shape residual, RMS of the natural-log residuals ``ln F_fit - ln F`` over the
     ``n_entries`` entries of the final fit;
     ``energy_observed_F`` / ``energy_observed_fit``: mean over ``n_check_columns`` lit columns of
-    ``sum_r A_r F[r, k]`` over the column's observed rows, for the measured F / for the fitted dipole
-    on the same mesh; ``energy_residual``: their ratio minus 1 (0 when the fit matched the energy);
+    ``sum_r A_r F[r, k]`` over the column's observed rows above ``threshold``, for the measured F / for
+    the fitted dipole on the same mesh; ``energy_residual``: their ratio minus 1 (0 when the fit
+    matched the energy);
     ``total_reflectance_F`` / ``total_reflectance_mesh``: the same over all rows (the model's F with
     its hole-filled entries / the fitted dipole);
     ``total_reflectance_halfspace``: the fit's ``dipole_total_reflectance`` (a flat half-space);
