@@ -66,8 +66,8 @@ def test_recovers_homogeneous_material(ball, name):
     F = truth_F(ball, MaterialField(base=mat), np.arange(N))
     model = noisy_model(ball, F, np.random.default_rng(1))
     # every mode returns the material: the entries and the energy agree
-    # measured, sigma_a / sigma_s' within (marble) joint 1.2 / 0.3 %, shape 1.2 / 0.4 %, match_energy
-    # 2.7 / 0.9 %; (skimmilk) 0.7 / 0.3 %, 0.9 / 0.3 %, 1.5 / 0.6 %; the residual is the 5 % noise
+    # measured, sigma_a / sigma_s' within (marble) joint 2.2 / 0.7 %, shape 1.2 / 0.4 %, match_energy
+    # 2.8 / 0.9 %; (skimmilk) 0.9 / 0.4 %, 0.6 / 0.3 %, 1.5 / 0.6 %; the residual is the 5 % noise
     for mode, tol in (("joint", 0.03), ("shape", 0.03), ("match_energy", 0.05)):
         fit = fit_dipole(model, mode=mode, **SMALL)
         assert fit.mode == mode
