@@ -301,8 +301,8 @@ class DipoleFit:
     ``DIPOLE_FIT_FLOOR_FACTOR`` x ``noise_floor`` (the measured floor, mm^-2); ``reach_mm``: the largest
     distance between row and column vertex among the fitted entries;
     ``mode``: the fit's mode (:data:`MODES`); ``warnings``: one line per suspicious result (a
-    parameter at/near its bound, a diffusion length longer than the object, a large energy or shape
-    residual; module docstring, "Warnings"), empty for a sound fit — data, never Python warnings.
+    parameter at/near its bound, a diffusion length beyond the reach, a large energy or shape
+    residual; module docstring, "Report"), empty for a sound fit — data, never Python warnings.
     ``material_field``: the homogeneous field to relight with (:func:`relight_dipole`)."""
 
     sigma_a: np.ndarray
@@ -585,7 +585,8 @@ def fit_dipole(model: Model, n_per_bin: int = 1500, n_bins: int = 16, n_check_co
     pool = np.flatnonzero(np.asarray(model.lit, bool) & obs[np.arange(N), np.arange(N)])
     pool = pool if len(pool) else np.arange(N)
     cc = np.sort(rng.choice(pool, size=min(n_check_columns, len(pool)), replace=False))
-    Fc = np.asarray(model.F[:, cc, :], np.float64) * float(model.F_scale)  # (N, m, 3): one gather
+    # one gather of the check columns for both sums (relight.column_sums has no per-entry mask)
+    Fc = np.asarray(model.F[:, cc, :], np.float64) * float(model.F_scale)  # (N, m, 3)
     Fc = np.where(np.isfinite(Fc), Fc, 0.0)
     counted = obs[:, cc, None] & (Fc > thr)  # (N, m, 3)
     A = mesh.vertex_areas

@@ -214,7 +214,8 @@ def test_warnings_fire_exactly_at_the_bounds():
 
 def test_unknown_mode_is_an_input_error(ball):
     N = ball.n_vertices
-    m = Model(ball, np.ones((N, N, 3), np.float32), np.ones((N, N), bool), np.ones(N, bool), np.ones(N, np.float32), 1.3)
+    m = Model(ball, np.ones((N, N, 3), np.float32), np.ones((N, N), bool), np.ones(N, bool),
+              np.ones(N, np.float32), 1.3)
     with pytest.raises(InputError, match="mode 'tied'"):
         fit_dipole(m, mode="tied")
     with pytest.raises(InputError, match="energy_weight"):
