@@ -175,6 +175,53 @@ def fan_quadrature(mesh: Mesh, points, vertices, point_faces=None, point_bary=No
                    (scale[ii, None] * w * hat).ravel())
 
 
+def face_quadrature(mesh: Mesh, points, faces, point_faces=None, point_bary=None
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Yield blocks ``(pair (q,), distance (q,), corner_weight (q, 3))`` for pairs ``(points[e], faces[e])``:
+    ``∫_f b_j(y) f(|y - p|) dA = sum over the pair's elements of corner_weight[:, j] * f(distance)``
+    (the three hat moments of one face, not divided by any vertex area), with the rules of
+    :func:`fan_quadrature` (split at a point inside the face, polar at a corner, fine near, Dunavant's
+    rule elsewhere — no 3-point rule: callers use it for the faces near a point)."""
+    X = mesh.vertices
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1)
+    pf = np.full(len(P), -1, np.int64) if point_faces is None else np.asarray(point_faces, np.int64).reshape(-1)
+    tri = X[mesh.faces[f]]
+    area = mesh.face_areas[f]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    inside = pf == f
+    d2 = np.sum((tri - P[:, None, :]) ** 2, axis=2)
+    corner = np.where((d2 <= (1e-9 * longest)[:, None] ** 2).any(axis=1) & ~inside, np.argmin(d2, axis=1), -1)
+    dist = np.linalg.norm(tri.mean(axis=1) - P, axis=1)
+    rest = ~inside & (corner < 0)
+    near = rest & (dist < NEAR_FACTOR * longest)
+    rules = [(rest & ~near, DUNAVANT7), (near, centroid_rule(NEAR_LEVEL))]
+    rules += [(corner == m, corner_rule(m)) for m in range(3)]
+    for sel, (b, w) in rules:
+        idx = np.flatnonzero(sel)
+        step = max(1, _BLOCK // len(b))
+        for p0 in range(0, len(idx), step):
+            ii = idx[p0:p0 + step]
+            pts = np.einsum("qj,mjk->mqk", b, tri[ii])
+            cw = area[ii, None, None] * (w[:, None] * b)[None]  # (m, q, 3)
+            yield (np.broadcast_to(ii[:, None], (len(ii), len(b))).ravel(),
+                   np.linalg.norm(pts - P[ii, None, :], axis=2).ravel(), cw.reshape(-1, 3))
+    idx = np.flatnonzero(inside)
+    if idx.size:
+        if point_bary is None:
+            raise InputError("points inside faces need their barycentrics (point_bary)")
+        pb_all = np.asarray(point_bary, np.float64).reshape(-1, 3)
+        nq = 3 * polar_st()[0].size
+        step = max(1, _BLOCK // nq)
+        for p0 in range(0, len(idx), step):
+            ii = idx[p0:p0 + step]
+            b, w = _split_rule(pb_all[ii])  # (m, 3q, 3), (m, 3q)
+            pts = np.einsum("mqj,mjk->mqk", b, tri[ii])
+            cw = area[ii, None, None] * w[..., None] * b
+            yield (np.broadcast_to(ii[:, None], w.shape).ravel(), np.linalg.norm(pts - P[ii, None, :], axis=2).ravel(),
+                   cw.reshape(-1, 3))
+
+
 def hat_average(mesh: Mesh, f: Callable[[np.ndarray], np.ndarray], points, vertices, point_faces=None,
                 point_bary=None, channels: int | None = None, far_factor: float = FAR_FACTOR) -> np.ndarray:
     """``avg_k f(p)`` for every pair: ``(n,)`` or, when ``f`` returns ``(q, channels)``, ``(n, channels)``."""
@@ -190,5 +237,5 @@ def hat_average(mesh: Mesh, f: Callable[[np.ndarray], np.ndarray], points, verti
     return out
 
 
-__all__ = ["fan_quadrature", "hat_average", "vertex_fans", "centroid_rule", "corner_rule", "polar_st",
+__all__ = ["fan_quadrature", "face_quadrature", "hat_average", "vertex_fans", "centroid_rule", "corner_rule", "polar_st",
            "DUNAVANT7", "STRANG3", "NEAR_FACTOR", "FAR_FACTOR"]

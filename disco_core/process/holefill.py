@@ -386,6 +386,27 @@ def _far_fill(g: FilterGraph, X, unknown, o: FillOptions, stats: dict) -> np.nda
 
 # -------------------------------------------------------------------------------------------- driver
 
+#: how many columns of F before filling a bundle keeps for the paper's Figure 4
+N_DIAGNOSTIC_COLUMNS = 8
+
+
+def diagnostic_columns(lit: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """Lit columns whose diagonal was measured, spread over the share of missing rows, the one
+    closest to half missing first (the paper's Figure 4 shows such a column)."""
+    n = len(lit)
+    cand = np.flatnonzero(lit & observed[np.arange(n), np.arange(n)])
+    if cand.size == 0:
+        cand = np.flatnonzero(lit)
+    if cand.size == 0:
+        return np.zeros(0, np.int64)
+    missing = (~observed[:, cand]).mean(axis=0)
+    order = cand[np.argsort(missing, kind="stable")]
+    pick = np.unique(np.linspace(0, len(order) - 1, min(N_DIAGNOSTIC_COLUMNS, len(order))).astype(int))
+    cols = order[pick]
+    half = np.argmin(np.abs((~observed[:, cols]).mean(axis=0) - 0.5))
+    return np.r_[cols[half], np.delete(cols, half)]
+
+
 def fill_holes(F, observed, lit, mesh, weight=None, options: FillOptions | None = None,
                progress: Callable[[int, int], None] | None = None) -> FillResult:
     """Fill the missing entries of the global term (paper §6.2); see the module docstring.

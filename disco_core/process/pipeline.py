@@ -29,13 +29,11 @@ from .. import __version__
 from ..capture.dataset import CaptureDataset
 from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json
 from ..model.bundle import Model, write_bundle
-from .holefill import FillOptions, fill_holes
+from .holefill import FillOptions
+from .global_term import GlobalOptions, _paper, _residual, fingerprint
 from .local_term import LocalOptions, LocalResult, estimate_local
-from .mass import delump_rows
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, resample_capture
 
-#: how many columns of F before filling are kept in the bundle for the paper's Figure 4
-N_DIAGNOSTIC_COLUMNS = 8
 #: the resampled arrays a checkpoint holds (``censored`` is optional)
 _CHECKPOINT_ARRAYS = ("F", "weight", "observed", "lit", "row_confidence", "censored")
 
@@ -57,6 +55,9 @@ class ProcessOptions:
     local: LocalOptions = field(default_factory=LocalOptions)
     #: the detail texture T_rho (§6.3)
     detail: bool = True
+    #: the global term's estimator and resolution (:mod:`.global_term`): the prior-residual F on a transport
+    #: mesh by default; ``GlobalOptions(estimator="paper")`` is §6.1-6.2's splat and filter
+    global_term: GlobalOptions = field(default_factory=GlobalOptions)
 
     @property
     def needs_atlas(self) -> bool:
@@ -68,23 +69,6 @@ def _capture_fingerprint(ds: CaptureDataset, resample: ResampleOptions | None = 
     h = hashlib.sha256((ds.root / "manifest.json").read_bytes())
     h.update(json.dumps(_jsonable(asdict(resample or ResampleOptions())), sort_keys=True).encode())
     return h.hexdigest()
-
-
-def _diagnostic_columns(res: Resampled) -> np.ndarray:
-    """Lit columns whose diagonal was measured, spread over the share of missing rows, the one
-    closest to half missing first (the paper's Figure 4 shows such a column)."""
-    n = len(res.lit)
-    cand = np.flatnonzero(res.lit & res.observed[np.arange(n), np.arange(n)])
-    if cand.size == 0:
-        cand = np.flatnonzero(res.lit)
-    if cand.size == 0:
-        return np.zeros(0, np.int64)
-    missing = (~res.observed[:, cand]).mean(axis=0)
-    order = cand[np.argsort(missing, kind="stable")]
-    pick = np.unique(np.linspace(0, len(order) - 1, min(N_DIAGNOSTIC_COLUMNS, len(order))).astype(int))
-    cols = order[pick]
-    half = np.argmin(np.abs((~res.observed[:, cols]).mean(axis=0) - 0.5))
-    return np.r_[cols[half], np.delete(cols, half)]
 
 
 def _save_checkpoint(work: Path, fp: str, res: Resampled) -> None:
@@ -119,6 +103,7 @@ _LOCAL_TEXTURES = ("kernel_params", "kernel_flags", "correction", "T_rho")
 def _local_fingerprint(fp: str, options: "ProcessOptions") -> str:
     """The second pass depends on the capture, the resampling (``fp``), F's processing and its own options."""
     o = {"fill": asdict(options.fill), "mass": options.mass_correction, "atlas_size": options.atlas_size,
+         "global": asdict(options.global_term),
          "local": asdict(options.local), "detail": options.detail}
     return hashlib.sha256((fp + json.dumps(_jsonable(o), sort_keys=True)).encode()).hexdigest()
 
@@ -162,30 +147,23 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     work = out.with_name(out.name + ".work")
     stages: dict[str, float] = {}
 
-    res = _load_checkpoint(work, fp) if options.resume else None
-    if res is not None and options.needs_atlas and res.spots is None:
-        res = None  # a checkpoint without the table of accepted spots: the second pass needs it
-    if res is None:
-        t = time.perf_counter()
-        res = resample_capture(ds, options.resample,
-                               progress=(lambda i, n: progress("resample", i, n)) if progress else None)
-        stages["resample"] = time.perf_counter() - t
-        _save_checkpoint(work, fp, res)
-
-    cols = _diagnostic_columns(res)
-    columns_before = np.asarray(res.F[:, cols, :], np.float32)
-    observed_before = np.asarray(res.observed[:, cols], bool)
-
-    t = time.perf_counter()
-    filled = fill_holes(res.F, res.observed, res.lit, mesh, weight=res.weight, options=options.fill,
-                        progress=(lambda i, n: progress("fill", i, n)) if progress else None)
-    stages["hole_fill"] = time.perf_counter() - t
-    F = filled.F
-    mass_stats = {}
-    if options.mass_correction and options.resample.sampling == "hat":
-        t = time.perf_counter()
-        F, mass_stats = delump_rows(F, mesh)
-        stages["mass_correction"] = time.perf_counter() - t
+    options.global_term.check()
+    if options.global_term.estimator == "paper":
+        res = _load_checkpoint(work, fp) if options.resume else None
+        if res is not None and options.needs_atlas and res.spots is None:
+            res = None  # a checkpoint without the table of accepted spots: the second pass needs it
+        if res is None:
+            t = time.perf_counter()
+            res = resample_capture(ds, options.resample,
+                                   progress=(lambda i, n: progress("resample", i, n)) if progress else None)
+            stages["resample"] = time.perf_counter() - t
+            _save_checkpoint(work, fp, res)
+        gt = _paper(ds, mesh, options.resample, options.fill, options.mass_correction, res, progress, stages)
+    else:
+        gfp = fingerprint(fp + json.dumps(_jsonable(asdict(options.fill)), sort_keys=True), options.global_term)
+        gt = _residual(ds, mesh, options.resample, options.fill, options.global_term, work, gfp, options.resume,
+                       progress, stages)
+    F = gt.F
 
     atlas, lres = None, LocalResult(None, None, None, None, {})
     if options.needs_atlas:
@@ -200,7 +178,7 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
                                 strict_stretch=bool(options.atlas_strict_stretch))
             stages["atlas"] = time.perf_counter() - t
             t = time.perf_counter()
-            lres = estimate_local(ds, atlas, res.spots, F, options.local, options.detail,
+            lres = estimate_local(ds, atlas, gt.spots, F, options.local, options.detail,
                                   progress=(lambda i, n: progress("local", i, n)) if progress else None)
             stages["local_pass"] = time.perf_counter() - t
             _save_local(work, lfp, atlas, lres)
@@ -210,17 +188,17 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     t = time.perf_counter()
     stats = {
         "n_vertices": mesh.n_vertices,
-        "observed_fraction": float(np.mean(res.observed)),
-        "lit_fraction": float(np.mean(res.lit)),
-        "resample": res.stats,
-        "fill": filled.stats,
-        "mass_correction": mass_stats,
+        "observed_fraction": float(np.mean(gt.observed)),
+        "lit_fraction": float(np.mean(gt.lit)),
+        "resample": gt.stats.get("resample", {}),
+        "fill": gt.stats.get("fill", gt.stats.get("residual", {}).get("fill", {})),
+        "mass_correction": gt.stats.get("mass_correction", {}),
+        "global": {k: v for k, v in gt.stats.items() if k not in ("resample", "fill", "mass_correction")},
     }
     if atlas is not None:
         stats["atlas"] = _atlas_stats(atlas)
         stats["local"] = lres.stats
-    diagnostics = {"columns_before": columns_before, "columns_observed": observed_before,
-                   "columns_index": cols.astype(np.int64)}
+    diagnostics = dict(gt.diagnostics)
     for k, v in (lres.example or {}).items():
         diagnostics[f"local_example_{k}"] = np.asarray(v)
     meta = {
@@ -231,7 +209,7 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
         "statistics": stats,
     }
     ks = int(options.local.kernel_size) if lres.kernel_params is not None else 0
-    model = Model(mesh=mesh, F=F, observed=res.observed, lit=res.lit, confidence=res.row_confidence,
+    model = Model(mesh=mesh, F=F, observed=gt.observed, lit=gt.lit, confidence=gt.confidence,
                   eta=ds.manifest.eta, meta=meta, diagnostics=diagnostics, atlas=atlas, T_rho=lres.T_rho,
                   kernel_params=lres.kernel_params, kernel_flags=lres.kernel_flags, correction=lres.correction,
                   kernel_size=ks)

@@ -36,7 +36,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.fan_quadrature import DUNAVANT7, hat_average, vertex_fans
+from ..geometry.fan_quadrature import DUNAVANT7, face_quadrature, hat_average, vertex_fans
 from ..geometry.mesh import Mesh
 from ..geometry.raycast import first_hits
 from ..optics.dipole import dipole_rd
@@ -64,14 +64,70 @@ class Prior:
     eta: float
 
     def radial(self, d) -> np.ndarray:
-        """``R_d(d) (len(d), 3)`` mm^-2 for distances ``d (q,)`` mm."""
+        """``R_d(d) (len(d), 3)`` mm^-2 for distances ``d (q,)`` mm (the closed form)."""
         d = np.asarray(d, np.float64).reshape(-1, 1)
         return dipole_rd(d, self.sigma_s_prime[None, :], self.sigma_a[None, :], self.eta)
+
+    def table(self) -> "RadialTable":
+        """The kernel and its 2D Laplacian tabulated for fast look-ups (built once per prior)."""
+        key = (tuple(np.round(self.sigma_s_prime, 12)), tuple(np.round(self.sigma_a, 12)), float(self.eta))
+        t = _TABLES.get(key)
+        if t is None:
+            t = _TABLES[key] = RadialTable.build(self)
+            while len(_TABLES) > 16:
+                _TABLES.pop(next(iter(_TABLES)))
+        return t
 
     @property
     def diffusion_length_mm(self) -> np.ndarray:
         s = self.sigma_a * (self.sigma_a + self.sigma_s_prime)
         return 1.0 / np.sqrt(3.0 * s)
+
+
+_TABLES: dict = {}
+#: radial table: nodes from 0 with spacing TABLE_H0 + TABLE_GROWTH * d, up to TABLE_MAX_MM (beyond: 0)
+TABLE_H0, TABLE_GROWTH, TABLE_MAX_MM = 1e-3, 2e-3, 400.0
+
+
+@dataclass(frozen=True, eq=False)
+class RadialTable:
+    """``ln R`` and ``L = R'' + R'/d`` (the radial kernel's 2D Laplacian) on a graded grid of distances
+    (spacing ``TABLE_H0 + TABLE_GROWTH d``), interpolated linearly in the grid's own coordinate
+    ``x = ln(1 + q d / h0) / ln(1 + q)`` (O(1) look-up, no search): relative error ~1e-6 for the dipole.
+    ``__call__(d) -> (q, 3) float32``."""
+
+    grid: np.ndarray
+    log_r: np.ndarray  # (G, 3) float32
+    lap: np.ndarray  # (G, 3) float32
+
+    @staticmethod
+    def build(prior: "Prior") -> "RadialTable":
+        q = TABLE_GROWTH
+        n = int(np.ceil(np.log1p(q * TABLE_MAX_MM / TABLE_H0) / np.log1p(q))) + 2
+        g = TABLE_H0 * np.expm1(np.arange(n) * np.log1p(q)) / q
+        h = 1e-4
+        f0 = prior.radial(g)
+        fp, fm = prior.radial(g + h), prior.radial(np.abs(g - h))
+        lap = (fp - 2 * f0 + fm) / (h * h) + (fp - fm) / (2 * h) / np.maximum(g, h)[:, None]
+        return RadialTable(g, np.log(np.maximum(f0, 1e-300)).astype(np.float32), lap.astype(np.float32))
+
+    def _locate(self, d):
+        """Node index and fraction of distances ``d`` (the grid is geometric: O(1), no search)."""
+        d = np.asarray(d, np.float32).reshape(-1)
+        x = np.log1p(d * np.float32(TABLE_GROWTH / TABLE_H0)) * np.float32(1.0 / np.log1p(TABLE_GROWTH))
+        np.minimum(x, np.float32(len(self.grid) - 2), out=x)
+        i = x.astype(np.int32)
+        return i, (x - i)[:, None]
+
+    def __call__(self, d) -> np.ndarray:
+        i, t = self._locate(d)
+        lo = np.take(self.log_r, i, axis=0)
+        return np.exp(lo + t * (np.take(self.log_r, i + 1, axis=0) - lo))
+
+    def laplacian(self, d) -> np.ndarray:
+        i, t = self._locate(d)
+        lo = np.take(self.lap, i, axis=0)
+        return lo + t * (np.take(self.lap, i + 1, axis=0) - lo)
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,14 +206,133 @@ def hat_prior(prior: Prior, mesh: Mesh, points, vertices, point_faces=None, poin
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class FaceRule:
+    """Dunavant's rule on every face: ``points (F, 7, 3)`` and the hat-moment weights ``hat (F, 7, 3)``
+    (``area_f w_q b_j(q)``: the moment of corner j is ``sum_q hat[f, q, j] g(|y_q - p|)``)."""
+
+    points: np.ndarray
+    hat: np.ndarray
+    centroid: np.ndarray
+    longest: np.ndarray
+    flat: np.ndarray  # (7F, 3) the points, flattened
+    sq: np.ndarray  # (7F,) their squared norms
+
+
+@lru_cache(maxsize=8)
+def face_rule(mesh: Mesh) -> FaceRule:
+    b, w = DUNAVANT7
+    tri = mesh.vertices[mesh.faces]
+    pts = np.einsum("qj,fjk->fqk", b, tri)
+    hat = mesh.face_areas[:, None, None] * (w[:, None] * b)[None]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    flat = pts.reshape(-1, 3)
+    return FaceRule(pts, hat, tri.mean(axis=1), longest, flat, np.sum(flat * flat, axis=1))
+
+
+def _blurred(prior: Prior, d: np.ndarray, sigma2: np.ndarray | None) -> np.ndarray:
+    """``R(d) + sigma^2 / 2 (R'' + R'/d)`` (a radial kernel blurred by a 2D Gaussian of variance ``sigma2``
+    per direction on the surface, to second order) for ``d (..., q)``; ``(..., q, 3)``."""
+    shape = d.shape
+    flat = d.reshape(-1)
+    f0 = prior.radial(flat)
+    if sigma2 is None or not np.any(sigma2 > 0):
+        return f0.reshape(shape + (3,))
+    h = _FD_STEP_MM
+    fp, fm = prior.radial(flat + h), prior.radial(np.maximum(flat - h, 0.0))
+    lap = (fp - 2 * f0 + fm) / (h * h) + (fp - fm) / (2 * h) / np.maximum(flat, h)[:, None]
+    s2 = np.broadcast_to(np.asarray(sigma2, float).reshape(-1, *([1] * (len(shape) - 1))), shape).reshape(-1)
+    return (f0 + 0.5 * s2[:, None] * lap).reshape(shape + (3,))
+
+
+def rows_from_points(prior: Prior, mesh: Mesh, sub_points, sub_weights, sub_faces=None, sub_bary=None,
+                     sigma2=None, near_mm=None, rows=None, chunk: int = 16) -> np.ndarray:
+    """``(S, N, 3)`` the prior's hat averages over every vertex fan of light entering at a spread point:
+    ``P[s, r] = sum_b w_sb avg_r R(|y - p_sb|)`` for sub-points ``sub_points (S, B, 3)`` with weights
+    ``sub_weights (S, B)`` (their faces and barycentrics ``sub_faces``/``sub_bary (S, B[, 3])``, -1 for
+    a vertex point or none). Faces whose centroid lies within ``near_mm`` (default: two of their longest
+    edges plus three spreads) of the first sub-point get exact rules per sub-point
+    (:func:`~disco_core.geometry.fan_quadrature.face_quadrature`); the others Dunavant's rule at the first
+    sub-point with the spread as a second-order blur of variance ``sigma2 (S,)`` (mm^2 per direction).
+    ``rows``: only these vertices (``(S, len(rows), 3)``; only the faces of their fans are integrated)."""
+    sp_ = np.asarray(sub_points, np.float64)
+    S, B = sp_.shape[:2]
+    w = np.asarray(sub_weights, np.float64).reshape(S, B)
+    sf = np.full((S, B), -1, np.int64) if sub_faces is None else np.asarray(sub_faces, np.int64).reshape(S, B)
+    sb = np.zeros((S, B, 3)) if sub_bary is None else np.asarray(sub_bary, np.float64).reshape(S, B, 3)
+    s2 = np.zeros(S) if sigma2 is None else np.asarray(sigma2, np.float64).reshape(S)
+    fr = face_rule(mesh)
+    A = mesh.vertex_areas
+    if rows is None:
+        fsel, gather, N, A_out = None, _corner_matrix(mesh), mesh.n_vertices, A
+    else:
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        indptr, fan_face, _ = vertex_fans(mesh)
+        mark = np.zeros(mesh.n_faces, bool)
+        mark[fan_face[np.concatenate([np.arange(indptr[r], indptr[r + 1]) for r in rows]) if rows.size else []]] = True
+        fsel = np.flatnonzero(mark)
+        full = _corner_matrix(mesh)[rows]  # (len(rows), 3F)
+        cols = (3 * fsel[:, None] + np.arange(3)[None]).ravel()
+        gather, N, A_out = full[:, cols].tocsr(), rows.size, A[rows]
+        fr = FaceRule(fr.points[fsel], fr.hat[fsel], fr.centroid[fsel], fr.longest[fsel],
+                      fr.points[fsel].reshape(-1, 3), fr.sq.reshape(-1, 7)[fsel].ravel())
+    F = len(fr.points)
+    face_area = mesh.face_areas if fsel is None else mesh.face_areas[fsel]
+    face_id = np.arange(mesh.n_faces) if fsel is None else fsel
+    tab = prior.table()
+    b7, w7 = DUNAVANT7
+    wb = w7[:, None] * b7  # (7, 3): the hat moment weights of a unit-area face
+    out = np.zeros((S, N, 3))
+    for s0 in range(0, S, chunk):  # chunks of points, vectorised over faces and rule points
+        s1 = min(S, s0 + chunk)
+        n = s1 - s0
+        p = sp_[s0:s1, 0]
+        d2 = (fr.sq[None, :] - 2.0 * (p @ fr.flat.T)) + np.sum(p * p, axis=1)[:, None]  # (n, F 7) BLAS
+        d = np.sqrt(np.maximum(d2, 0.0)).reshape(-1)
+        g = tab(d)
+        if np.any(s2[s0:s1] > 0):
+            g += (0.5 * np.repeat(s2[s0:s1], F * 7)[:, None] * tab.laplacian(d)).astype(np.float32)
+        mom = np.einsum("sfqc,qj->sfjc", g.reshape(n, F, 7, 3), wb, optimize=True)
+        mom *= face_area[None, :, None, None]
+        reach = (2.0 * fr.longest[None, :] + 3.0 * np.sqrt(2.0 * s2[s0:s1])[:, None]) if near_mm is None \
+            else np.full((n, F), float(near_mm))
+        ss, ff = np.nonzero(np.linalg.norm(fr.centroid[None] - p[:, None, :], axis=2) < reach)
+        if ss.size:  # exact near moments, per sub-point
+            mom[ss, ff] = 0.0
+            for b in range(B):
+                wgt = w[s0 + ss, b]
+                keep = wgt > 0
+                if not keep.any():
+                    continue
+                si, fi = ss[keep], ff[keep]
+                acc = np.zeros((si.size, 3, 3))
+                for e, dist, cw in face_quadrature(mesh, sp_[s0 + si, b], face_id[fi], sf[s0 + si, b], sb[s0 + si, b]):
+                    val = tab(dist)  # (q, 3)
+                    for j in range(3):
+                        for c in range(3):
+                            acc[:, j, c] += np.bincount(e, cw[:, j] * val[:, c], si.size)
+                mom[si, fi] += wgt[keep, None, None] * acc
+        # corner moments -> vertices: one sparse product for the chunk, all channels
+        res = gather @ mom.reshape(n, 3 * F, 3).transpose(1, 0, 2).reshape(3 * F, n * 3)
+        out[s0:s1] = res.reshape(N, n, 3).transpose(1, 0, 2)
+    return out / A_out[None, :, None]
+
+
+@lru_cache(maxsize=8)
+def _corner_matrix(mesh: Mesh):
+    """``(N, 3F)`` CSR: row k sums the moments of the face corners that are vertex k."""
+    import scipy.sparse as sps
+
+    F = mesh.n_faces
+    return sps.csr_matrix((np.ones(3 * F), (mesh.faces.ravel(), np.arange(3 * F))), shape=(mesh.n_vertices, 3 * F))
+
+
 def vertex_prior(prior: Prior, mesh: Mesh, rows) -> np.ndarray:
     """``(len(rows), N, 3)`` the model-side prior ``P[r, k] = avg_k R(|y - x_r|)`` for vertex ``rows``
-    against every column k."""
+    against every column k (the prior is radial, so this is also the hat average over r's fan seen
+    from x_k: the matrix is symmetric up to the quadrature)."""
     rows = np.asarray(rows, np.int64).reshape(-1)
-    N = mesh.n_vertices
-    pts = np.repeat(mesh.vertices[rows], N, axis=0)
-    cols = np.tile(np.arange(N), len(rows))
-    return hat_prior(prior, mesh, pts, cols).reshape(len(rows), N, 3)
+    return rows_from_points(prior, mesh, mesh.vertices[rows][:, None, :], np.ones((rows.size, 1)))
 
 
 @dataclass(frozen=True)
@@ -215,37 +390,15 @@ def beam_hits(mesh: Mesh, points, faces, bary, origins, radius_mm: float) -> Bea
     return BeamHits(pts, np.where(ok, fcs, -1), bry, w, cov)
 
 
-def spot_prior(prior: Prior, mesh: Mesh, beams: BeamHits, spots, rows) -> np.ndarray:
-    """``(len(spots), len(rows), 3)`` what the prior says spot ``s`` measures in row r's hat: the hat
-    average over r's fan of R from the beam's sub-ray hits (near rows) or from the spot with the beam's
-    spread (far rows). ``spots``: indices into ``beams``; ``rows``: vertex indices."""
+def spot_prior(prior: Prior, mesh: Mesh, beams: BeamHits, spots, rows=None) -> np.ndarray:
+    """``(len(spots), len(rows) or N, 3)`` what the prior says spot ``s`` measures in row r's hat: the hat
+    average over r's fan of R from the beam's sub-ray hits (exact on the faces near the spot; a
+    second-order blur by the beam's spread elsewhere). ``spots``: indices into ``beams``; ``rows``:
+    vertex indices (default all)."""
     spots = np.asarray(spots, np.int64).reshape(-1)
-    rows = np.asarray(rows, np.int64).reshape(-1)
-    if spots.size == 0 or rows.size == 0:
-        return np.zeros((spots.size, rows.size, 3))
-    fm = fan_moments(mesh)
-    centre = beams.points[spots, 0]  # the centre sub-ray is the spot itself
-    d = np.linalg.norm(mesh.vertices[rows][None, :, :] + fm.mu[rows][None] - centre[:, None, :], axis=2)
-    reach = (FAR_FAN_RADII * fm.radius[rows])[None, :] + 3.0 * np.sqrt(np.trace(beams.cov[spots], axis1=1,
-                                                                                  axis2=2))[:, None]
-    far = d > reach
-    out = np.zeros((spots.size, rows.size, 3))
-    si, ri = np.nonzero(far)
-    if si.size:
-        out[si, ri] = hat_prior(prior, mesh, centre[si], rows[ri], extra_cov=beams.cov[spots[si]])
-    si, ri = np.nonzero(~far)
-    if si.size:
-        B = beams.points.shape[1]
-        ss = np.repeat(spots[si], B)
-        bb = np.tile(np.arange(B), si.size)
-        w = beams.weights[ss, bb]
-        keep = w > 0
-        vals = hat_prior(prior, mesh, beams.points[ss, bb][keep], np.repeat(rows[ri], B)[keep],
-                         beams.faces[ss, bb][keep], beams.bary[ss, bb][keep])
-        acc = np.zeros((si.size * B, 3))
-        acc[keep] = vals * w[keep, None]
-        out[si, ri] = acc.reshape(si.size, B, 3).sum(axis=1)
-    return out
+    sigma2 = 0.5 * np.trace(beams.cov[spots], axis1=1, axis2=2)  # variance per direction on the surface
+    return rows_from_points(prior, mesh, beams.points[spots], beams.weights[spots], beams.faces[spots],
+                            beams.bary[spots], sigma2, rows=rows)
 
 
 def check_prior(prior: Prior, where: str = "prior") -> Prior:
@@ -257,5 +410,5 @@ def check_prior(prior: Prior, where: str = "prior") -> Prior:
     return prior
 
 
-__all__ = ["Prior", "FanMoments", "fan_moments", "hat_prior", "vertex_prior", "BeamHits", "beam_hits",
+__all__ = ["Prior", "FanMoments", "fan_moments", "hat_prior", "vertex_prior", "rows_from_points", "face_rule", "BeamHits", "beam_hits",
            "spot_prior", "check_prior", "BEAM_RULE", "FAR_FAN_RADII"]

@@ -74,11 +74,15 @@ class PriorFit:
                 "n_samples": self.n_samples.tolist(), "warnings": list(self.warnings), "seconds": float(self.seconds)}
 
 
-def pair_weights(mesh: Mesh, beams: BeamHits, spot_idx, rows, grid) -> sp.csr_matrix:
+def pair_weights(mesh: Mesh, beams: BeamHits, spot_idx, rows, grid, centre_only: bool = False) -> sp.csr_matrix:
     """``(n, G)`` weights with ``P_sr(theta) = W @ R_theta(grid)`` for pairs ``(beams[spot_idx[e]], rows[e])``
-    (beam sub-rays x fan quadrature, distances interpolated linearly on ``grid``)."""
+    (beam sub-rays x fan quadrature, distances interpolated linearly on ``grid``); ``centre_only``: the
+    beam's centre ray alone (a cheaper prediction, for selecting samples)."""
     spot_idx = np.asarray(spot_idx, np.int64)
     rows = np.asarray(rows, np.int64)
+    if centre_only:
+        beams = BeamHits(beams.points[:, :1], beams.faces[:, :1], beams.bary[:, :1], np.ones((len(beams.points), 1)),
+                         beams.cov)
     B = beams.points.shape[1]
     ps = np.repeat(spot_idx, B)
     pb = np.tile(np.arange(B), len(spot_idx))
@@ -97,14 +101,14 @@ def pair_weights(mesh: Mesh, beams: BeamHits, spot_idx, rows, grid) -> sp.csr_ma
     return sum(parts[1:], parts[0]) if parts else sp.csr_matrix((len(rows), G))
 
 
-def _select(d: np.ndarray, ok: np.ndarray, edge: float, rng) -> np.ndarray:
-    """Distance-stratified indices of ``ok`` samples: at most FIT_PER_BIN per log-spaced bin."""
+def _select(d: np.ndarray, ok: np.ndarray, edge: float, rng, per_bin: int = FIT_PER_BIN) -> np.ndarray:
+    """Distance-stratified indices of ``ok`` samples: at most ``per_bin`` per log-spaced bin."""
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return idx
     lo, hi = max(0.1 * edge, 1e-3), max(float(d[idx].max()), 0.2 * edge) * 1.001
     bins = np.clip(np.digitize(d[idx], np.geomspace(lo, hi, FIT_BINS)), 0, FIT_BINS)
-    pick = [rng.permutation(idx[bins == b])[:FIT_PER_BIN] for b in range(FIT_BINS + 1)]
+    pick = [rng.permutation(idx[bins == b])[:per_bin] for b in range(FIT_BINS + 1)]
     return np.concatenate(pick)
 
 
@@ -156,8 +160,8 @@ def fit_prior(mesh: Mesh, samples, spots: dict, beams: BeamHits, eta: float, see
         # second pass: select on the prediction (independent of the noise), refit
         ss, sa = coefficients(*x)
         cand = np.flatnonzero(M & (Y > 0))
-        cand = cand[rng.permutation(cand.size)[:min(cand.size, 40 * FIT_BINS * FIT_PER_BIN)]]
-        Pc = pair_weights(mesh, beams, S[cand], Rw[cand], grid) @ dipole_rd(grid, ss, sa, eta)
+        cand = cand[_select(d[cand], np.ones(cand.size, bool), edge, rng, 4 * FIT_PER_BIN)]
+        Pc = pair_weights(mesh, beams, S[cand], Rw[cand], grid, centre_only=True) @ dipole_rd(grid, ss, sa, eta)
         sel2 = cand[_select(d[cand], Pc > FIT_MIN_SNR * Sg[cand], edge, rng)]
         if sel2.size >= 20:
             W = pair_weights(mesh, beams, S[sel2], Rw[sel2], grid)

@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 from ..constants import DETECT_SIGMA
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
-from .holefill import FillOptions, fill_holes
+from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .prior import BeamHits, Prior, spot_prior, vertex_prior
 
 #: rows per block when forming F = P_vertex x q
@@ -76,14 +76,19 @@ def spot_spacing_mm(points: np.ndarray) -> float:
 
 @dataclass
 class ResidualResult:
-    """``F (N, N, 3) float32`` mm^-2, the residual ``q`` it was formed from, ``known (N, N)`` entries with
-    a measured residual, ``reached (N,)`` columns some spot's residual reached, ``stats``."""
+    """The residual on the estimation mesh: ``q (N, N, 3) float32`` (hole-filled), ``known (N, N)`` entries
+    with a measured residual (symmetrised), ``reached (N,)`` columns some spot's residual reached,
+    ``stats``. :func:`form` turns it into F."""
 
-    F: np.ndarray
     q: np.ndarray
     known: np.ndarray
     reached: np.ndarray
     stats: dict = field(default_factory=dict)
+    #: a few columns (the paper's Figure 4) before the fill: their indices, measured residual (0 where
+    #: none) ``(N, c, 3)`` and known mask ``(N, c)``
+    columns: np.ndarray | None = None
+    columns_before: np.ndarray | None = None
+    columns_known: np.ndarray | None = None
 
 
 def transfer_weights(mesh: Mesh, points, normals, conf, h: float, reach: float, min_cos: float) -> sp.csr_matrix:
@@ -114,12 +119,22 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
     T = transfer_weights(mesh, spots["point"], nrm, spots["cos_i"], h, options.reach, options.min_normal_cos)
     st = {"prior_seconds": 0.0, "transfer_seconds": 0.0, "samples": 0}
     views = sorted({b.view for b in samples.blocks})
-    for v in views:  # one prior evaluation per view: its spots x its rows, all colours
+    # one prior evaluation per distinct spot (cameras at one turntable angle see the same spots): all rows
+    key = np.round(np.asarray(spots["point"], float), 4)
+    _, first, spot_of = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    spot_of = spot_of.ravel()
+    cache: dict[int, np.ndarray] = {}
+    for v in views:
         blocks = [b for b in samples.blocks if b.view == v]
         rows = blocks[0].rows
         vs = np.unique(np.concatenate([b.spots for b in blocks]))
         t0 = time.perf_counter()
-        P = spot_prior(prior, mesh, beams, vs, rows).astype(np.float32)  # (len(vs), n, 3)
+        need = np.unique(spot_of[vs])
+        new = [u for u in need if u not in cache]
+        if new:
+            Pn = spot_prior(prior, mesh, beams, first[new]).astype(np.float32)  # (len(new), N, 3)
+            cache.update(zip(new, Pn))
+        P = np.stack([cache[u] for u in spot_of[vs]])[:, rows]  # (len(vs), n, 3)
         st["prior_seconds"] += time.perf_counter() - t0
         t1 = time.perf_counter()
         for b in blocks:
@@ -147,7 +162,7 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
 
 def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions | None = None,
              fill: FillOptions | None = None, progress=None) -> ResidualResult:
-    """The prior-residual F of a capture (module docstring)."""
+    """The hole-filled residual of a capture on ``mesh`` (module docstring); :func:`form` makes F of it."""
     options = options or ResidualOptions()
     options.check()
     t0 = time.perf_counter()
@@ -163,6 +178,9 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
     known = seen.all(axis=2) & ~censored.any(axis=2)
     partial = seen.all(axis=2) & censored.any(axis=2) & ~censored.all(axis=2)
     reached = known.any(axis=0)
+    cols = diagnostic_columns(reached, known)
+    cols_before = np.where(known[:, cols, None], q[:, cols], 0.0).astype(np.float32)
+    cols_known = known[:, cols].copy()
     t1 = time.perf_counter()
     res = fill_holes(np.where(known[..., None], q, 0.0).astype(np.float32), known, reached, mesh,
                      weight=np.where(known, den.min(axis=2), 0.0).astype(np.float32), options=fill or FillOptions(),
@@ -178,17 +196,42 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
     if cr.size:
         Q[cr, ck] = np.minimum(Q[cr, ck], bound[cr, ck])
     del bound
-    t2 = time.perf_counter()
-    F = np.empty((N, N, 3), np.float32)
-    for r0 in range(0, N, _ROW_BLOCK):  # F = P_vertex x q, in blocks of rows
-        r1 = min(N, r0 + _ROW_BLOCK)
-        F[r0:r1] = vertex_prior(prior, mesh, np.arange(r0, r1)) * Q[r0:r1]
-    F = 0.5 * (F + F.transpose(1, 0, 2))
     st.update(spot_spacing_mm=spacing, bandwidth_mm=h, reached_fraction=float(reached.mean()),
               known_fraction=float(known.mean()), censored_fraction=float(censored.any(axis=2).mean()),
-              fill=res.stats, fill_seconds=t_fill, form_seconds=time.perf_counter() - t2,
-              seconds=time.perf_counter() - t0)
-    return ResidualResult(F.astype(np.float32), Q, known | known.T, reached, st)
+              fill=res.stats, fill_seconds=t_fill, seconds=time.perf_counter() - t0)
+    return ResidualResult(Q, known | known.T, reached, st, cols, cols_before, cols_known)
 
 
-__all__ = ["ResidualOptions", "ResidualResult", "estimate", "accumulate", "transfer_weights", "spot_spacing_mm"]
+def form(prior: Prior, mesh: Mesh, q: np.ndarray, P: sp.csr_matrix | None = None, out: np.ndarray | None = None,
+         progress=None) -> np.ndarray:
+    """``F (N, N, 3) float32`` on ``mesh``: ``F[r, k] = P_vertex(r, k) * q_user[r, k]``, symmetrised, with
+    ``q_user = q`` or, when the residual lives on a transport mesh, ``P q P^T`` (``P``: the barycentric
+    interpolation, :mod:`.transport`). Blocks of rows; ``out`` may be a memory map."""
+    N = mesh.n_vertices
+    F = np.empty((N, N, 3), np.float32) if out is None else out
+    qT = None if P is None else [np.ascontiguousarray(q[:, :, c], np.float32) for c in range(3)]
+    Pf = None if P is None else P.tocsr().astype(np.float32)
+    blocks = range(0, N, _ROW_BLOCK)
+    for i, r0 in enumerate(blocks):
+        r1 = min(N, r0 + _ROW_BLOCK)
+        V = vertex_prior(prior, mesh, np.arange(r0, r1)).astype(np.float32)
+        if P is None:
+            V *= q[r0:r1]
+        else:
+            Pb = Pf[r0:r1]
+            for c in range(3):
+                V[:, :, c] *= np.asarray(Pf @ np.asarray(Pb @ qT[c]).T).T  # (P q P^T) rows r0:r1
+        F[r0:r1] = V
+        if progress is not None:
+            progress(i + 1, len(blocks))
+    for r0 in range(0, N, _ROW_BLOCK):  # symmetrise in place, block against block
+        r1 = min(N, r0 + _ROW_BLOCK)
+        for k0 in range(r0, N, _ROW_BLOCK):
+            k1 = min(N, k0 + _ROW_BLOCK)
+            m = 0.5 * (F[r0:r1, k0:k1] + F[k0:k1, r0:r1].transpose(1, 0, 2))
+            F[r0:r1, k0:k1] = m
+            F[k0:k1, r0:r1] = m.transpose(1, 0, 2)
+    return F
+
+
+__all__ = ["ResidualOptions", "ResidualResult", "estimate", "form", "accumulate", "transfer_weights", "spot_spacing_mm"]

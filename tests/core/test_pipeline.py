@@ -73,23 +73,43 @@ def test_bundle_is_valid_and_finite(pebble, capsys):
     assert "frames" in capsys.readouterr().out
 
 
-def test_process_resumes_from_checkpoint(pebble, tmp_path):
+def test_process_resumes_from_checkpoint(pebble, tmp_path, monkeypatch):
+    """A run killed after the global term resumes from its checkpoint: no resampling, fit or fill again,
+    and the same F as an uninterrupted run."""
+    from disco_core.process import pipeline
     from disco_core.process.pipeline import process_capture
 
     out = tmp_path / "again.disco"
-    first = process_capture(pebble / "capture", out, progress=None)
-    assert "resample" in first["stages"]
-    # leave a checkpoint behind, as an interrupted run would
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt("killed during the local pass")
+
+    monkeypatch.setattr(pipeline, "estimate_local", killed)
+    with pytest.raises(KeyboardInterrupt):
+        process_capture(pebble / "capture", out, progress=None)
+    assert (out.with_name(out.name + ".work") / "global" / "checkpoint.json").is_file()
+    monkeypatch.undo()
+    second = process_capture(pebble / "capture", out)
+    assert not {"resample", "prior_fit", "residual"} & set(second["stages"])
+    assert second["global"].get("resumed")
+    a, b = load_bundle(out), load_bundle(pebble / "pebble.disco")
+    assert np.allclose(np.asarray(a.F), np.asarray(b.F))
+
+
+def test_paper_estimator_resumes_from_its_checkpoint(pebble, tmp_path):
     from disco_core.capture.dataset import CaptureDataset
-    from disco_core.process.pipeline import _capture_fingerprint, _save_checkpoint
+    from disco_core.process.global_term import GlobalOptions
+    from disco_core.process.pipeline import ProcessOptions, _capture_fingerprint, _save_checkpoint, process_capture
     from disco_core.process.resample import resample_capture
 
+    out = tmp_path / "paper.disco"
+    opts = ProcessOptions(global_term=GlobalOptions(estimator="paper"))
+    opts.local.kernel_size, opts.detail = 0, False
     ds = CaptureDataset(pebble / "capture")
     _save_checkpoint(out.with_name(out.name + ".work"), _capture_fingerprint(ds), resample_capture(ds))
-    second = process_capture(pebble / "capture", out)
+    second = process_capture(pebble / "capture", out, opts)
     assert "resample" not in second["stages"] and second["resample"].get("resumed")
-    a, b = load_bundle(tmp_path / "again.disco"), load_bundle(pebble / "pebble.disco")
-    assert np.allclose(np.asarray(a.F), np.asarray(b.F))
+    assert second["global"]["estimator"] == "paper"
 
 
 def test_cli_reports_bad_input_with_exit_code_2(tmp_path, capsys):

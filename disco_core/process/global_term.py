@@ -1,0 +1,253 @@
+"""The global term F of a capture, by either estimator (paper §6): the driver's first stage.
+
+- ``"residual"`` (default, :mod:`.residual`): on a transport mesh chosen from the spot spacing
+  (:mod:`.transport`), the spots' samples are divided by a fitted physical prior at each spot
+  (:mod:`.prior`, :mod:`.prior_fit`), moved to the vertices near the spot, hole-filled with the paper's
+  filters (§6.2) in the residual, and F = prior x residual on the user's mesh;
+- ``"paper"`` (§6.1 and §6.2 as written, with this project's hat sampling, censoring and consistent
+  mass): the splat onto the spot's triangle, then :func:`.holefill.fill_holes` of ``ln F`` and
+  :func:`.mass.delump_rows`.
+
+Both return :class:`GlobalTerm`: F on the capture's mesh with its observed/lit masks, the row
+confidence, the table of accepted spots on that mesh (for the second pass, §7) and statistics.
+A checkpoint in the work folder lets an interrupted run resume after resampling.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json
+from ..geometry.mesh import Mesh, make_mesh
+from ..geometry.raycast import first_hits
+from .holefill import FillOptions, diagnostic_columns, fill_holes
+from .mass import delump_rows
+from .prior import Prior, beam_hits
+from .prior_fit import fit_prior
+from .residual import ResidualOptions, estimate, form
+from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
+from .spot_samples import SpotSamples
+from .transport import choose_transport
+
+ESTIMATORS = ("residual", "paper")
+RESOLUTIONS = ("auto", "mesh")
+
+
+@dataclass
+class GlobalOptions:
+    """``estimator``: one of :data:`ESTIMATORS`; ``resolution``: ``"auto"`` (transport mesh from the spot
+    spacing) or ``"mesh"`` (the capture's mesh; the paper estimator always uses it); ``edge_per_spacing``:
+    the transport mesh's median edge in spot spacings; ``residual``: the transfer of spot residuals."""
+
+    estimator: str = "residual"
+    resolution: str = "auto"
+    edge_per_spacing: float = 1.0
+    residual: ResidualOptions = field(default_factory=ResidualOptions)
+
+    def check(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise InputError(f"global estimator {self.estimator!r}", "ProcessOptions", f"use one of {ESTIMATORS}")
+        if self.resolution not in RESOLUTIONS:
+            raise InputError(f"F resolution {self.resolution!r}", "ProcessOptions", f"use one of {RESOLUTIONS}")
+        if not (self.edge_per_spacing > 0 and np.isfinite(self.edge_per_spacing)):
+            raise InputError(f"edge_per_spacing = {self.edge_per_spacing}", "ProcessOptions", "give a number > 0")
+        self.residual.check()
+
+
+@dataclass
+class GlobalTerm:
+    """F ``(N, N, 3) float32`` on the capture's mesh, ``observed (N, N)``, ``lit (N,)``, ``confidence (N,)``,
+    ``spots`` (:data:`~.resample.SPOT_FIELDS`, faces on the capture's mesh), ``stats``, ``diagnostics``
+    (the paper's Figure 4 columns before filling, when F was estimated on the capture's mesh)."""
+
+    F: np.ndarray
+    observed: np.ndarray
+    lit: np.ndarray
+    confidence: np.ndarray
+    spots: dict
+    stats: dict
+    diagnostics: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------ spots
+
+def spots_on_mesh(dataset, spots: dict, mesh: Mesh) -> dict:
+    """The spot table with its hits moved onto ``mesh``: each spot's projector ray cast against it
+    (the hit within 2 mm of the spot's point; else the spot keeps its point and takes the nearest
+    surface point's face)."""
+    out = {k: np.array(v, copy=True) for k, v in spots.items()}
+    if len(out["view"]) == 0:
+        return out
+    views = {v.index: v for v in dataset.views}
+    origin = np.array([views[int(v)].projector.position for v in out["view"]])
+    P = np.asarray(out["point"], np.float64)
+    d = P - origin
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    hit, face, pt, bary = first_hits(mesh, P - 5.0 * d, d)
+    good = hit & (np.linalg.norm(pt - P, axis=1) < 2.0)
+    if not good.all():
+        import trimesh
+
+        bad = np.flatnonzero(~good)
+        cp, _, tri = trimesh.proximity.closest_point(mesh.trimesh, P[bad])
+        bb = trimesh.triangles.points_to_barycentric(mesh.vertices[mesh.faces[tri]], cp)
+        face[bad], pt[bad], bary[bad] = tri, cp, np.clip(np.nan_to_num(bb, nan=1 / 3), 0, 1)
+    out["face"], out["point"], out["bary"] = face.astype(np.int32), pt, bary.astype(np.float32)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ checkpoint
+
+_RESIDUAL_ARRAYS = ("q", "diag_cols", "diag_before", "diag_known", "known", "reached", "row_confidence", "t_vertices", "t_faces", "P_data", "P_indices",
+                    "P_indptr")
+
+
+def _save(work: Path, fp: str, arrays: dict, spots: dict, meta: dict) -> None:
+    g = work / "global"
+    g.mkdir(parents=True, exist_ok=True)
+    for k, v in arrays.items():
+        atomic_save_npy(g / f"{k}.npy", np.asarray(v))
+    for k, v in spots.items():
+        atomic_save_npy(g / f"spots_{k}.npy", np.asarray(v))
+    atomic_write_json(g / "checkpoint.json", {"fingerprint": fp, **meta})
+
+
+def _load(work: Path, fp: str):
+    g = work / "global"
+    p = g / "checkpoint.json"
+    if not p.is_file():
+        return None
+    meta = read_json(p)
+    if meta.get("fingerprint") != fp:
+        return None
+    try:
+        arrays = {k: load_npy(g / f"{k}.npy") for k in _RESIDUAL_ARRAYS}
+        spots = {k: load_npy(g / f"spots_{k}.npy") for k in SPOT_FIELDS}
+    except (OSError, ValueError):
+        return None
+    return arrays, spots, meta
+
+
+def fingerprint(base: str, options: GlobalOptions) -> str:
+    import hashlib
+
+    return hashlib.sha256((base + json.dumps(asdict(options), sort_keys=True, default=str)).encode()).hexdigest()
+
+
+# ------------------------------------------------------------------------------------------ estimators
+
+def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, options: GlobalOptions, work, fp,
+              resume: bool, progress, stages: dict) -> GlobalTerm:
+    got = _load(work, fp) if (resume and work is not None) else None
+    eta, beam_r = effective_optics(ds.manifest)
+    if got is None:
+        t = time.perf_counter()
+        tr = choose_transport(ds, mesh, options.resolution, options.edge_per_spacing)
+        stages["transport"] = time.perf_counter() - t
+        tmesh = tr.mesh
+        store = SpotSamples()
+        t = time.perf_counter()
+        res = resample_capture(ds, resample, mesh=tmesh, sink=store,
+                               progress=(lambda i, n: progress("resample", i, n)) if progress else None)
+        stages["resample"] = time.perf_counter() - t
+        spots = res.spots
+        if len(spots["view"]) == 0:
+            raise InputError("no laser frame was accepted", str(ds.root), "check the capture (spot detection, poses)")
+        t = time.perf_counter()
+        views = {v.index: v for v in ds.views}
+        origins = np.array([views[int(v)].projector.position for v in spots["view"]])
+        beams = beam_hits(tmesh, spots["point"], spots["face"], spots["bary"], origins, beam_r)
+        pf = fit_prior(tmesh, store, spots, beams, eta)
+        stages["prior_fit"] = time.perf_counter() - t
+        t = time.perf_counter()
+        rr = estimate(tmesh, store, spots, beams, pf.prior, options.residual, fill,
+                      progress=(lambda i, n: progress("fill", i, n)) if progress else None)
+        stages["residual"] = time.perf_counter() - t
+        del store
+        P = tr.P.tocsr()
+        meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "resample": res.stats}
+        arrays = {"q": rr.q, "diag_cols": rr.columns, "diag_before": rr.columns_before, "diag_known": rr.columns_known, "known": rr.known, "reached": rr.reached, "row_confidence": res.row_confidence,
+                  "t_vertices": tmesh.vertices, "t_faces": tmesh.faces, "P_data": P.data, "P_indices": P.indices,
+                  "P_indptr": P.indptr}
+        if work is not None:
+            _save(work, fp, arrays, spots, meta)
+    else:
+        arrays, spots, meta = got
+        meta = {**meta, "resumed": True}
+    import scipy.sparse as sp
+
+    tmesh = make_mesh(arrays["t_vertices"], arrays["t_faces"], name=f"{mesh.name} (transport)")
+    P = sp.csr_matrix((arrays["P_data"], arrays["P_indices"], arrays["P_indptr"]),
+                      shape=(mesh.n_vertices, tmesh.n_vertices))
+    same = bool(meta["transport"].get("decimated") is False)
+    prior = Prior(np.asarray(meta["prior"]["sigma_s_prime"]), np.asarray(meta["prior"]["sigma_a"]),
+                  float(meta["prior"]["eta"]))
+    t = time.perf_counter()
+    F = form(prior, mesh, arrays["q"], None if same else P,
+             progress=(lambda i, n: progress("form", i, n)) if progress else None)
+    stages["form"] = time.perf_counter() - t
+    known, reached = np.asarray(arrays["known"], bool), np.asarray(arrays["reached"], bool)
+    if same:
+        observed, lit, conf = known, reached, np.asarray(arrays["row_confidence"], np.float32)
+        spots_u = spots
+    else:  # the masks and confidences carried over by the interpolation
+        Pb = (P > 0.34).astype(np.float32).tocsr()  # a user vertex's dominant transport vertex
+        observed = np.asarray((Pb @ sp.csr_matrix(known.astype(np.float32)) @ Pb.T).todense()) > 0
+        lit = np.asarray(P @ reached.astype(np.float64)).ravel() >= 0.5
+        conf = np.asarray(P @ np.asarray(arrays["row_confidence"], np.float64)).ravel().astype(np.float32)
+        spots_u = spots_on_mesh(ds, spots, mesh)
+    diagnostics = _residual_diagnostics(prior, mesh, tmesh, P, same, arrays)
+    stats = {"estimator": "residual", **meta,
+             "summary": f"F on {meta['transport'].get('transport_vertices')} transport vertices "
+                        f"({meta['transport'].get('reason')}), prior diffusion length "
+                        + "/".join(f"{x:.2f}" for x in prior.diffusion_length_mm) + " mm"}
+    return GlobalTerm(F, observed, lit, conf, spots_u, stats, diagnostics)
+
+
+def _residual_diagnostics(prior: Prior, mesh: Mesh, tmesh: Mesh, P, same: bool, arrays: dict) -> dict:
+    """The paper's Figure 4 columns before interpolation: prior x the measured residual (0 where none),
+    on the capture's mesh (a decimated transport mesh's columns are carried over by ``P``)."""
+    from .prior import vertex_prior
+
+    cols = np.asarray(arrays["diag_cols"], np.int64)
+    if cols.size == 0:
+        return {}
+    before = vertex_prior(prior, tmesh, cols).transpose(1, 0, 2) * np.asarray(arrays["diag_before"], np.float32)
+    known = np.asarray(arrays["diag_known"], bool)
+    if not same:  # rows through the interpolation, each column to the capture vertex nearest its vertex
+        before = np.stack([np.asarray(P @ before[:, :, c]) for c in range(3)], axis=2)
+        known = np.asarray(P @ known.astype(np.float64)) >= 0.5
+        from scipy.spatial import cKDTree
+
+        cols = cKDTree(mesh.vertices).query(tmesh.vertices[cols])[1].astype(np.int64)
+    return {"columns_before": before.astype(np.float32), "columns_observed": known, "columns_index": cols}
+
+
+def _paper(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, mass_correction: bool, res: Resampled | None,
+           progress, stages: dict) -> GlobalTerm:
+    if res is None:
+        t = time.perf_counter()
+        res = resample_capture(ds, resample, progress=(lambda i, n: progress("resample", i, n)) if progress else None)
+        stages["resample"] = time.perf_counter() - t
+    cols = diagnostic_columns(res.lit, res.observed)
+    diagnostics = {"columns_before": np.asarray(res.F[:, cols, :], np.float32),
+                   "columns_observed": np.asarray(res.observed[:, cols], bool), "columns_index": cols.astype(np.int64)}
+    t = time.perf_counter()
+    filled = fill_holes(res.F, res.observed, res.lit, mesh, weight=res.weight, options=fill,
+                        progress=(lambda i, n: progress("fill", i, n)) if progress else None)
+    stages["hole_fill"] = time.perf_counter() - t
+    F, mass_stats = filled.F, {}
+    if mass_correction and resample.sampling == "hat":
+        t = time.perf_counter()
+        F, mass_stats = delump_rows(F, mesh)
+        stages["mass_correction"] = time.perf_counter() - t
+    stats = {"estimator": "paper", "resample": res.stats, "fill": filled.stats, "mass_correction": mass_stats}
+    return GlobalTerm(F, res.observed, res.lit, res.row_confidence, res.spots, stats, diagnostics)
+
+
+__all__ = ["GlobalOptions", "GlobalTerm", "ESTIMATORS", "RESOLUTIONS", "spots_on_mesh", "fingerprint"]
