@@ -218,13 +218,14 @@ def _usable(d: Detection, spec: BoardSpec, min_corners: int) -> str | None:
 
 def calibrate_intrinsics(images: Sequence, spec: BoardSpec, names: Sequence[str] | None = None,
                          min_corners: int = CALIB_MIN_CORNERS, fit_k3: bool = False,
-                         outlier_factor: float = CALIB_OUTLIER_FACTOR) -> Intrinsics:
+                         outlier_factor: float = CALIB_OUTLIER_FACTOR, pinhole: bool = False) -> Intrinsics:
     """Calibrate from board ``images`` (``(H, W[, 3])`` arrays or paths; all the same size).
 
     ``names`` label the images in the result (default: the paths, or ``image_000`` ...). Images with fewer
     than ``min_corners`` corners are rejected (named, with the reason); at least 3 usable images are needed
-    (``CalibrationError`` otherwise, naming the rejected ones). Returns :class:`Intrinsics` with the overall
-    and per-image reprojection RMS (pixels).
+    (``CalibrationError`` otherwise, naming the rejected ones). ``pinhole``: fit K alone, the distortion
+    held at 0 (a lens known to be distortion-free, or images already undistorted). Returns
+    :class:`Intrinsics` with the overall and per-image reprojection RMS (pixels).
     """
     cv2 = _cv2()
     if len(images) == 0:
@@ -249,6 +250,8 @@ def calibrate_intrinsics(images: Sequence, spec: BoardSpec, names: Sequence[str]
         else:
             rejected[name] = why
     flags = 0 if fit_k3 else cv2.CALIB_FIX_K3
+    if pinhole:
+        flags = (cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST)
     K, dist, rms, per = _fit(cv2, dets, size, flags, rejected)
     med = float(np.median(per))
     bad = [d.name for d, e in zip(dets, per) if e > outlier_factor * max(med, 0.05)]
