@@ -56,7 +56,10 @@ def _cmd_simulate(a) -> int:
     prog = _Progress(a.quiet)
     stats = simulate_capture(scene, Path(a.out), Path(a.truth) if a.truth else None,
                              progress=lambda i, n: prog("simulate", i, n))
+    summary = stats.pop("realism_summary", None)  # a scene with [realism] (docs/simulation.md)
     print(json.dumps(stats, indent=2, default=str))
+    if summary:
+        print("\n".join(summary))
     return 0
 
 

@@ -10,12 +10,14 @@ def validate_path(path: Path) -> str:
     """Validate and return a one-paragraph summary; raises a ``DiscoError`` on the first problem."""
     path = Path(path)
     if path.is_file() and path.suffix == ".toml":
+        from .simulate.realism_config import scene_realism
         from .simulate.scene import load_scene
 
         s = load_scene(path)
+        r = scene_realism(s)
         return (f"scene {s.name!r}: mesh {s.mesh.n_vertices} vertices, {len(s.cameras)} cameras x "
                 f"{len(s.turntable_deg)} turntable angles, effects {list(s.effects)}, "
-                f"{len(s.eval_lights)} evaluation lights")
+                f"{len(s.eval_lights)} evaluation lights" + (", with a realism stage" if r is not None else ""))
     if (path / "manifest.json").is_file():
         from .capture.dataset import CaptureDataset
 

@@ -220,7 +220,8 @@ class _Clock:
 
 
 def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
-                     progress: Callable[[int, int], None] | None = None, max_views: int | None = None) -> dict:
+                     progress: Callable[[int, int], None] | None = None, max_views: int | None = None,
+                     realism: bool = True) -> dict:
     """Run the virtual rig on ``scene`` and write a capture dataset to ``out`` (a new or empty folder).
 
     ``truth_out`` (default ``OUT.truth``, a sibling) receives the ground truth: a copy of the scene file,
@@ -229,7 +230,19 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
     ``progress(done, total)`` counts laser frames; ``max_views`` keeps only the first views in
     acquisition order. Returns statistics: frames written, lasers per view, seconds per stage, the number
     of random numbers drawn for noise (0 when no noise effect is listed).
+
+    A scene whose ``[realism]`` table turns something on then goes through the realism stage
+    (:mod:`disco_core.simulate.realism`: scan mesh, calibrated intrinsics / poses / projector, eta off);
+    ``realism=False`` skips it.
     """
+    if realism:  # the realism stage (docs/simulation.md); a scene without it is simulated as before
+        from .realism_config import scene_realism
+
+        spec = scene_realism(scene)
+        if spec is not None:
+            from .realism import simulate_realistic
+
+            return simulate_realistic(scene, spec, out, truth_out, progress, max_views)
     out = Path(out)
     truth_out = Path(str(out) + ".truth") if truth_out is None else Path(truth_out)
     _check_out(out, truth_out)
