@@ -20,7 +20,9 @@ the same pixels: the model's global term alone (``relight.<light>.global_only.*`
 homogeneous dipole material fitted to the model's F (:mod:`disco_core.render.dipole_fit`, rendered
 exactly by the truth renderer: ``relight.<light>.dipole.*``, parameters under ``dipole.*``), with
 ``global_<light>.exr``, ``dipole_<light>.exr`` and ``baselines_<light>.png`` (truth | full | global
-only | dipole, and their error maps). Pixels count when every render hits the object.
+only | dipole, and their error maps). Pixels count when every render hits the object — and, for a
+model with a mesh of its own (a scan), where its mesh and the scene's are hit at the same surface
+point (:func:`same_surface_mask`).
 """
 from __future__ import annotations
 
@@ -49,6 +51,13 @@ FILLED_NEAR_MM = 10.0
 #: and carry no relit energy (< 0.1 % on the demo cow); where truth and model are both under it,
 #: they agree
 F_LOG_FLOOR_REL = 1e-6
+#: a model whose mesh is not the scene's (a scanned mesh, docs/simulation.md "The realism stage") is
+#: scored only where both meshes' first hits along a pixel's ray lie within this many pixel footprints
+#: of each other: at a contour the two surfaces part, and a ray that grazes one meets the other far
+#: behind — such a pixel compares two different surface points
+SAME_SURFACE_PX = 1.0
+#: meshes whose vertices agree to this (mm) are the same mesh (float32 files round a 60 mm object by ~4e-6)
+_SAME_MESH_MM = 1e-4
 #: render the model with relight_full (local + global term) when the relight module has it; False:
 #: the backbone's per-vertex global term for the full model and the global-only baseline alike
 USE_RELIGHT_FULL = True
@@ -106,6 +115,21 @@ def score_F(model: Model, material_field, columns: int = 256, seed: int = 0) -> 
     out.update({"F.n_observed": int(obs.sum()), "F.n_filled": int((~obs).sum()),
                 "F.n_filled_near": int((~obs & near).sum())})
     return out
+
+
+def same_surface_mask(model_mesh, truth_mesh, camera, tol_px: float = SAME_SURFACE_PX):
+    """``(H, W) bool``: pixels where ``model_mesh`` and ``truth_mesh`` are hit within ``tol_px`` pixel
+    footprints (depth / focal length) of each other; None when the two are the same mesh (then every
+    pixel both hit is scored, as always)."""
+    if model_mesh is truth_mesh or (np.array_equal(model_mesh.faces, truth_mesh.faces) and np.allclose(
+            model_mesh.vertices, truth_mesh.vertices, rtol=0, atol=_SAME_MESH_MM)):
+        return None
+    from .image import pixel_hits
+
+    hm, _, pm, _, _ = pixel_hits(model_mesh, camera)
+    ht, _, pt, _, _ = pixel_hits(truth_mesh, camera)
+    tol = float(tol_px) * np.abs(pt @ camera.R[2] + camera.t[2]) / float(camera.K[0, 0])
+    return (hm & ht & (np.linalg.norm(pm - pt, axis=1) <= tol)).reshape(camera.height, camera.width)
 
 
 def _safe_name(name: str) -> str:
@@ -284,6 +308,9 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
                                    n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
         t_truth += time.perf_counter() - t1
         mask = mask_m & mask_t
+        same = same_surface_mask(model.mesh, scene.mesh, cam)  # None unless the model has a mesh of its own
+        if same is not None:
+            mask = mask & same
         if baselines:
             b_img, masks_b, fit, tb = baseline_images(model, ls, cam, fresnel, n_samples, scene.seed,
                                                       full=(im_m, mask_m), fit=fit)  # one fit, all cameras
@@ -336,4 +363,5 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
 
 
 __all__ = ["evaluate", "image_metrics", "score_F", "model_images", "baseline_images", "baseline_metrics",
-           "figure_baselines", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "USE_RELIGHT_FULL"]
+           "figure_baselines", "same_surface_mask", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "SAME_SURFACE_PX",
+           "USE_RELIGHT_FULL"]
