@@ -113,9 +113,9 @@ def _detected(ds, view, lasers: np.ndarray, color: str) -> int:
 
 def format_spot_coverage(report: dict) -> list[str]:
     """A few lines of text for a report from :func:`spot_coverage`."""
+    det = f", {report['detected']} detected in the {report['detect_color']} frames" if "detected" in report else ""
     lines = [f"spots: {report['recorded']} recorded, {report['on_object']} on the mesh, {report['seen']} seen by the "
-             f"camera ({100 * report['seen_fraction']:.0f} %)"
-             + (f", {report['detected']} detected in the {report['detect_color']} frames" if "detected" in report else ""),
+             f"camera ({100 * report['seen_fraction']:.0f} %){det}",
              f"spot spacing {report['spacing_mm']:.2f} mm per view ({report['spacing_all_views_mm']:.2f} mm over all "
              f"views) vs. median edge {report['mesh_median_edge_mm']:.2f} mm of {report['mesh_vertices']} vertices: "
              f"{report['spacing_over_edge']:.2f} edges; {100 * report['vertices_with_spot_fraction']:.0f} % of the "

@@ -7,8 +7,9 @@ the light actually met. :func:`scan_mesh` makes such a mesh from the truth's:
 
 1. **Base**: the truth mesh split uniformly (midpoint subdivision keeps its surface exactly) until it
    has at least ``BASE_FACTOR`` times the target vertex count.
-2. **Decimation** (``method = "decimate"``): quadric decimation (``fast-simplification`` through
-   trimesh) to the target count. Its tessellation is the decimator's: irregular, often anisotropic.
+2. **Decimation** (``method = "decimate"``): quadric decimation (``fast-simplification``) to the
+   target count, its collapsed-but-unmerged vertex pairs welded (:func:`_weld`) and its slivers moved
+   apart along the surface. Its tessellation is the decimator's: irregular, often anisotropic.
 3. **Isotropic remesh** (``method = "isotropic"``, the default): the decimated mesh is then improved by
    rounds of Delaunay edge flips (:func:`flip_edges`, vectorised over an independent set of edges)
    and tangential relaxation (each vertex moves halfway to its neighbours' centroid within its
@@ -286,7 +287,7 @@ def scan_mesh(truth: Mesh, spec: ScanMeshSpec, rng: np.random.Generator) -> tupl
     euler = truth.n_vertices - len(truth.edges) + truth.n_faces
     bv, bf = _base(truth, n_target)
     v, f = _decimate(bv, bf, n_target, euler, where)
-    if len(v) < n_target and len(bv) > n_target:  # welding removed some: ask once for as many more
+    if len(v) < n_target and len(bv) > n_target:  # the weld (see _decimate) removed some: ask once for more
         v, f = _decimate(bv, bf, int(round(n_target * n_target / max(len(v), 1))), euler, where)
     info = {"method": spec.method, "target_vertices": int(n_target), "base_vertices": int(len(bv)), "flips": 0}
     why = closed_manifold_problem(f)
