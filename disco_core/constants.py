@@ -270,3 +270,15 @@ BLENDER_PROJECTOR_CONE_MARGIN = 1.01
 #: Cycles comparison (render.cycles_twin): pixels count where every render's alpha is at least this (the
 #: silhouette's partly covered pixels are left out)
 COMPARE_MIN_ALPHA = 0.999
+
+# --- the realism stage of the virtual rig: the scanned mesh (disco_core.simulate.scan_mesh) -----------
+#: the scan's base (the truth split by midpoint subdivision) has this many times the target's vertices
+SCAN_BASE_FACTOR = 4
+#: rounds of (Delaunay flips, tangential relaxation, projection onto the truth) of the isotropic remesh
+SCAN_REMESH_ROUNDS = 8
+#: an edge is flipped only where its two triangles are this flat (cosine of their dihedral angle)
+SCAN_FLIP_MIN_COS = 0.94
+#: scan vertices equal to this many decimals of a millimetre count as one position
+SCAN_COINCIDENT_DECIMALS = 6
+#: area-uniform samples per surface for the scan-to-truth distances
+SCAN_DISTANCE_SAMPLES = 20000

@@ -6,7 +6,7 @@ on that mesh, "where each triangle represents a similar surface area" (§6.1), n
 the light actually met. :func:`scan_mesh` makes such a mesh from the truth's:
 
 1. **Base**: the truth mesh split uniformly (midpoint subdivision keeps its surface exactly) until it
-   has at least ``BASE_FACTOR`` times the target vertex count.
+   has at least ``SCAN_BASE_FACTOR`` times the target vertex count.
 2. **Decimation** (``method = "decimate"``): quadric decimation (``fast-simplification``) to the
    target count, its collapsed-but-unmerged vertex pairs welded (:func:`_weld`) and its slivers moved
    apart along the surface. Its tessellation is the decimator's: irregular, often anisotropic.
@@ -31,21 +31,11 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ..constants import EPS_LENGTH_MM
+from ..constants import (EPS_LENGTH_MM, SCAN_BASE_FACTOR, SCAN_COINCIDENT_DECIMALS, SCAN_DISTANCE_SAMPLES,
+                         SCAN_FLIP_MIN_COS, SCAN_REMESH_ROUNDS)
 from ..errors import MeshError
 from ..geometry.mesh import Mesh, make_mesh
 from .realism_config import ScanMeshSpec
-
-#: the base mesh has at least this many times the target's vertices before decimation
-BASE_FACTOR = 4
-#: rounds of (flips, relaxation, projection) of the isotropic remesh
-REMESH_ROUNDS = 8
-#: an edge is flipped only where its two triangles are this flat (cosine of the dihedral angle)
-FLIP_MIN_COS = 0.94
-#: vertices closer than this many decimals of a millimetre count as one position
-COINCIDENT_DECIMALS = 6
-#: surface samples per mesh for :func:`surface_distances`
-DISTANCE_SAMPLES = 20000
 
 
 def target_vertices(mesh: Mesh, spec: ScanMeshSpec) -> int:
@@ -89,13 +79,13 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def _base(mesh: Mesh, n_target: int) -> tuple[np.ndarray, np.ndarray]:
-    """The truth mesh split by midpoint subdivision until it has ``BASE_FACTOR * n_target`` vertices
-    (at most 6 rounds); its surface is the truth's."""
+    """The truth mesh split by midpoint subdivision until it has ``SCAN_BASE_FACTOR * n_target``
+    vertices (at most 6 rounds); its surface is the truth's."""
     import trimesh
 
     v, f = mesh.vertices.copy(), mesh.faces.copy()
     for _ in range(6):
-        if len(v) >= BASE_FACTOR * n_target:
+        if len(v) >= SCAN_BASE_FACTOR * n_target:
             break
         v, f = trimesh.remesh.subdivide(v, f)
     return np.asarray(v, np.float64), np.asarray(f, np.int64)
@@ -118,10 +108,11 @@ def _decimate(v: np.ndarray, f: np.ndarray, n_target: int, euler: int, where: st
 
 
 def _weld(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices at one position (to ``COINCIDENT_DECIMALS``), drop the faces that collapse and
-    the vertices no face uses. The decimator leaves collapsed edges as coincident vertex pairs with
+    """Merge vertices at one position (to ``SCAN_COINCIDENT_DECIMALS``), drop the faces that collapse
+    and the vertices no face uses. The decimator leaves collapsed edges as coincident vertex pairs with
     zero-area faces between them; welded, the mesh is the closed manifold it describes."""
-    _, first, inv = np.unique(np.round(v, COINCIDENT_DECIMALS), axis=0, return_index=True, return_inverse=True)
+    _, first, inv = np.unique(np.round(v, SCAN_COINCIDENT_DECIMALS), axis=0, return_index=True,
+                              return_inverse=True)
     g = np.asarray(inv).reshape(-1)[f]
     g = g[(g[:, 0] != g[:, 1]) & (g[:, 1] != g[:, 2]) & (g[:, 0] != g[:, 2])]
     w = v[first]
@@ -131,7 +122,7 @@ def _weld(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w[used], remap[g]
 
 
-def coincident_vertices(v: np.ndarray, decimals: int = COINCIDENT_DECIMALS) -> np.ndarray:
+def coincident_vertices(v: np.ndarray, decimals: int = SCAN_COINCIDENT_DECIMALS) -> np.ndarray:
     """``(n,) bool``: vertices at the same position (to ``decimals`` digits of a mm) as another one;
     a mesh file reader that merges them (``load_mesh``) would make the mesh non-manifold."""
     _, inv, cnt = np.unique(np.round(v, decimals), axis=0, return_inverse=True, return_counts=True)
@@ -154,7 +145,7 @@ def _edge_pairs(f: np.ndarray):
 def flip_edges(v: np.ndarray, f: np.ndarray, passes: int = 3) -> tuple[np.ndarray, int]:
     """Delaunay edge flips on a closed manifold mesh: an edge whose two opposite angles sum to more
     than pi is replaced by the other diagonal of its quad, where the quad is nearly flat
-    (``FLIP_MIN_COS``), both new triangles face the old way, the new edge is not already an edge and
+    (``SCAN_FLIP_MIN_COS``), both new triangles face the old way, the new edge is not already an edge and
     no vertex drops below valence 3. Each pass flips an independent set of edges (no two share a
     face, best angle sum first), vectorised. Returns ``(faces, flips)``; vertices do not move."""
     f = np.asarray(f, np.int64).copy()
@@ -182,7 +173,7 @@ def flip_edges(v: np.ndarray, f: np.ndarray, passes: int = 3) -> tuple[np.ndarra
         valence = np.bincount(np.r_[a, b], minlength=n)
         edge_keys = np.minimum(a, b) * n + np.maximum(a, b)
         new_keys = np.minimum(c, d) * n + np.maximum(c, d)
-        cand = ((pri > 1e-6) & (np.einsum("ij,ij->i", n1, n2) >= FLIP_MIN_COS)
+        cand = ((pri > 1e-6) & (np.einsum("ij,ij->i", n1, n2) >= SCAN_FLIP_MIN_COS)
                 & (np.einsum("ij,ij->i", m1, nsum) > 0) & (np.einsum("ij,ij->i", m2, nsum) > 0)
                 & (ar1 > 1e-3 * scale) & (ar2 > 1e-3 * scale) & (valence[a] > 3) & (valence[b] > 3)
                 & ~np.isin(new_keys, edge_keys))
@@ -299,7 +290,7 @@ def scan_mesh(truth: Mesh, spec: ScanMeshSpec, rng: np.random.Generator) -> tupl
         truth_tm = truth.trimesh
         try:
             v = _project(truth_tm, v)
-            for _ in range(REMESH_ROUNDS):
+            for _ in range(SCAN_REMESH_ROUNDS):
                 f, nflip = flip_edges(v, f)
                 info["flips"] += nflip
                 v = _relax(v, f, truth_tm)
@@ -348,7 +339,8 @@ def _surface_samples(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray
     return np.vstack([pts, mesh.vertices])
 
 
-def surface_distances(scan: Mesh, truth: Mesh, rng: np.random.Generator, n_samples: int = DISTANCE_SAMPLES) -> dict:
+def surface_distances(scan: Mesh, truth: Mesh, rng: np.random.Generator,
+                      n_samples: int = SCAN_DISTANCE_SAMPLES) -> dict:
     """Distances (mm) between two surfaces from ``n_samples`` area-uniform points (plus the vertices)
     of each, to the other's closest point: per direction ``mean``, ``rms``, ``p95``, ``max``; both
     together ``rms_mm`` and ``hausdorff_mm`` (the larger maximum)."""
