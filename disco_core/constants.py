@@ -322,3 +322,15 @@ ENV_RAY_BLOCK = 2_000_000
 TRUTH_ENV_GRID = (16, 32)
 #: the truth's shadow rays start this far (mm) above the surface along its normal
 TRUTH_SHADOW_OFFSET_MM = 2e-3
+
+# --- the realism stage of the virtual rig: the scanned mesh (disco_core.simulate.scan_mesh) -----------
+#: the scan's base (the truth split by midpoint subdivision) has this many times the target's vertices
+SCAN_BASE_FACTOR = 4
+#: rounds of (Delaunay flips, tangential relaxation, projection onto the truth) of the isotropic remesh
+SCAN_REMESH_ROUNDS = 8
+#: an edge is flipped only where its two triangles are this flat (cosine of their dihedral angle)
+SCAN_FLIP_MIN_COS = 0.94
+#: scan vertices equal to this many decimals of a millimetre count as one position
+SCAN_COINCIDENT_DECIMALS = 6
+#: area-uniform samples per surface for the scan-to-truth distances
+SCAN_DISTANCE_SAMPLES = 20000
