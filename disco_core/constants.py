@@ -286,3 +286,16 @@ ENV_RAY_BLOCK = 2_000_000
 TRUTH_ENV_GRID = (16, 32)
 #: the truth's shadow rays start this far (mm) above the surface along its normal
 TRUTH_SHADOW_OFFSET_MM = 2e-3
+
+# ---- the beam light (a collimated Gaussian laser beam, render/lights.py; specs/emission.py) -----------
+#: the beam's Gaussian profile is cut at this many 1/e^2 radii (it holds 1 - e^-18 of the power there;
+#: the profile is renormalised to carry the full power)
+BEAM_TRUNCATION_RADII = 3.0
+#: rays of the beam's cross-section cubature (a Fibonacci disc of BEAM_TRUNCATION_RADII radii, Gaussian
+#: weights): ~0.17 mm apart for a 1 mm beam, finer than the 512^2 atlas's texels on the demo cow
+BEAM_RAYS = 1024
+#: the light map keeps its texel evaluation of a beam (rescaled to the cubature's exact entering power)
+#: while the two totals agree to this fraction; otherwise (texels too coarse for the beam) it splats the
+#: cubature's rays onto their nearest chart texels
+BEAM_TEXEL_TOLERANCE = 0.25
+

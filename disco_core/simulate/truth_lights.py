@@ -149,6 +149,10 @@ def truth_irradiance_and_entering(mesh: Mesh, points, normals, lights, eta: floa
     if n.shape != p.shape:
         raise InputError(f"normals have shape {n.shape}, points {p.shape}", fix="give one normal per point")
     lights = check_lights(mesh, lights)
+    beam = next((l for l in lights if l.type == "beam"), None)
+    if beam is not None:  # a ~1 mm beam is below the truth's surface sampling; refused, not rendered wrong
+        raise InputError(f"light {beam.name!r} is a beam: the ground truth does not render beam lights",
+                         fix="evaluate with point, spot, directional, projector or environment lights")
     E = np.zeros((len(lights), len(p), 3))
     e_in = np.zeros_like(E)
     on = [i for i, light in enumerate(lights) if len(p) and np.any(np.asarray(light.color, float) > 0)]

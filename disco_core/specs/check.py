@@ -55,8 +55,12 @@ def check_lights(mesh: Mesh, lights) -> list[LightSpec]:
         if l.type in ("spot", "projector") and (l.target is None or np.shape(l.target) != (3,)
                                                 or np.linalg.norm(np.asarray(l.target) - l.position) < EPS_LENGTH_MM):
             raise InputError(f"{l.type} light {l.name!r} needs a target different from its position")
-        if l.type == "directional" and (l.direction is None or np.linalg.norm(l.direction) < EPS_LENGTH_MM):
-            raise InputError(f"directional light {l.name!r} needs a non-zero direction")
+        if l.type in ("directional", "beam") and (l.direction is None or np.shape(l.direction) != (3,)
+                                                  or not np.all(np.isfinite(np.asarray(l.direction, float)))
+                                                  or np.linalg.norm(l.direction) < EPS_LENGTH_MM):
+            raise InputError(f"{l.type} light {l.name!r} needs a non-zero direction")
+        if l.type == "beam" and not (np.isfinite(float(l.radius_mm)) and float(l.radius_mm) >= 0.0):
+            raise InputError(f"beam light {l.name!r} has radius_mm = {l.radius_mm}", fix="use a 1/e^2 radius >= 0 mm")
         if not np.all(np.isfinite(np.asarray(l.color, float))) or np.any(np.asarray(l.color, float) < 0):
             raise InputError(f"light {l.name!r} has a negative or non-finite colour {l.color}")
         if l.type == "projector":

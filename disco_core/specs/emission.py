@@ -12,11 +12,18 @@ shadows, belongs to each renderer.
   ``w = d``), it falls to ``radiance * exp(-2 kappa)`` opposite, and for large kappa it is about
   ``1 / sqrt(kappa)`` radians wide; its integral over the sphere is
   ``radiance * 2 pi (1 - exp(-2 kappa)) / kappa`` (``4 pi radiance`` for kappa = 0).
+- :func:`beam_profile`: a collimated Gaussian beam's power per unit cross-section area (mm^-2, per mW),
+  ``G(r) = 2 / (pi w^2) exp(-2 r^2 / w^2) / (1 - exp(-2 T^2))`` for ``r <= T w`` and 0 beyond, ``w`` the
+  1/e^2 radius, ``r`` the distance to the axis and ``T`` = :data:`~disco_core.constants.BEAM_TRUNCATION_RADII`
+  (3: the cut tail holds e^-18 of the power; the factor keeps the integral exactly 1). A surface tilted by
+  theta against the beam receives ``P G(r) cos(theta)``. ``w = 0`` is an infinitely thin ray: its
+  irradiance is a delta, ``G`` is 0 everywhere (renderers integrate it over the cross-section instead).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from ..constants import BEAM_TRUNCATION_RADII
 from ..dtypes import as_float_array
 from ..errors import InputError
 from .lights import LightSpec
@@ -56,4 +63,26 @@ def environment_radiance(light: LightSpec, directions) -> np.ndarray:
     return np.exp(kappa * (np.clip(w @ d, -1.0, 1.0) - 1.0))[:, None] * color
 
 
-__all__ = ["smoothstep", "spot_falloff", "environment_radiance"]
+def beam_axis(light: LightSpec) -> tuple[np.ndarray, np.ndarray]:
+    """``(origin (3,), unit direction (3,))`` of a beam light."""
+    if light.type != "beam":
+        raise InputError(f"light {light.name!r} is a {light.type} light, not a beam",
+                         fix="call beam_axis only for type = 'beam'")
+    d = np.asarray(light.direction, float)
+    return np.asarray(light.position, float), d / np.linalg.norm(d)
+
+
+def beam_profile(light: LightSpec, r2) -> np.ndarray:
+    """``(n,) float64`` mm^-2: the beam's normalised cross-section profile ``G`` at squared distances
+    ``r2 (n,)`` (mm^2) from its axis (module docstring); 0 beyond the cut and for a zero radius."""
+    r2 = np.asarray(r2, float)
+    w = float(light.radius_mm)
+    if w <= 0.0:
+        return np.zeros(r2.shape)
+    t2 = BEAM_TRUNCATION_RADII ** 2
+    norm = 2.0 / (np.pi * w * w) / -np.expm1(-2.0 * t2)
+    x = r2 / (w * w)
+    return np.where(x <= t2, norm * np.exp(-2.0 * np.minimum(x, t2)), 0.0)
+
+
+__all__ = ["smoothstep", "spot_falloff", "environment_radiance", "beam_axis", "beam_profile"]

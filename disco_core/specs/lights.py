@@ -24,6 +24,13 @@ business (the model's :mod:`disco_core.render.lights`, the ground truth's
   object shadows itself (a direction blocked by the object brings no light); nothing else occludes.
   Room for later: an equirectangular ``image`` key (refused today, so a file that names one fails
   loudly rather than rendering a uniform sky).
+- **beam** (a laser pointer, the rig's own light, paper §3.2 and §4.1): a collimated Gaussian beam
+  from ``position`` (mm) along ``direction`` (unit) or towards ``target``, of 1/e^2 radius
+  ``radius_mm`` (>= 0; 0 is an infinitely thin ray) and ``power`` mW per channel. Its irradiance on a
+  surface is the cross-section profile times the incidence cosine, ``E = P G(r) cos(theta)`` with
+  ``G`` the normalised Gaussian of the distance ``r`` to the axis (:func:`~.emission.beam_profile`),
+  and only the first surface the beam meets is lit. Collimated: the footprint does not grow with the
+  distance, and the power entering the surface is ``P Ft_i`` wherever it lands.
 
 Light files (TOML, for ``disco render``): ``[[lights]]`` tables, or a single light's keys at top
 level, with the keys of a scene's ``[[evaluate.lights]]`` (:func:`parse_light_table`); a
@@ -41,10 +48,10 @@ from ..tomlio import read_toml
 from .reader import TableReader, unit_vector
 
 #: light types; ``projector`` is a slide projector (a spot light with a texture, paper Figure 10),
-#: ``environment`` a distant sky
-LIGHT_TYPES = ("point", "spot", "directional", "projector", "environment")
+#: ``environment`` a distant sky, ``beam`` a collimated laser beam (the rig's light)
+LIGHT_TYPES = ("point", "spot", "directional", "projector", "environment", "beam")
 #: light types with a position (rejected inside a closed object)
-POSITIONED_TYPES = ("point", "spot", "projector")
+POSITIONED_TYPES = ("point", "spot", "projector", "beam")
 #: light types at infinity: a direction the object does not block brings their light
 DISTANT_TYPES = ("directional", "environment")
 #: procedural slides of a projector and their parameters (defaults)
@@ -62,7 +69,9 @@ class LightSpec:
     (fraction of the cone that is soft). directional: ``direction`` (unit, pointing *from* the
     light), ``irradiance`` in ``color`` (mW/mm^2 per channel). environment: ``radiance`` in ``color``
     (mW mm^-2 sr^-1 per channel), ``lobe_direction`` (unit, towards the bright sky, or None) and
-    ``lobe_sharpness`` (kappa >= 0; 0 is a uniform sky).
+    ``lobe_sharpness`` (kappa >= 0; 0 is a uniform sky). beam: ``position`` (the beam's origin, mm),
+    ``direction`` (unit, the way the light travels; ``target`` too when the file gave one),
+    ``radius_mm`` (1/e^2 radius), ``power`` in ``color`` (mW per channel).
 
     projector (a slide projector, :mod:`disco_core.specs.projector` documents the slide's
     orientation): ``target`` (a point on the axis), ``up`` (world direction that is up on the slide,
@@ -88,6 +97,7 @@ class LightSpec:
     pattern_params: dict = field(default_factory=dict)
     lobe_direction: np.ndarray | None = None
     lobe_sharpness: float = 0.0
+    radius_mm: float = 0.0
     #: slide images loaded from ``texture`` (filled by :mod:`disco_core.specs.projector`, not compared)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -102,6 +112,8 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
                          direction=unit_vector(r.vec("direction"), r.where, r.prefix + "direction"))
     if typ == "environment":
         return _environment(r, name)
+    if typ == "beam":
+        return _beam(r, name)
     pos = r.vec("position")
     color = r.vec("intensity", default=[1.0, 1.0, 1.0])
     if np.any(color < 0):
@@ -113,6 +125,28 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
         raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the spot at a point away from it")
     return LightSpec(name, typ, color, position=pos, target=tgt,
                      cone_deg=r.num("cone_deg", 30.0, lo=0.1, hi=89.9), blend=r.num("blend", 0.1, lo=0, hi=1))
+
+
+def _beam(r: TableReader, name: str) -> LightSpec:
+    """A ``type = "beam"`` table: ``position``, one of ``direction`` / ``target``, ``radius_mm`` (default
+    1 mm, the paper's ~2 mm beam), ``power`` (mW per channel, default 1)."""
+    pos = r.vec("position")
+    if ("direction" in r.d) == ("target" in r.d):
+        raise SchemaError(f"beam light {name!r} needs exactly one of 'direction' and 'target'", r.where,
+                          "give direction = [x, y, z] (the way the light travels) or target = [x, y, z]")
+    tgt = None
+    if "target" in r.d:
+        tgt = r.vec("target")
+        if np.linalg.norm(tgt - pos) < 1e-9:
+            raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the beam at a point away from it")
+        d = (tgt - pos) / np.linalg.norm(tgt - pos)
+    else:
+        d = unit_vector(r.vec("direction"), r.where, r.prefix + "direction")
+    power = r.vec("power", default=[1.0, 1.0, 1.0])
+    if np.any(power < 0):
+        raise SchemaError(f"{r.prefix}power {power.tolist()} is negative", r.where, "use powers >= 0 (mW)")
+    return LightSpec(name, "beam", power, position=pos, target=tgt, direction=d,
+                     radius_mm=r.num("radius_mm", 1.0, lo=0.0, hi=1.0e3))
 
 
 def _environment(r: TableReader, name: str) -> LightSpec:
