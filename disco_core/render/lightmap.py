@@ -16,6 +16,13 @@ map" (§3.1); rendering "first render[s] an illumination map of the object" (§8
   per atlas and cached; it conserves flux (``sum_k Phi_k = sum_t Phi_t``) and, for smooth light,
   ``Phi_k -> E_k Ft_i A_k`` of the vertex relight (:func:`~disco_core.render.relight.incident_flux`).
 
+A **beam** light (:mod:`.lights`: a collimated laser beam, ~1 mm, a few texels across) is evaluated at
+the texels like every light, then its texel flux is rescaled to the exact entering power of its
+cross-section cubature (:func:`~disco_core.render.lights.beam_cubature`), so the light map and its hat
+projection carry ``P F_t``; where the two totals differ by more than
+:data:`~disco_core.constants.BEAM_TEXEL_TOLERANCE` (texels too coarse for the beam, or a zero radius)
+the cubature's rays are splatted onto their nearest chart texels instead (:func:`beam_texel_flux`).
+
 Departure: the paper renders the light map on graphics hardware with shadow maps; here every chart
 texel casts one shadow ray (Embree), which is exact per texel but costs most of a frame at 512^2
 (~170k texels on the cow; see ``disco bench relight``).
@@ -28,10 +35,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..constants import BEAM_TEXEL_TOLERANCE
 from ..dtypes import IMAGE_DTYPE, finite_or_zero
 from ..errors import InputError
-from ..specs.lights import light_names
-from .lights import irradiance_and_entering
+from ..specs.lights import as_light_list, light_names
+from .lights import beam_cubature, irradiance_and_entering
 
 _CACHES: dict[int, tuple] = {}
 
@@ -130,6 +138,46 @@ def fill_index(atlas) -> tuple[np.ndarray, np.ndarray]:
     return c["fill"]
 
 
+def texel_tree(atlas):
+    """A KD-tree of the chart texels' surface points (rows of :func:`chart_texels`), cached."""
+    c = object_cache(atlas)
+    if "texel_tree" not in c:
+        from scipy.spatial import cKDTree
+
+        c["texel_tree"] = cKDTree(texel_geometry(atlas)[0])
+    return c["texel_tree"]
+
+
+def beam_texel_flux(mesh, atlas, beams, flux: np.ndarray, eta: float, fresnel: bool = True) -> tuple[np.ndarray, dict]:
+    """The chart-texel flux of beam lights carrying their exact entering power (module docstring).
+
+    ``beams``: beam LightSpecs; ``flux (len(beams), n_chart, 3)``: their texel evaluation
+    ``E_t Ft_i area_t`` (rescaled in place and returned as float32). Returns ``(flux, stats)`` with
+    ``stats["rescale"]`` the factors applied and ``stats["splatted"]`` the beams splatted instead.
+    """
+    beams = list(beams)
+    li, face, bary, point, wt = beam_cubature(mesh, beams, eta, fresnel)
+    color = np.array([np.asarray(l.color, float) for l in beams]).reshape(len(beams), 3)
+    geo = np.bincount(li, wt, len(beams))  # entering power per unit colour, exact
+    want = geo[:, None] * color  # (nb, 3) mW
+    have = np.asarray(flux, np.float64).sum(axis=1)  # (nb, 3)
+    num, den = want.sum(axis=1), have.sum(axis=1)
+    ratio = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.inf)
+    ok = np.abs(ratio - 1.0) <= BEAM_TEXEL_TOLERANCE
+    out = np.asarray(flux, np.float32)
+    out[ok] *= np.where(ok, ratio, 1.0)[ok, None, None].astype(np.float32)
+    bad = np.flatnonzero(~ok & (num > 0))
+    if bad.size:  # texels too coarse for the beam: its rays go to their nearest chart texels
+        sel = np.isin(li, bad)
+        _, t = texel_tree(atlas).query(point[sel])
+        n_chart = out.shape[1]
+        pos = np.searchsorted(bad, li[sel])
+        acc = np.bincount(pos * n_chart + t, wt[sel], bad.size * n_chart).reshape(bad.size, n_chart)
+        out[bad] = (acc[:, :, None] * color[bad][:, None, :]).astype(np.float32)
+    out[num <= 0] = 0.0  # the beam misses the object (or is off)
+    return out, {"rescale": [float(r) if np.isfinite(r) else None for r in ratio], "splatted": bad.tolist()}
+
+
 @dataclass(frozen=True, eq=False)
 class LightMap:
     """Irradiance on the atlas for ``n_lights`` lights (see the module docstring).
@@ -163,6 +211,10 @@ def light_map(model, lights, fresnel: bool = True) -> LightMap:
     E, e_in = irradiance_and_entering(mesh, P, Nrm, lights, model.eta, fresnel)  # (nL, n_chart, 3) each
     nL = E.shape[0]
     flux = finite_or_zero((e_in * area[None, :, None]).astype(np.float32))
+    lights = as_light_list(lights)
+    beams = [i for i, l in enumerate(lights) if l.type == "beam"]
+    if beams:  # narrow beams: the exact entering power (module docstring)
+        flux[beams] = beam_texel_flux(mesh, atlas, [lights[i] for i in beams], flux[beams], model.eta, fresnel)[0]
     H = hat_matrix(mesh, atlas)
     X = np.ascontiguousarray(flux.transpose(1, 0, 2).reshape(len(ids), nL * 3))
     vflux = np.asarray(H @ X, np.float64).reshape(mesh.n_vertices, nL, 3).transpose(1, 0, 2)
@@ -208,4 +260,4 @@ def light_map_figure(path, lm: LightMap, atlas, light: int = 0, title: str | Non
 
 
 __all__ = ["LightMap", "light_map", "light_map_figure", "chart_texels", "chart_position", "texel_geometry",
-           "hat_matrix", "check_atlas", "object_cache", "fill_index"]
+           "hat_matrix", "texel_tree", "beam_texel_flux", "check_atlas", "object_cache", "fill_index"]

@@ -18,6 +18,17 @@ integrates it for the model (the ground truth has its own integration,
   points x directions, one Embree call per block of :data:`~disco_core.constants.ENV_RAY_BLOCK`
   pairs. An environment has no single incidence cosine: use :func:`entering_light` (not
   ``E * F_t(cos)``) wherever the Fresnel factor matters.
+- **beam** (a collimated Gaussian laser beam, :func:`~disco_core.specs.emission.beam_profile`): at a
+  point, ``E = P G(r) cos`` with ``r`` its distance to the axis; the point is lit when it lies ahead of
+  the origin, faces the beam and nothing lies between it and the origin's plane along the axis (only
+  the first surface the beam meets). The beam is narrower (~1 mm) than a vertex fan (2-3 mm), so point
+  values at the vertices say nothing about its flux: :func:`beam_cubature` integrates it over its
+  cross-section instead — :data:`~disco_core.constants.BEAM_RAYS` parallel rays on a Fibonacci disc of
+  :data:`~disco_core.constants.BEAM_TRUNCATION_RADII` radii with Gaussian weights summing to 1, one
+  Embree call for all beams — and :func:`beam_vertex_flux` is the exact hat projection of its entering
+  flux, ``Phi_k = P sum_s w_s b_k(s) F_t(cos_s)`` (``b(s)`` the ray's barycentrics in the face it hits):
+  the total is ``P F_t`` wherever the whole beam lands. The light map
+  (:func:`~disco_core.render.lightmap.light_map`) uses the cubature's totals too.
 
 Shadows are cast by the object itself (:mod:`disco_core.geometry.raycast`); there are no other
 occluders. Lights are validated first (:func:`disco_core.specs.check.check_lights`: a point, spot
@@ -29,14 +40,14 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..constants import ENV_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM, RAY_OFFSET_MM
+from ..constants import BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM, RAY_OFFSET_MM
 from ..dtypes import as_float_array
 from ..errors import InputError
-from ..geometry.mesh import Mesh
-from ..geometry.raycast import any_hit, unoccluded_along, unoccluded_towards
+from ..geometry.mesh import Mesh, interpolated_normals
+from ..geometry.raycast import any_hit, first_hits, unoccluded_along, unoccluded_towards
 from ..optics.fresnel import fresnel_transmittance
 from ..specs.check import check_lights
-from ..specs.emission import environment_radiance, spot_falloff
+from ..specs.emission import beam_axis, beam_profile, environment_radiance, spot_falloff
 from ..specs.lights import LightSpec
 from ..specs.projector import projector_transmission
 
@@ -60,6 +71,122 @@ def fibonacci_directions(n: int) -> np.ndarray:
     d = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
     d.setflags(write=False)
     return d
+
+
+#: points per block of the beams' candidate search (points x beams matrices)
+_BEAM_BLOCK = 1 << 16
+
+
+def _beams(mesh: Mesh, p: np.ndarray, n: np.ndarray, beams: list[LightSpec]) -> tuple[np.ndarray, np.ndarray]:
+    """``(E (m, n, 3), cos (m, n))`` of ``m`` beam lights at points ``p`` with normals ``n`` (module
+    docstring). Sparse: each beam lights the few points within its cut radius of its axis, found for all
+    beams at once (blocks of points x beams), then evaluated and shadow-tested there, one ray cast."""
+    m = len(beams)
+    E = np.zeros((m, len(p), 3))
+    cos = np.zeros((m, len(p)))
+    axes = [beam_axis(l) for l in beams]
+    O = np.array([a[0] for a in axes]).reshape(m, 3)
+    D = np.array([a[1] for a in axes]).reshape(m, 3)
+    reach2 = (BEAM_TRUNCATION_RADII * np.array([float(l.radius_mm) for l in beams])) ** 2
+    od, oo = np.einsum("ij,ij->i", O, D), np.einsum("ij,ij->i", O, O)
+    DO = np.ascontiguousarray(np.vstack([D, O]).T)  # (3, 2m)
+    pts, bms = [], []
+    for a0 in range(0, len(p), _BEAM_BLOCK):  # candidates: ahead of the origin, within the cut radius
+        pb = p[a0:a0 + _BEAM_BLOCK]
+        pd_po = pb @ DO  # one product: (b, 2m), p . d and p . o of every beam
+        along = pd_po[:, :m] - od[None, :]
+        r2 = np.einsum("ij,ij->i", pb, pb)[:, None] - 2.0 * pd_po[:, m:] + oo[None, :] - along * along
+        i, j = np.nonzero((along > 0) & (r2 <= reach2[None, :] * (1.0 + 1e-9) + 1e-12) & (reach2[None, :] > 0))
+        pts.append(i + a0)
+        bms.append(j)
+    i, j = np.concatenate(pts), np.concatenate(bms)
+    if i.size == 0:
+        return E, cos
+    rel = p[i] - O[j]
+    along = np.einsum("ij,ij->i", rel, D[j])
+    r2 = np.maximum(np.einsum("ij,ij->i", rel, rel) - along * along, 0.0)
+    prof = np.zeros(i.size)
+    for b in np.unique(j):  # the profile per beam (its radius), vectorised over its candidates
+        sel = j == b
+        prof[sel] = beam_profile(beams[b], r2[sel])
+    c = np.clip(-np.einsum("ij,ij->i", n[i], D[j]), 0.0, 1.0)
+    lit = (c > 0) & (prof > 0)
+    if lit.any():  # shadowed unless nothing lies between the point and the origin's plane along the axis
+        k = np.flatnonzero(lit)
+        lit[k] = unoccluded_towards(mesh, p[i[k]], n[i[k]], p[i[k]] - along[k, None] * D[j[k]])
+    c = np.where(lit, c, 0.0)
+    color = np.array([np.asarray(l.color, float) for l in beams]).reshape(m, 3)
+    E[j, i] = (prof * c)[:, None] * color[j]
+    cos[j, i] = c
+    return E, cos
+
+
+@lru_cache(maxsize=4)
+def beam_disc(n_rays: int = BEAM_RAYS) -> tuple[np.ndarray, np.ndarray]:
+    """The cross-section cubature of a unit beam (1/e^2 radius 1), read-only: ``(offsets (n, 2),
+    weights (n,))`` — a Fibonacci disc of radius :data:`~disco_core.constants.BEAM_TRUNCATION_RADII`
+    (``r_i = T sqrt((i + 1/2) / n)``, azimuth ``i`` golden angles: equal areas) with weights
+    ``exp(-2 r_i^2)`` normalised to sum 1; scale the offsets by the beam's radius."""
+    i = np.arange(int(n_rays), dtype=np.float64)
+    r = BEAM_TRUNCATION_RADII * np.sqrt((i + 0.5) / n_rays)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    off = np.column_stack([r * np.cos(phi), r * np.sin(phi)])
+    w = np.exp(-2.0 * r * r)
+    w /= w.sum()
+    off.setflags(write=False)
+    w.setflags(write=False)
+    return off, w
+
+
+def beam_cubature(mesh: Mesh, lights, eta: float, fresnel: bool = True, n_rays: int = BEAM_RAYS):
+    """The entering light of beam lights, integrated over their cross-sections (module docstring).
+
+    ``lights``: beam LightSpecs. Returns ``(light (m,) int64, face (m,) int64, bary (m, 3), point (m, 3),
+    weight (m,) float64)`` over the ``m`` rays that hit the mesh: ray ``s`` of light ``i`` brings
+    ``color_i * weight_s`` mW into the surface (``weight = w_s F_t(cos_s)``, the cosine against the
+    interpolated normal; 0 where that normal faces away). A zero radius is one ray of weight
+    ``F_t``; all rays of a beam start in the plane through its origin normal to its axis, so only the
+    first surface the beam meets is lit. One ray cast for all beams.
+    """
+    lights = list(lights)
+    off, w = beam_disc(int(n_rays))
+    O, D, W, L = [], [], [], []
+    for i, l in enumerate(lights):  # few beams; vectorised over their rays
+        o, d = beam_axis(l)
+        rad = float(l.radius_mm)
+        if rad > 0.0:
+            helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            u = np.cross(d, helper)
+            u /= np.linalg.norm(u)
+            v = np.cross(d, u)
+            O.append(o[None, :] + rad * (off[:, :1] * u[None, :] + off[:, 1:] * v[None, :]))
+            W.append(w)
+        else:  # an infinitely thin ray
+            O.append(o[None, :])
+            W.append(np.ones(1))
+        D.append(np.broadcast_to(d, (len(W[-1]), 3)))
+        L.append(np.full(len(W[-1]), i))
+    if not lights:
+        z = np.zeros(0, np.int64)
+        return z, z, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    O, D, W, L = np.concatenate(O), np.concatenate(D), np.concatenate(W), np.concatenate(L)
+    hit, face, point, bary = first_hits(mesh, O, D)
+    face, bary, point, W, L, D = face[hit], bary[hit], point[hit], W[hit], L[hit], D[hit]
+    nrm = interpolated_normals(mesh, face, bary)
+    cos = np.clip(-np.einsum("ij,ij->i", nrm, D), 0.0, 1.0)
+    return L.astype(np.int64), face, bary, point, W * transmittance(cos, eta, fresnel)
+
+
+def beam_vertex_flux(mesh: Mesh, lights, eta: float, fresnel: bool = True, n_rays: int = BEAM_RAYS) -> np.ndarray:
+    """``(n_lights, N, 3) float64`` mW: the exact hat projection of beam lights' entering flux onto the
+    vertices, ``Phi_k = color * sum_s w_s F_t(cos_s) b_k(s)`` over the cubature's rays (:func:`beam_cubature`)."""
+    lights = list(lights)
+    li, face, bary, _, wt = beam_cubature(mesh, lights, eta, fresnel, n_rays)
+    N = mesh.n_vertices
+    acc = np.bincount((li[:, None] * N + mesh.faces[face]).ravel(), (wt[:, None] * bary).ravel(),
+                      len(lights) * N).reshape(len(lights), N)
+    color = np.array([np.asarray(l.color, float) for l in lights]).reshape(len(lights), 3)
+    return acc[:, :, None] * color[:, None, :]
 
 
 def _single(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -130,11 +257,16 @@ def _integrate(mesh: Mesh, points, normals, lights, eta: float | None, fresnel: 
     cos = np.zeros((len(lights), len(p)))
     on = [i for i, l in enumerate(lights) if np.any(np.asarray(l.color, float) > 0) and len(p)]
     env = [i for i in on if lights[i].type == "environment"]
+    beams = [i for i in on if lights[i].type == "beam"]
+    if beams:  # all beams at once, sparse
+        E[beams], cos[beams] = _beams(mesh, p, n, [lights[i] for i in beams])
     for i in on:  # loop over lights (few), vectorised over points
         if lights[i].type != "environment":
-            E[i], cos[i] = _single(mesh, p, n, lights[i])
+            if lights[i].type != "beam":
+                E[i], cos[i] = _single(mesh, p, n, lights[i])
             if Ein is not None:
-                Ein[i] = E[i] * transmittance(cos[i], eta, fresnel)[:, None]
+                nz = np.flatnonzero(cos[i] > 0)  # E is 0 elsewhere
+                Ein[i, nz] = E[i, nz] * transmittance(cos[i, nz], eta, fresnel)[:, None]
     if env:  # all environments at once: one set of shadow rays
         E[env], e_in, cos[env] = _environments(mesh, p, n, [lights[i] for i in env], eta, fresnel, n_dirs)
         if Ein is not None:
@@ -178,5 +310,5 @@ def irradiance(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DI
     return irradiance_and_cosine(mesh, points, normals, lights, env_directions)[0]
 
 
-__all__ = ["transmittance", "fibonacci_directions", "irradiance_and_cosine", "irradiance_and_entering",
+__all__ = ["transmittance", "fibonacci_directions", "beam_disc", "beam_cubature", "beam_vertex_flux", "irradiance_and_cosine", "irradiance_and_entering",
            "entering_light", "irradiance"]

@@ -37,8 +37,8 @@ import numpy as np
 from ..dtypes import MODEL_DTYPE, finite_or_zero
 from ..errors import InputError
 from ..model.bundle import Model
-from ..specs.lights import light_names
-from .lights import entering_light, transmittance
+from ..specs.lights import as_light_list, light_names
+from .lights import beam_vertex_flux, entering_light, transmittance
 
 #: rows of F read at a time (a float32 block of 256 x N x 3 is 9 MB for N = 3000)
 ROW_BLOCK = 256
@@ -55,10 +55,17 @@ GLOBAL_FLUX = ("lightmap", "point")
 
 
 def incident_flux(model: Model, lights, fresnel: bool = True) -> np.ndarray:
-    """``(n_lights, N, 3) float64`` Phi_k = E_k Ft_i(k) A_k in mW through each vertex's hat function."""
+    """``(n_lights, N, 3) float64`` Phi_k = E_k Ft_i(k) A_k in mW through each vertex's hat function; for a
+    beam light (narrower than a vertex fan) the exact hat projection of its entering flux instead
+    (:func:`~disco_core.render.lights.beam_vertex_flux`)."""
     mesh = model.mesh
-    e_in = entering_light(mesh, mesh.vertices, mesh.vertex_normals, lights, model.eta, fresnel)
-    return e_in * mesh.vertex_areas[None, :, None]
+    lights = as_light_list(lights)
+    phi = entering_light(mesh, mesh.vertices, mesh.vertex_normals, lights, model.eta, fresnel)
+    phi *= mesh.vertex_areas[None, :, None]
+    beams = [i for i, l in enumerate(lights) if l.type == "beam"]
+    if beams:
+        phi[beams] = beam_vertex_flux(mesh, [lights[i] for i in beams], model.eta, fresnel)
+    return phi
 
 
 def column_sums(model: Model, cols=None, observed_only: bool = False) -> np.ndarray:
