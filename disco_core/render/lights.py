@@ -310,5 +310,6 @@ def irradiance(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DI
     return irradiance_and_cosine(mesh, points, normals, lights, env_directions)[0]
 
 
-__all__ = ["transmittance", "fibonacci_directions", "beam_disc", "beam_cubature", "beam_vertex_flux", "irradiance_and_cosine", "irradiance_and_entering",
+__all__ = ["transmittance", "fibonacci_directions", "beam_disc", "beam_cubature", "beam_vertex_flux",
+           "irradiance_and_cosine", "irradiance_and_entering",
            "entering_light", "irradiance"]

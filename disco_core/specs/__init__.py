@@ -22,5 +22,6 @@ from .projector import load_slide, projector_frame, projector_transmission, slid
 
 __all__ = ["CameraSpec", "parse_camera_table", "LightSpec", "LIGHT_TYPES", "POSITIONED_TYPES", "DISTANT_TYPES",
            "SLIDE_PATTERNS", "parse_light_table", "load_lights", "light_names", "as_light_list", "check_lights",
-           "inside_mesh", "environment_radiance", "beam_axis", "beam_profile", "smoothstep", "spot_falloff", "projector_frame", "load_slide",
+           "inside_mesh", "environment_radiance", "beam_axis", "beam_profile",
+           "smoothstep", "spot_falloff", "projector_frame", "load_slide",
            "slide_aspect", "slide_uv", "slide_value", "projector_transmission"]
