@@ -299,3 +299,22 @@ BEAM_RAYS = 1024
 #: cubature's rays onto their nearest chart texels
 BEAM_TEXEL_TOLERANCE = 0.25
 
+# ---- closure of the training data (process/closure.py) -------------------------------------------
+#: accepted laser frames a finished model re-renders by default (ProcessOptions.closure_frames)
+CLOSURE_FRAMES = 150
+#: distance bands (mm, 3D from the spot's hit point) the closure ratio is also reported in
+CLOSURE_BANDS_MM = (2.0, 6.0, 15.0)
+#: a pixel takes part when the model predicts at least this many noise sigmas ...
+CLOSURE_MODEL_SIGMA = 3.0
+#: ... or the frame measures at least this many (a model too dark somewhere still shows there)
+CLOSURE_MEASURED_SIGMA = 5.0
+#: beams relit at once (the light map and local term hold n_lights x atlas^2 x 3 floats)
+CLOSURE_BATCH = 16
+#: at most this many pairs of neighbouring accepted frames per colour from which the photon (shot-noise)
+#: gain is estimated when the capture does not state it ...
+CLOSURE_SHOT_PAIRS = 48
+#: ... read until a colour has this many usable pixels (their residuals)
+CLOSURE_SHOT_PIXELS = 3000
+#: ... from their pixels at least this far (mm) from both spots, where the log ratio of the two frames is
+#: smooth on the pixel scale (its curvature there is < 10 % of the noise on the demo rig)
+CLOSURE_SHOT_FAR_MM = 8.0
