@@ -22,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+from .constants import CLOSURE_FRAMES
 from .errors import DiscoError
 
 
@@ -77,8 +78,11 @@ def _cmd_process(a) -> int:
     opts.local.kernel_pooling = a.kernel_pooling
     opts.local.correction_strength = a.correction_strength
     opts.detail = not a.no_detail
+    opts.closure_frames = a.closure_frames
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
+    if "closure" in stats:
+        print(stats["closure"]["summary"])
     return 0
 
 
@@ -107,6 +111,8 @@ def _cmd_demo(a) -> int:
     for k in sorted(keys):
         print(f"{k:40s} {report[k]:.4g}")
     print(f"{'stages.total':40s} {report['stages']['total']:.1f} s")
+    if "closure.summary" in report:
+        print(report["closure.summary"])
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
 
@@ -181,6 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--correction-strength", type=float, default=0.5,
                    help="correction texture C = (measured C)^strength; 1 = the paper's C (§7.1), default 0.5")
     s.add_argument("--no-detail", action="store_true", help="no detail texture T_rho (§6.3)")
+    s.add_argument("--closure-frames", type=int, default=CLOSURE_FRAMES,
+                   help=f"accepted frames the finished model re-renders and compares with (closure; default "
+                        f"{CLOSURE_FRAMES}); 0: off")
     s.set_defaults(func=_cmd_process)
 
     s = sub.add_parser("render", help="relight a model bundle from a camera")

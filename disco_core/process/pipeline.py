@@ -6,8 +6,9 @@ Stages (each a plain function of its own module; this file only strings them tog
 (:mod:`.mass`) -> the texture atlas (§7, :func:`disco_core.geometry.atlas.build_atlas`) -> the second
 streaming pass over the accepted laser frames: local kernels and the correction C (§7.1, §7.2,
 :mod:`.local_term`) and the detail texture T_rho (§6.3, :mod:`.detail`) -> the bundle (schema 2,
-:mod:`disco_core.model.bundle`). ``local.kernel_size = 0`` and ``detail = False`` give the global-only
-bundle of the backbone (no atlas).
+:mod:`disco_core.model.bundle`) -> closure: the finished bundle re-renders a sample of its own accepted
+frames (:mod:`.closure`; ``statistics.closure`` in ``model.json``, ``closure_frames = 0`` turns it off).
+``local.kernel_size = 0`` and ``detail = False`` give the global-only bundle of the backbone (no atlas).
 
 Checkpointing: the resampled matrix (and the table of accepted spots) is written to ``<bundle>.work/``
 when resampling ends, the atlas and the second pass's textures when that pass ends; a rerun with
@@ -27,6 +28,7 @@ import numpy as np
 
 from .. import __version__
 from ..capture.dataset import CaptureDataset
+from ..constants import CLOSURE_FRAMES
 from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json
 from ..model.bundle import Model, write_bundle
 from .holefill import FillOptions, fill_holes
@@ -54,6 +56,8 @@ class ProcessOptions:
     local: LocalOptions = field(default_factory=LocalOptions)
     #: the detail texture T_rho (§6.3)
     detail: bool = True
+    #: accepted frames the finished model re-renders to check itself (:mod:`.closure`); 0 turns it off
+    closure_frames: int = CLOSURE_FRAMES
 
     @property
     def needs_atlas(self) -> bool:
@@ -238,6 +242,13 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
         t = time.perf_counter()
         _local_figures(out / "diagnostics", atlas, lres, options.local)
         stages["figures"] = time.perf_counter() - t
+    if int(options.closure_frames) > 0 and res.spots is not None and len(res.spots["view"]):
+        from .closure import ClosureOptions, run_closure
+
+        t = time.perf_counter()
+        stats["closure"] = run_closure(out, ds, res.spots, ClosureOptions(frames=int(options.closure_frames)),
+                                       progress=(lambda i, n: progress("closure", i, n)) if progress else None)
+        stages["closure"] = time.perf_counter() - t
     stages["total"] = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
     return {"stages": stages, **stats}

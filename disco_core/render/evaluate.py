@@ -21,6 +21,10 @@ homogeneous dipole material fitted to the model's F (:mod:`disco_core.render.dip
 exactly by the truth renderer: ``relight.<light>.dipole.*``, parameters under ``dipole.*``), with
 ``global_<light>.exr``, ``dipole_<light>.exr`` and ``baselines_<light>.png`` (truth | full | global
 only | dipole, and their error maps). Pixels count when every render hits the object.
+
+The bundle's own **closure** (``statistics.closure``: its accepted frames re-rendered by processing,
+:mod:`disco_core.process.closure`) is copied into the metrics as ``closure.*`` keys and its figure into
+``out_dir/closure.png`` (:func:`closure_metrics`).
 """
 from __future__ import annotations
 
@@ -105,6 +109,25 @@ def score_F(model: Model, material_field, columns: int = 256, seed: int = 0) -> 
         out[f"F.log_rmse_{k}"] = _log_rmse(d, s)
     out.update({"F.n_observed": int(obs.sum()), "F.n_filled": int((~obs).sum()),
                 "F.n_filled_near": int((~obs & near).sum())})
+    return out
+
+
+def closure_metrics(model: Model, out_dir: Path | None = None, bundle: Path | None = None) -> dict:
+    """The bundle's own closure (``statistics.closure``, :mod:`disco_core.process.closure`: its accepted
+    laser frames re-rendered, no truth needed) as flat ``closure.*`` keys; with ``out_dir``, its figure
+    ``diagnostics/closure.png`` is copied there as ``closure.png``. Empty for a bundle without closure."""
+    st = (model.meta.get("statistics") or {}).get("closure")
+    if not isinstance(st, dict):
+        return {}
+    from ..process.closure import flat_metrics
+
+    out = flat_metrics(st)
+    fig = None if bundle is None else bundle / "diagnostics" / "closure.png"
+    if out_dir is not None and fig is not None and fig.is_file():
+        from ..fsutil import atomic_write_bytes
+
+        atomic_write_bytes(out_dir / "closure.png", fig.read_bytes())
+        out["closure.figure"] = "closure.png"
     return out
 
 
@@ -254,7 +277,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     ``baselines`` (default True) adds, per light, ``relight.<light>.global_only.*`` and
     ``relight.<light>.dipole.*`` (``rel_rmse``, ``psnr_db``, ``mean_ratio``) and their ratios to the
     full model's rel. RMSE (``..._over_full``), the fit's ``dipole.*`` keys and ``seconds_baselines``
-    (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit).
+    (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit). A bundle that
+    checked itself in processing adds its ``closure.*`` keys (:func:`closure_metrics`).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -326,6 +350,7 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         metrics["seconds_baselines"] = float(sum(t_base.values()))
     metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
     step("F", 1, 1)
+    metrics.update(closure_metrics(model, out_dir if figures else None, Path(model_path)))
     if figures:
         f4 = _figure4(model, out_dir, str(Path(model_path) / "diagnostics"))
         metrics["figure4"] = f4.name if f4 is not None else None
@@ -335,5 +360,5 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     return metrics
 
 
-__all__ = ["evaluate", "image_metrics", "score_F", "model_images", "baseline_images", "baseline_metrics",
+__all__ = ["evaluate", "image_metrics", "score_F", "closure_metrics", "model_images", "baseline_images", "baseline_metrics",
            "figure_baselines", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "USE_RELIGHT_FULL"]

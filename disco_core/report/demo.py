@@ -93,12 +93,36 @@ def _markdown(report: dict, scene, eval_dir: Path) -> str:
         fmt = lambda name: "(" + ", ".join(f"{report[f'dipole.{name}.{c}']:.4g}" for c in "rgb") + ")"
         lines += ["", f"Fitted homogeneous dipole (R, G, B): sigma_a = {fmt('sigma_a')} /mm, "
                       f"sigma_s' = {fmt('sigma_s_prime')} /mm, diffusion length {fmt('diffusion_length_mm')} mm."]
+    lines += _closure_markdown(report)
     for title, folder in (("Capture", eval_dir.parent / "capture_figures"), ("Evaluation", eval_dir)):
         figs = sorted(folder.glob("*.png"))
         if figs:
             lines += ["", f"## {title} figures", ""]
             lines += [f"![{f.stem}]({folder.name}/{f.name})" for f in figs]
     return "\n".join(lines) + "\n"
+
+
+def _closure_markdown(report: dict) -> list[str]:
+    """The model's closure (its own accepted frames re-rendered, no truth; ``closure.*`` keys): a table of
+    the ratio model / measured per colour, overall and per distance band, with the frame noise."""
+    if "closure.summary" not in report:
+        return []
+    bands = [k[len("closure.bands."):-len(".r.median")] for k in report
+             if k.startswith("closure.bands.") and k.endswith(".r.median")]
+    fmt = lambda k: "—" if report.get(k) is None else f"{report[k]:.3f}"
+    lines = ["", "## Closure: the model re-renders its own laser frames", "", report["closure.summary"], "",
+             "| colour | model / measured (median) | IQR | 5-95 % | global term alone | "
+             + " | ".join(f"{b} mm" for b in bands) + " | frame noise (1 sigma) |",
+             "|---|---|---|---|---|" + "---|" * len(bands) + "---|"]
+    for c in "rgb":
+        p = f"closure.ratio.{c}"
+        rng = f"{fmt(p + '.p05')}–{fmt(p + '.p95')}"
+        cells = [fmt(f"closure.bands.{b}.{c}.median") for b in bands]
+        noise = report.get(f"closure.noise.sigma.{c}")
+        glob = fmt(f"closure.ratio_global.{c}.median")
+        lines.append(f"| {c} | {fmt(p + '.median')} | {fmt(p + '.iqr')} | {rng} | {glob} | " + " | ".join(cells)
+                     + f" | {'—' if noise is None else f'{noise:.2g}'} |")
+    return lines
 
 
 def _terms_figures(bundle: Path, scene, eval_dir: Path) -> list[Path]:
