@@ -195,16 +195,16 @@ def sample_frames(spots: dict, n_frames: int, seed: int = 0) -> np.ndarray:
         full = g[count[g] == 3]
         cand = full if full.size >= quota[k] else g
         cand = cand[np.argsort(uk[cand], kind="stable")]  # the view's laser order (the raster)
-        edges = np.linspace(0, cand.size, quota[k] + 1)
-        lo, hi = np.floor(edges[:-1]).astype(np.int64), np.maximum(np.floor(edges[1:]).astype(np.int64),
-                                                                      np.floor(edges[:-1]).astype(np.int64) + 1)
+        edges = np.floor(np.linspace(0, cand.size, quota[k] + 1)).astype(np.int64)  # strata of the raster
+        lo, hi = edges[:-1], np.maximum(edges[1:], edges[:-1] + 1)
         picked.append(cand[np.minimum(lo + (rng.random(quota[k]) * (hi - lo)).astype(np.int64), cand.size - 1)])
     groups = np.unique(np.concatenate(picked)) if picked else np.zeros(0, np.int64)
     rows = np.flatnonzero(np.isin(inv, groups))
     if rows.size > n_frames:  # the last spots' extra colours (n_frames not a multiple of 3)
         keep = np.ones(rows.size, bool)
         over = rows.size - n_frames
-        drop = rng.choice(np.flatnonzero(count[inv[rows]] > 1), size=over, replace=False)
+        can = np.flatnonzero(count[inv[rows]] > 1)
+        drop = rng.choice(can, size=min(over, can.size), replace=False)
         keep[drop] = False
         rows = rows[keep]
     return np.sort(rows).astype(np.int64)
@@ -404,7 +404,7 @@ def closure(model, dataset, spots: dict, options: ClosureOptions | None = None, 
     """
     options = options or ClosureOptions()
     options.check()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model = model if isinstance(model, Model) else load_bundle(model)
     ds = dataset if isinstance(dataset, CaptureDataset) else CaptureDataset(dataset)
     man, mesh = ds.manifest, model.mesh
@@ -416,7 +416,6 @@ def closure(model, dataset, spots: dict, options: ClosureOptions | None = None, 
                          str(ds.root), "close a model with the capture it was processed from")
     bands = np.asarray(options.bands_mm, float)
     names = band_names(bands)
-    nb = len(names)
     cols = frame_columns(bands)
     rows = sample_frames(spots, options.frames, options.seed)
     _, beam_r = effective_optics(man)
@@ -515,7 +514,7 @@ def closure(model, dataset, spots: dict, options: ClosureOptions | None = None, 
             done += sel.size
             if progress is not None:
                 progress(done, total)
-    seconds = {**sec, "total": time.perf_counter() - t0}
+    seconds = {**sec, "total": time.perf_counter() - t0, "cpu": time.process_time() - c0}
     stats = summarise(table, cols, names, [float(b) for b in bands], int(options.frames), shot)
     stats["seed"] = int(options.seed)
     stats["terms"] = ["local", "global"] if has_local_term(model) else ["global"]
