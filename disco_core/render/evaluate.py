@@ -360,5 +360,5 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     return metrics
 
 
-__all__ = ["evaluate", "image_metrics", "score_F", "closure_metrics", "model_images", "baseline_images", "baseline_metrics",
-           "figure_baselines", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "USE_RELIGHT_FULL"]
+__all__ = ["evaluate", "image_metrics", "score_F", "closure_metrics", "model_images", "baseline_images",
+           "baseline_metrics", "figure_baselines", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "USE_RELIGHT_FULL"]
