@@ -22,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+from .constants import CLOSURE_FRAMES
 from .errors import DiscoError
 
 
@@ -81,10 +82,21 @@ def _cmd_process(a) -> int:
     opts.local.kernel_pooling = a.kernel_pooling
     opts.local.correction_strength = a.correction_strength
     opts.detail = not a.no_detail
+    opts.closure_frames = a.closure_frames
+    opts.global_term.estimator = a.global_estimator
+    opts.global_term.resolution = a.f_resolution
+    if a.transfer_reach is not None:
+        opts.global_term.residual.reach = a.transfer_reach
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
+    if stats.get("global", {}).get("summary"):
+        print(stats["global"]["summary"])
+    for w in stats.get("global", {}).get("prior", {}).get("warnings", []):
+        print(f"warning: {w}", file=sys.stderr)
     if stats.get("atlas", {}).get("stretch_warning"):
         print(f"warning: {stats['atlas']['stretch_warning']}", file=sys.stderr)
+    if "closure" in stats:
+        print(stats["closure"]["summary"])
     return 0
 
 
@@ -115,6 +127,8 @@ def _cmd_demo(a) -> int:
     for w in filter(None, str(report.get("dipole.warnings", "")).split(" | ")):
         print(f"dipole baseline ({report.get('dipole.mode')} fit): warning: {w}", file=sys.stderr)
     print(f"{'stages.total':40s} {report['stages']['total']:.1f} s")
+    if "closure.summary" in report:
+        print(report["closure.summary"])
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
 
@@ -192,6 +206,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--correction-strength", type=float, default=0.5,
                    help="correction texture C = (measured C)^strength; 1 = the paper's C (§7.1), default 0.5")
     s.add_argument("--no-detail", action="store_true", help="no detail texture T_rho (§6.3)")
+    s.add_argument("--global-estimator", choices=["residual", "paper"], default="residual",
+                   help="global term: a fitted physical prior times the measured residual, moved from each spot "
+                        "to its vertices (default) or the paper's splat onto the spot's triangle and filter "
+                        "(§6.1-6.2)")
+    s.add_argument("--f-resolution", choices=["auto", "mesh"], default="auto",
+                   help="estimate F on a transport mesh decimated to the spot spacing (default, when the mesh "
+                        "is finer) or on the capture's mesh")
+    s.add_argument("--transfer-reach", type=float, default=None,
+                   help="a spot's residual reaches the vertices within this many bandwidths (half spot "
+                        "spacings; default 2)")
+    s.add_argument("--closure-frames", type=int, default=CLOSURE_FRAMES,
+                   help=f"accepted frames the finished model re-renders and compares with (closure; default "
+                        f"{CLOSURE_FRAMES}); 0: off")
     s.set_defaults(func=_cmd_process)
 
     s = sub.add_parser("render", help="relight a model bundle from a camera")

@@ -334,3 +334,34 @@ SCAN_FLIP_MIN_COS = 0.94
 SCAN_COINCIDENT_DECIMALS = 6
 #: area-uniform samples per surface for the scan-to-truth distances
 SCAN_DISTANCE_SAMPLES = 20000
+# ---- the beam light (a collimated Gaussian laser beam, render/lights.py; specs/emission.py) -----------
+#: the beam's Gaussian profile is cut at this many 1/e^2 radii (it holds 1 - e^-18 of the power there;
+#: the profile is renormalised to carry the full power)
+BEAM_TRUNCATION_RADII = 3.0
+#: rays of the beam's cross-section cubature (a Fibonacci disc of BEAM_TRUNCATION_RADII radii, Gaussian
+#: weights): ~0.17 mm apart for a 1 mm beam, finer than the 512^2 atlas's texels on the demo cow
+BEAM_RAYS = 1024
+#: the light map keeps its texel evaluation of a beam (rescaled to the cubature's exact entering power)
+#: while the two totals agree to this fraction; otherwise (texels too coarse for the beam) it splats the
+#: cubature's rays onto their nearest chart texels
+BEAM_TEXEL_TOLERANCE = 0.25
+
+# ---- closure of the training data (process/closure.py) -------------------------------------------
+#: accepted laser frames a finished model re-renders by default (ProcessOptions.closure_frames)
+CLOSURE_FRAMES = 150
+#: distance bands (mm, 3D from the spot's hit point) the closure ratio is also reported in
+CLOSURE_BANDS_MM = (2.0, 6.0, 15.0)
+#: a pixel takes part when the model predicts at least this many noise sigmas ...
+CLOSURE_MODEL_SIGMA = 3.0
+#: ... or the frame measures at least this many (a model too dark somewhere still shows there)
+CLOSURE_MEASURED_SIGMA = 5.0
+#: beams relit at once (the light map and local term hold n_lights x atlas^2 x 3 floats)
+CLOSURE_BATCH = 16
+#: at most this many pairs of neighbouring accepted frames per colour from which the photon (shot-noise)
+#: gain is estimated when the capture does not state it ...
+CLOSURE_SHOT_PAIRS = 48
+#: ... read until a colour has this many usable pixels (their residuals)
+CLOSURE_SHOT_PIXELS = 3000
+#: ... from their pixels at least this far (mm) from both spots, where the log ratio of the two frames is
+#: smooth on the pixel scale (its curvature there is < 10 % of the noise on the demo rig)
+CLOSURE_SHOT_FAR_MM = 8.0

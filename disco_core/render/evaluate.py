@@ -23,6 +23,10 @@ exactly by the truth renderer: ``relight.<light>.dipole.*``, parameters under ``
 only | dipole, and their error maps). Pixels count when every render hits the object — and, for a
 model with a mesh of its own (a scan), where its mesh and the scene's are hit at the same surface
 point (:func:`same_surface_mask`).
+
+The bundle's own **closure** (``statistics.closure``: its accepted frames re-rendered by processing,
+:mod:`disco_core.process.closure`) is copied into the metrics as ``closure.*`` keys and its figure into
+``out_dir/closure.png`` (:func:`closure_metrics`).
 """
 from __future__ import annotations
 
@@ -130,6 +134,23 @@ def same_surface_mask(model_mesh, truth_mesh, camera, tol_px: float = SAME_SURFA
     ht, _, pt, _, _ = pixel_hits(truth_mesh, camera)
     tol = float(tol_px) * np.abs(pt @ camera.R[2] + camera.t[2]) / float(camera.K[0, 0])
     return (hm & ht & (np.linalg.norm(pm - pt, axis=1) <= tol)).reshape(camera.height, camera.width)
+def closure_metrics(model: Model, out_dir: Path | None = None, bundle: Path | None = None) -> dict:
+    """The bundle's own closure (``statistics.closure``, :mod:`disco_core.process.closure`: its accepted
+    laser frames re-rendered, no truth needed) as flat ``closure.*`` keys; with ``out_dir``, its figure
+    ``diagnostics/closure.png`` is copied there as ``closure.png``. Empty for a bundle without closure."""
+    st = (model.meta.get("statistics") or {}).get("closure")
+    if not isinstance(st, dict):
+        return {}
+    from ..process.closure import flat_metrics
+
+    out = flat_metrics(st)
+    fig = None if bundle is None else bundle / "diagnostics" / "closure.png"
+    if out_dir is not None and fig is not None and fig.is_file():
+        from ..fsutil import atomic_write_bytes
+
+        atomic_write_bytes(out_dir / "closure.png", fig.read_bytes())
+        out["closure.figure"] = "closure.png"
+    return out
 
 
 def _safe_name(name: str) -> str:
@@ -281,6 +302,7 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit). ``log(line)``
     receives one line per warning of the dipole fit (:attr:`~disco_core.render.dipole_fit.DipoleFit.warnings`:
     a parameter at its bound, a large energy or shape residual), which ``dipole.warnings`` also holds.
+    A bundle that checked itself in processing adds its ``closure.*`` keys (:func:`closure_metrics`).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -357,6 +379,7 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         metrics["seconds_baselines"] = float(sum(t_base.values()))
     metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
     step("F", 1, 1)
+    metrics.update(closure_metrics(model, out_dir if figures else None, Path(model_path)))
     if figures:
         f4 = _figure4(model, out_dir, str(Path(model_path) / "diagnostics"))
         metrics["figure4"] = f4.name if f4 is not None else None
@@ -366,6 +389,6 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     return metrics
 
 
-__all__ = ["evaluate", "image_metrics", "score_F", "model_images", "baseline_images", "baseline_metrics",
-           "figure_baselines", "same_surface_mask", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL", "SAME_SURFACE_PX",
-           "USE_RELIGHT_FULL"]
+__all__ = ["evaluate", "image_metrics", "score_F", "closure_metrics", "model_images", "baseline_images",
+           "baseline_metrics", "figure_baselines", "same_surface_mask", "FILLED_NEAR_MM", "F_LOG_FLOOR_REL",
+           "SAME_SURFACE_PX", "USE_RELIGHT_FULL"]
