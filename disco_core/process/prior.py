@@ -99,6 +99,9 @@ class RadialTable:
     grid: np.ndarray
     log_r: np.ndarray  # (G, 3) float32
     lap: np.ndarray  # (G, 3) float32
+    d1: np.ndarray  # (G, 3) float32 R'
+    d2: np.ndarray  # (G, 3) float32 R''
+
 
     @staticmethod
     def build(prior: "Prior") -> "RadialTable":
@@ -108,8 +111,10 @@ class RadialTable:
         h = 1e-4
         f0 = prior.radial(g)
         fp, fm = prior.radial(g + h), prior.radial(np.abs(g - h))
-        lap = (fp - 2 * f0 + fm) / (h * h) + (fp - fm) / (2 * h) / np.maximum(g, h)[:, None]
-        return RadialTable(g, np.log(np.maximum(f0, 1e-300)).astype(np.float32), lap.astype(np.float32))
+        d1, d2 = (fp - fm) / (2 * h), (fp - 2 * f0 + fm) / (h * h)
+        lap = d2 + d1 / np.maximum(g, h)[:, None]
+        f32 = lambda x: x.astype(np.float32)
+        return RadialTable(g, f32(np.log(np.maximum(f0, 1e-300))), f32(lap), f32(d1), f32(d2))
 
     def _locate(self, d):
         """Node index and fraction of distances ``d`` (the grid is geometric: O(1), no search)."""
@@ -123,6 +128,12 @@ class RadialTable:
         i, t = self._locate(d)
         lo = np.take(self.log_r, i, axis=0)
         return np.exp(lo + t * (np.take(self.log_r, i + 1, axis=0) - lo))
+
+    def derivatives(self, d) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(R, R', R'')`` each ``(q, 3) float32``."""
+        i, t = self._locate(d)
+        lerp = lambda a: np.take(a, i, axis=0) + t * (np.take(a, i + 1, axis=0) - np.take(a, i, axis=0))
+        return np.exp(lerp(self.log_r)), lerp(self.d1), lerp(self.d2)
 
     def laplacian(self, d) -> np.ndarray:
         i, t = self._locate(d)
@@ -327,12 +338,45 @@ def _corner_matrix(mesh: Mesh):
     return sps.csr_matrix((np.ones(3 * F), (mesh.faces.ravel(), np.arange(3 * F))), shape=(mesh.n_vertices, 3 * F))
 
 
+#: vertex_prior uses the fan-moment expansion for far pairs when sigma_tr x the median fan radius is below
+#: this (its error, ~(sigma_tr rho)^4 / 24, stays under ~1.5 %); Dunavant's rule on every face otherwise
+EXPANSION_MAX_DECAY = 0.8
+
+
 def vertex_prior(prior: Prior, mesh: Mesh, rows) -> np.ndarray:
     """``(len(rows), N, 3)`` the model-side prior ``P[r, k] = avg_k R(|y - x_r|)`` for vertex ``rows``
     against every column k (the prior is radial, so this is also the hat average over r's fan seen
-    from x_k: the matrix is symmetric up to the quadrature)."""
+    from x_k: the matrix is symmetric up to the quadrature). Fine meshes (fans small against the
+    diffusion length) take the fan-moment expansion for far pairs and quadrature for the near ones;
+    coarse ones Dunavant's rule on every face (:func:`rows_from_points`)."""
     rows = np.asarray(rows, np.int64).reshape(-1)
-    return rows_from_points(prior, mesh, mesh.vertices[rows][:, None, :], np.ones((rows.size, 1)))
+    fm = fan_moments(mesh)
+    s_tr = float(np.max(1.0 / prior.diffusion_length_mm))
+    if s_tr * float(np.median(fm.radius)) >= EXPANSION_MAX_DECAY:
+        return rows_from_points(prior, mesh, mesh.vertices[rows][:, None, :], np.ones((rows.size, 1)))
+    X = mesh.vertices
+    N = mesh.n_vertices
+    centre = (X + fm.mu).astype(np.float32)
+    cov = fm.cov.astype(np.float32)
+    tr = np.trace(cov, axis1=1, axis2=2)
+    tab = prior.table()
+    out = np.empty((rows.size, N, 3), np.float32)
+    for b0 in range(0, rows.size, 32):  # blocks of rows x all columns
+        rb = rows[b0:b0 + 32]
+        d = centre[None] - X[rb][:, None, :].astype(np.float32)  # (b, N, 3)
+        r = np.maximum(np.linalg.norm(d, axis=2), np.float32(1e-6))
+        n = d / r[..., None]
+        nCn = np.einsum("bni,nij,bnj->bn", n, cov, n, optimize=True)
+        f0, f1, f2 = tab.derivatives(r.ravel())
+        shp = r.shape + (3,)
+        val = f0.reshape(shp) + 0.5 * (f2.reshape(shp) * nCn[..., None]
+                                       + (f1.reshape(shp) / r[..., None]) * (tr[None] - nCn)[..., None])
+        near = (r <= FAR_FAN_RADII * fm.radius[None]) | (s_tr * fm.radius[None] >= FAR_MAX_DECAY)
+        bi, ki = np.nonzero(near)
+        if bi.size:
+            val[bi, ki] = hat_average(mesh, tab, X[rb[bi]], ki, channels=3, far_factor=np.inf)
+        out[b0:b0 + rb.size] = val
+    return out
 
 
 @dataclass(frozen=True)
