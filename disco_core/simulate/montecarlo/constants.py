@@ -1,0 +1,49 @@
+"""Constants of the Monte Carlo truth engine, in one place (trimesh's ``constants.py`` manner).
+
+Lengths in mm, coefficients in mm^-1. Each scene-facing default is also documented in
+``docs/montecarlo.md`` (the ``[montecarlo]`` table and the ``[material]`` keys ``g``, ``roughness``).
+"""
+from __future__ import annotations
+
+#: Henyey-Greenstein anisotropy when a scene does not give ``[material] g``: isotropic scattering. With
+#: ``sigma_s = sigma_s' / (1 - g)`` (similarity), multiple scattering hardly depends on g; g = 0 needs the
+#: fewest collisions per millimetre of transport (the walk's cost is proportional to sigma_s)
+G_DEFAULT = 0.0
+#: |g| below this is sampled as exactly isotropic (the HG inversion formula cancels catastrophically)
+G_ISOTROPIC_EPS = 1e-4
+#: largest |g| accepted (HG with |g| -> 1 is a delta; sigma_s = sigma_s'/(1-g) explodes)
+G_MAX = 0.99
+
+#: photons pushed off the boundary by this (mm) after a crossing or reflection (Embree is float32:
+#: ~4e-6 mm resolution at 35 mm from the scene centre)
+SURFACE_EPS_MM = 2e-4
+#: Russian roulette on a photon's weight: below this fraction of its starting weight ...
+RR_WEIGHT_MIN = 0.1
+#: ... it survives with probability weight / (this fraction), weighted up to it
+RR_WEIGHT_SURVIVE = 0.2
+#: a walk is cut (and counted as truncated) after this many tentative collisions: never reached with
+#: roulette (a marble photon lives ~1e3-1e4 collisions); a guard against a leaking boundary
+MAX_STEPS = 200_000
+#: photons walked at once (structure-of-arrays batch); the source tops the batch up when it drains
+BATCH_PHOTONS = 32768
+#: ... topped up when fewer than this fraction of the batch is still alive
+REFILL_FRACTION = 0.5
+
+#: camera/light connections are always made within this many mean free paths (1/sigma_t,min) of the
+#: boundary; deeper vertices connect with probability exp(-(depth*sigma_t,min - this)) (weighted 1/q)
+CONNECT_DEPTH_MFP = 3.0
+#: refraction-path search: fixed-point iterations facet -> refraction point -> ray -> facet
+CONNECT_ITERATIONS = 6
+#: Newton-bisection steps of the planar refraction solve (quartic in one unknown; quadratic convergence)
+REFRACT_NEWTON_STEPS = 40
+#: a solved exit point counts as inside its facet with this barycentric slack (the neighbour test
+#: then decides which facet owns a point on a shared edge)
+BARY_SLACK = 1e-9
+
+#: distance-grid cell (mm) of the safe-distance lower bound (skips ray casts and sets connection roulette)
+SDF_CELL_MM = 1.0
+#: surface samples per cell side used to build the distance grid (the sampling error enters the bound)
+SDF_SAMPLES_PER_CELL = 4
+
+#: independent batches for standard errors (images, tallies)
+N_BATCHES = 8
