@@ -41,7 +41,7 @@ def fresnel_dielectric(cos_i, eta) -> np.ndarray:
     rs = np.where(ok, (c - eta * ct) / np.where(ok, den_s, 1.0), 1.0)
     rp = np.where(ok, (eta * c - ct) / np.where(ok, den_p, 1.0), 1.0)
     r = 0.5 * (rs * rs + rp * rp)
-    return np.where(tir, 1.0, np.clip(r, 0.0, 1.0))
+    return np.where(eta == 1.0, 0.0, np.where(tir, 1.0, np.clip(r, 0.0, 1.0)))
 
 
 def reflect(d: np.ndarray, n: np.ndarray) -> np.ndarray:
