@@ -94,6 +94,10 @@ class SlabBoundary:
         """``(row (m,), neighbour face (m,))``: the facets adjacent to each of ``face (n,)`` (none here)."""
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
 
+    def near_edge(self, face: np.ndarray, y: np.ndarray, l_i: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
+        """Which exit points could have a second solution on a neighbouring facet (never: one plane)."""
+        return np.zeros(len(face), bool)
+
 
 class MeshBoundary:
     """A closed triangle mesh (see the module docstring). ``mesh.faces`` index its vertices (mm)."""
@@ -135,6 +139,11 @@ class MeshBoundary:
         self._d = (d00, d01, d11)
         self._nbr = None
         self._sdf = None
+        # heights of each facet over its three edges (distance of a point to the facet's border)
+        edges = np.stack([tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2], tri[:, 1] - tri[:, 0]], axis=1)
+        area2 = 2.0 * np.asarray(mesh.face_areas, np.float64)
+        self._heights = area2[:, None] / np.maximum(np.linalg.norm(edges, axis=2), 1e-300)
+        self._dihedral = None
 
     # -------------------------------------------------- rays
     def intersect(self, o: np.ndarray, d: np.ndarray, tmax=None) -> Hits:
@@ -180,6 +189,22 @@ class MeshBoundary:
 
     def in_facet(self, face: np.ndarray, y: np.ndarray, slack: float = 0.0) -> np.ndarray:
         return np.all(self.barycentric(face, y) >= -slack, axis=1)
+
+    def near_edge(self, face: np.ndarray, y: np.ndarray, l_i: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
+        """``(n,) bool``: exit points ``y`` on ``face`` close enough to the facet's border that a
+        neighbouring facet could hold a second refraction point of the same path: the neighbour's
+        solution lies within about ``l_i |dt| / cos_i`` of ``y``, with the inner direction's change
+        ``|dt| <= 2 |dn|`` bounded by the largest normal angle to the one-ring (safety factor 1.5)."""
+        if self._dihedral is None:
+            r, nb = self.neighbours(np.arange(self.n_faces))
+            ang = np.arccos(np.clip(np.einsum("ij,ij->i", self.normals[r], self.normals[nb]), -1.0, 1.0))
+            dmax = np.zeros(self.n_faces)
+            np.maximum.at(dmax, r, ang)
+            self._dihedral = dmax
+        b = np.clip(self.barycentric(face, y), 0.0, 1.0)
+        d_edge = np.min(b * self._heights[face], axis=1)
+        reach = 3.0 * l_i * self._dihedral[face] / np.maximum(cos_i, 1e-3)
+        return d_edge <= reach + 1e-9 * self.scale_mm
 
     def neighbours(self, face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(row (m,), neighbour (m,))``: for each of ``face (n,)`` the other facets sharing a vertex."""

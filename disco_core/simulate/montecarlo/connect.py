@@ -4,9 +4,9 @@ boundary (paper §3 Eq. 1: the exitant radiance toward a camera is what a laser 
 For a vertex ``x`` inside and a point ``c`` outside (a camera centre or a point light) the light path
 ``x -> y -> c`` refracts at a boundary point ``y`` where Snell's law holds. On a planar facet that
 point is unique: with ``h_x``, ``h_c`` the distances of ``x`` and ``c`` from the plane and ``D`` the
-distance of their feet, ``y`` lies on the segment of the feet at the root ``r`` of the monotone
-``eta r / sqrt(r^2 + h_x^2) - (D - r) / sqrt((D - r)^2 + h_c^2)`` (:func:`plane_refraction`, safeguarded
-Newton). The facet is found as in Walter, Zhao, Novák, Bala 2009 ("Single scattering in refractive
+distance of their feet, ``y`` lies on the segment of the feet where ``D = h_c tan t_o + h_x tan t_i`` with
+``sin t_o = eta sin t_i``: concave and increasing in ``w = tan t_o``, so Newton from ``w = 0`` converges
+monotonically (5 steps to 1e-13 typically; :func:`plane_refraction`). The facet is found as in Walter, Zhao, Novák, Bala 2009 ("Single scattering in refractive
 media with triangle mesh boundaries"), here by a fixed-point search: solve on a facet, cast the ray
 ``x -> y``, take the facet it hits, repeat; then the facet's vertex one-ring is tested too, because near
 an edge a point can have a solution on each of two facets (a convex edge's overlap wedge) — each
@@ -36,7 +36,7 @@ import numpy as np
 
 from .constants import BARY_SLACK, CONNECT_DEPTH_MFP, CONNECT_ITERATIONS, REFRACT_NEWTON_STEPS, SURFACE_EPS_MM
 from .medium import Medium
-from .optics import fresnel_dielectric, hg_eval
+from .optics import fresnel_dielectric, hg_eval, refract
 
 
 def plane_refraction(x: np.ndarray, c: np.ndarray, p0: np.ndarray, n: np.ndarray, eta: float):
@@ -54,30 +54,22 @@ def plane_refraction(x: np.ndarray, c: np.ndarray, p0: np.ndarray, n: np.ndarray
     e = dv / np.maximum(D, 1e-300)[:, None]
     hx = np.where(ok, h_x, 1.0)
     hc = np.where(ok, h_c, 1.0)
-    if eta == 1.0:
-        r = D * hx / (hx + hc)
-    else:
-        lo, hi = np.zeros_like(D), D.copy()
-        r = D * hx / (hx + eta * hc)
-        live = np.flatnonzero(ok & (D > 0))
-        for _ in range(REFRACT_NEWTON_STEPS):
-            if not live.size:
-                break
-            rl, Dl, hxl, hcl = r[live], D[live], hx[live], hc[live]
-            a = np.sqrt(rl * rl + hxl * hxl)
-            q = Dl - rl
-            b = np.sqrt(q * q + hcl * hcl)
-            f = eta * rl / a - q / b
-            df = eta * hxl * hxl / (a * a * a) + hcl * hcl / (b * b * b)
-            pos = f > 0
-            hi[live] = np.where(pos, rl, hi[live])
-            lo[live] = np.where(pos, lo[live], rl)
-            rn = rl - f / df
-            bad = ~((rn > lo[live]) & (rn < hi[live]))
-            rn = np.where(bad, 0.5 * (lo[live] + hi[live]), rn)
-            conv = np.abs(rn - rl) <= 1e-12 * (Dl + hxl + hcl)
-            r[live] = rn
-            live = live[~conv]
+    # unknown: w = tan of the outer angle. D = h_c w + h_x tan(t_i(w)) with sin t_i = sin t_o / eta is
+    # concave and increasing in w, so Newton from w = 0 climbs monotonically to the root (no overshoot)
+    w = np.zeros_like(D)
+    for _ in range(REFRACT_NEWTON_STEPS):
+        q = 1.0 + w * w
+        S = w / (eta * np.sqrt(q))
+        a = 1.0 - S * S
+        G = hc * w + hx * S / np.sqrt(a) - D
+        dG = hc + hx / (eta * q * np.sqrt(q) * a * np.sqrt(a))
+        wn = w - G / dG
+        step = np.abs(wn - w)
+        w = wn
+        if np.all(step <= 1e-13 * (1.0 + w)):
+            break
+    S = w / (eta * np.sqrt(1.0 + w * w))
+    r = np.minimum(hx * S / np.sqrt(1.0 - S * S), D)
     y = xf + r[:, None] * e
     return y, ok, hx, hc, r, D
 
@@ -153,12 +145,19 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
         nxt = ~same & h2.hit
         live, f = live[nxt], h2.face[nxt]
     if neighbours:
-        cand = np.flatnonzero(last >= 0)
+        # rows to test on the one-ring: unverified ones, and verified ones near their facet's border
+        near = np.zeros(n, bool)
+        if rows_out:
+            vr, vf, vy = np.concatenate(rows_out), np.concatenate(faces_out), np.concatenate(y_out)
+            li = np.linalg.norm(vy - x[vr], axis=1)
+            _, nfv = boundary.facet_planes(vf)
+            ci = -np.einsum("ij,ij->i", x[vr] - vy, nfv) / np.maximum(li, 1e-300)
+            near[vr[boundary.near_edge(vf, vy, li, ci)]] = True
+        cand = np.flatnonzero((last >= 0) & (near | ~done))
         if cand.size:
             r_idx, nb = boundary.neighbours(last[cand])
             rr = cand[r_idx]
-            # the iteration's own facet, where it did not verify
-            nv = cand[~done[cand]]
+            nv = cand[~done[cand]]  # the iteration's own facet, where it did not verify
             rr = np.concatenate([rr, nv])
             nb = np.concatenate([nb, last[nv]])
             if rr.size:
@@ -230,4 +229,100 @@ def connect(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarray, g, c: np.
     return Connections(row, y, face, t, o, val)
 
 
-__all__ = ["plane_refraction", "generalized_geometry", "Connections", "roulette", "find_exits", "connect"]
+def connect_directional(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarray, g, ell: np.ndarray, rng,
+                        occluders=(), neighbours: bool = True) -> Connections:
+    """Connect vertices ``x (n, 3)`` to a directional light travelling along unit ``ell (3,)``: on a facet
+    with normal ``n`` the light refracts into the fixed inner direction ``t(n)``; the facet is the one
+    the ray from ``x`` against ``t`` reaches first (fixed-point search as in :func:`find_exits`, then the
+    one-ring). ``value`` = ``p F_t(cos_o) (cos_o / cos_i) T tau``: the inner irradiance (perpendicular
+    to the refracted beam) per unit irradiance of the light, times the phase function (sr^-1), divided by
+    ``eta^2``: the camera side's radiance factor ``1 / eta^2``, folded in here as :func:`connect`'s ``G``
+    folds it in for a point light (``G`` is ``1 / eta^2`` times the point light's ``d omega / dA``).
+    ``out`` is ``-ell`` (towards the light), ``t`` the unit direction from ``x`` to the exit ``y``."""
+    n = len(x)
+    if n == 0:
+        return Connections.empty()
+    ell = np.asarray(ell, float) / np.linalg.norm(ell)
+    eta = medium.eta
+    L = np.broadcast_to(ell, (n, 3))
+
+    def inner(face):
+        _, nf = boundary.facet_planes(face)
+        cos_o = -(nf @ ell)
+        if eta != 1.0:
+            t_in, _ = refract(np.broadcast_to(ell, nf.shape).copy(), nf, eta)
+        else:
+            t_in = np.broadcast_to(ell, nf.shape).copy()
+        return -t_in, nf, cos_o  # from x towards the exit
+
+    rows, faces, ys = [], [], []
+    h = boundary.intersect(x, -L)
+    live = np.flatnonzero(h.hit)
+    f = h.face[live]
+    last = np.full(n, -1, np.int64)
+    done = np.zeros(n, bool)
+    for _ in range(CONNECT_ITERATIONS):
+        if not live.size:
+            break
+        u, nf, cos_o = inner(f)
+        ok = cos_o > 0
+        live, f, u = live[ok], f[ok], u[ok]
+        last[live] = f
+        h2 = boundary.intersect(x[live], u)
+        same = h2.face == f
+        rows.append(live[same])
+        faces.append(f[same])
+        ys.append(x[live[same]] + h2.t[same, None] * u[same])
+        done[live[same]] = True
+        nxt = ~same & h2.hit
+        live, f = live[nxt], h2.face[nxt]
+    if neighbours:
+        cand = np.flatnonzero(last >= 0)
+        if cand.size:
+            r_idx, nb = boundary.neighbours(last[cand])
+            rr = np.concatenate([cand[r_idx], cand[~done[cand]]])
+            nb = np.concatenate([nb, last[cand[~done[cand]]]])
+            if rr.size:
+                u, nf, cos_o = inner(nb)
+                p0, _ = boundary.facet_planes(nb)
+                den = np.einsum("ij,ij->i", u, nf)
+                s = np.where(den > 0, np.einsum("ij,ij->i", p0 - x[rr], nf) / np.where(den > 0, den, 1.0), -1.0)
+                y = x[rr] + s[:, None] * u
+                ok = (cos_o > 0) & (s > 0) & boundary.in_facet(nb, y, BARY_SLACK)
+                rr, nb, u = rr[ok], nb[ok], u[ok]
+                if rr.size:
+                    h3 = boundary.intersect(x[rr], u)
+                    v = h3.face == nb
+                    rows.append(rr[v])
+                    faces.append(nb[v])
+                    ys.append(x[rr[v]] + h3.t[v, None] * u[v])
+    if not rows:
+        return Connections.empty()
+    row, face, y = np.concatenate(rows), np.concatenate(faces), np.concatenate(ys)
+    key = row * (boundary.n_faces + 1) + face
+    _, first = np.unique(key, return_index=True)
+    row, face, y = row[first], face[first], y[first]
+    u, nf, cos_o = inner(face)
+    cos_i = np.einsum("ij,ij->i", u, nf)
+    ys = y + nf * SURFACE_EPS_MM
+    out = np.broadcast_to(-ell, (len(row), 3)).copy()
+    vis = ~boundary.intersect(ys, out).hit
+    for occ in occluders:
+        vis &= ~occ.intersect(ys, out).hit
+    good = vis & (cos_i > 0) & (cos_o > 0)
+    row, face, y, u, nf, cos_o, cos_i = row[good], face[good], y[good], u[good], nf[good], cos_o[good], cos_i[good]
+    if not row.size:
+        return Connections.empty()
+    gg = g if np.ndim(g) == 0 else np.asarray(g)[row]
+    val = hg_eval(gg, np.einsum("ij,ij->i", d_in[row], u)) * cos_o / cos_i
+    if eta != 1.0:
+        val *= (1.0 - fresnel_dielectric(cos_o, eta)) / (eta * eta)
+    val *= medium.transmittance(x[row], y - u * SURFACE_EPS_MM, rng)
+    tau = medium.boundary_tau(y)
+    if tau is not None:
+        val *= tau
+    return Connections(row, y, face, u, np.broadcast_to(-ell, (len(row), 3)).copy(), val)
+
+
+__all__ = ["plane_refraction", "generalized_geometry", "Connections", "roulette", "find_exits", "connect",
+           "connect_directional"]

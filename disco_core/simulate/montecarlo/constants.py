@@ -35,7 +35,7 @@ CONNECT_DEPTH_MFP = 3.0
 #: refraction-path search: fixed-point iterations facet -> refraction point -> ray -> facet
 CONNECT_ITERATIONS = 6
 #: Newton-bisection steps of the planar refraction solve (quartic in one unknown; quadratic convergence)
-REFRACT_NEWTON_STEPS = 40
+REFRACT_NEWTON_STEPS = 30
 #: a solved exit point counts as inside its facet with this barycentric slack (the neighbour test
 #: then decides which facet owns a point on a shared edge)
 BARY_SLACK = 1e-9
