@@ -241,8 +241,13 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
     angles = sorted({ai for _, ai, _, _, _ in poses})
     hits = {ai: _laser_hits(scene, next(p for _, a, _, _, p in poses if a == ai), grid) for ai in angles}
     clock.lap("geometry")
+    mc = None
+    if scene.truth == "montecarlo":  # the independent truth: volumetric Monte Carlo (docs/montecarlo.md)
+        from .montecarlo.capture import MonteCarloCapture
+
+        mc = MonteCarloCapture(scene, poses, hits)
     ir = None
-    if scene.has("interreflection"):
+    if scene.has("interreflection") and mc is None:  # Monte Carlo light re-enters by itself
         ir = fx.Interreflection.build(scene)
         for h in hits.values():
             h.ir_flux = ir.entering_flux(scene.material, h.sub_points, h.sub_entry, h.params)
@@ -272,8 +277,11 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
             h = hits[ai]
             pix = _pixels(scene, cam)
             clock.lap("geometry")
-            writer.write_lit(vi, render_lit(scene.mesh, scene.material, cam, pix.hit, pix.points, pix.normals,
-                                            scene.camera_model.value_at_full_scale))
+            if mc is not None:
+                writer.write_lit(vi, mc.lit_image(vi, cam, pix.hit, scene.camera_model.value_at_full_scale))
+            else:
+                writer.write_lit(vi, render_lit(scene.mesh, scene.material, cam, pix.hit, pix.points, pix.normals,
+                                                scene.camera_model.value_at_full_scale))
             atomic_save_npy(truth_out / f"laser_hits_v{vi:03d}.npy", h.points)
             atomic_save_npy(truth_out / f"laser_faces_v{vi:03d}.npy", h.faces.astype(np.int64))
             clock.lap("write")
@@ -282,7 +290,9 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
                 power *= np.stack([d(t) for d, t in zip(drift, frame_t[vi])])
             refs = _ReferenceFrames(scene, tile, every, cam, poses[vi], ref_t[vi], drift,
                                     len(h.lasers)) if tile is not None else None
-            for c, b0, frames, nd in _view_frames(scene, cam, h, pix, ir, power, rng, clock):
+            mc_resp = mc.response(vi) if mc is not None else None
+            clock.lap("response")
+            for c, b0, frames, nd in _view_frames(scene, cam, h, pix, ir, power, rng, clock, mc_resp):
                 draws += nd
                 for j, f in enumerate(frames):
                     if refs is not None:
@@ -297,16 +307,32 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
             writer.sync()
     finally:
         writer.close()
-    return {"frames": done, "views": len(poses), "lit_images": len(poses), "grid_size": int(len(grid)),
+    extra = {}
+    if mc is not None:
+        from .montecarlo.truth_folder import write_eval_truth
+
+        info = mc.info()
+        if scene.montecarlo.eval_images and scene.eval_lights:
+            t1 = time.perf_counter()
+            index = write_eval_truth(scene, truth_out)
+            info["eval_images"] = {k: {"truth_noise": v["truth_noise"], "seconds": v["seconds"]}
+                                   for k, v in index["lights"].items()}
+            info["seconds_eval_images"] = round(time.perf_counter() - t1, 3)
+        atomic_write_json(truth_out / "montecarlo.json", info)
+        extra = {"montecarlo": {k: info[k] for k in ("photons", "seconds_frames", "seconds_lit", "frame_noise")
+                                if k in info}}
+        extra["montecarlo"]["frame_noise"] = {"pixel_rel_se_rms_median": info["frame_noise"]["pixel_rel_se_rms_median"]}
+    return {**extra, "truth_engine": scene.truth, "frames": done, "views": len(poses), "lit_images": len(poses), "grid_size": int(len(grid)),
             "lasers_per_view": n_lasers, "acquisition_s": round(t_end, 3), "noise_draws": int(draws),
             "effects": list(scene.effects), "seconds": {k: round(v, 3) for k, v in clock.secs.items()},
             "truth": str(truth_out)}
 
 
 def _view_frames(scene: Scene, cam: Camera, h: _LaserHits, pix: _Pixels, ir, power: np.ndarray,
-                 rng: np.random.Generator, clock: _Clock):
+                 rng: np.random.Generator, clock: _Clock, mc_resp: np.ndarray | None = None):
     """Yield ``(colour index, first laser of the batch, frames (b, H, W) float32, noise draws)`` for one
-    view in acquisition order (colour, then laser). ``power (3, k)`` mW per colour and frame."""
+    view in acquisition order (colour, then laser). ``power (3, k)`` mW per colour and frame.
+    ``mc_resp (k, 3, H*W)``: the Monte Carlo truth's radiance per mW (instead of the diffusion truth's)."""
     model = scene.camera_model
     k, S = h.sub_entry.shape
     exit_pi = (pix.exit / np.pi).astype(np.float32)
@@ -317,7 +343,7 @@ def _view_frames(scene: Scene, cam: Camera, h: _LaserHits, pix: _Pixels, ir, pow
     clock.lap("effects")
     # one pass over all pairs for the three channels when it fits, else per colour and batch
     whole = kernels = None
-    if k * len(pix.idx) * 3 * 4 <= _RESPONSE_BYTES:
+    if mc_resp is None and k * len(pix.idx) * 3 * 4 <= _RESPONSE_BYTES:
         whole = rd_weighted_sum(scene.material, h.sub_points, h.sub_entry, h.params, pix.points, pix.params)
         clock.lap("response")
     if ir is not None and len(ir.points) * len(pix.idx) * 3 * 4 <= _RESPONSE_BYTES:
@@ -332,19 +358,24 @@ def _view_frames(scene: Scene, cam: Camera, h: _LaserHits, pix: _Pixels, ir, pow
             clock.lap("effects")
         for b0 in range(0, k, _BATCH):
             b1 = min(k, b0 + _BATCH)
-            if whole is not None:
+            if mc_resp is not None:
+                resp = None
+            elif whole is not None:
                 resp = whole[b0:b1, :, c].copy()
             else:
                 resp = rd_weighted_sum(scene.material, h.sub_points[b0:b1], h.sub_entry[b0:b1],
                                        h.params.take(np.arange(b0 * S, b1 * S)), pix.points, pix.params,
                                        channels=(c,))[:, :, 0]
                 clock.lap("response")
-            if kernel is not None:
-                resp += np.ascontiguousarray(h.ir_flux[b0:b1, :, c]) @ kernel
-                clock.lap("effects")
-            resp *= exit_pi[None, :]
-            L = np.zeros((b1 - b0, cam.height * cam.width))
-            L[:, pix.idx] = resp
+            if mc_resp is not None:
+                L = mc_resp[b0:b1, c].astype(np.float64)
+            else:
+                if kernel is not None:
+                    resp += np.ascontiguousarray(h.ir_flux[b0:b1, :, c]) @ kernel
+                    clock.lap("effects")
+                resp *= exit_pi[None, :]
+                L = np.zeros((b1 - b0, cam.height * cam.width))
+                L[:, pix.idx] = resp
             if glints is not None:
                 sel = (glints[0] >= b0) & (glints[0] < b1)
                 np.add.at(L, (glints[0][sel] - b0, glints[1][sel]), glints[2][sel])
@@ -387,8 +418,10 @@ def _write_truth_static(scene: Scene, truth: Path, drift, t_end: float, tile=Non
                          "read_noise": m.read_noise, "photons_at_full_scale": m.photons_at_full_scale,
                          "value_at_full_scale": m.value_at_full_scale, "floor": m.floor,
                          "value_per_radiance": m.value_per_radiance},
-        "acquisition_s": t_end, "ray_offset_mm": RAY_OFFSET_MM,
+        "acquisition_s": t_end, "ray_offset_mm": RAY_OFFSET_MM, "truth": scene.truth,
     }
+    if scene.truth == "montecarlo":
+        info["montecarlo"] = {"settings": scene.montecarlo.to_dict(), "details": "montecarlo.json"}
     if drift is not None:
         ts = np.linspace(0.0, t_end, int(min(4000, max(2, np.ceil(t_end) + 1))))
         info["drift"] = {"formula": "P(t) = P * (1 + amplitude * sin(2 pi t / period_s + phase))",

@@ -50,6 +50,7 @@ from ..specs.cameras import CameraSpec, camera_spec
 from ..specs.lights import LightSpec, parse_light_table
 from ..specs.reader import TableReader, unit_vector
 from .material_field import Crack, MaterialField, Patch, Veins
+from .montecarlo.settings import parse_settings, parse_truth
 
 #: the shipped data package, named relative to this one (inside the Blender extension the top package is
 #: ``bl_ext.<repository>.disco.disco_core``, not ``disco_core``)
@@ -109,6 +110,11 @@ class Scene:
     raw: dict = field(default_factory=dict)
     #: per-light cameras (``[evaluate.lights.camera]``) by light name; other lights use ``eval_camera``
     eval_light_cameras: dict = field(default_factory=dict)
+    #: the ground truth ``disco simulate`` renders from: "diffusion" (the material field's R_d) or
+    #: "montecarlo" (volumetric Monte Carlo, :mod:`disco_core.simulate.montecarlo`)
+    truth: str = "diffusion"
+    #: the Monte Carlo engine's settings (``[montecarlo]``, ``[material] g``), always parsed and validated
+    montecarlo: object = None
 
     def has(self, effect: str) -> bool:
         return effect in self.effects
@@ -225,7 +231,8 @@ def load_scene(path: str | Path) -> Scene:
         camera_model=camera_model, drift_amplitude=dr.num("amplitude", 0.0, lo=0, hi=0.9),
         drift_period_s=dr.num("period_s", 600.0, lo=1e-3), effects=tuple(effects), eval_lights=lights,
         eval_camera=eval_cam, frame_storage=storage, frame_compression=comp,
-        seed=int(top.num("seed", 0, lo=0, hi=2**63 - 1)), raw=raw, eval_light_cameras=light_cams)
+        seed=int(top.num("seed", 0, lo=0, hi=2**63 - 1)), raw=raw, eval_light_cameras=light_cams,
+        truth=parse_truth(raw, where), montecarlo=parse_settings(raw, where))
 
 
 def default_scene_path() -> Path:
