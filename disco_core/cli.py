@@ -94,7 +94,7 @@ def _cmd_evaluate(a) -> int:
     from .render.evaluate import evaluate
     from .simulate.scene import load_scene
 
-    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out))
+    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out), truth_dir=Path(a.truth) if a.truth else None)
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -196,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("bundle")
     s.add_argument("--scene", required=True)
     s.add_argument("--out", required=True)
+    s.add_argument("--truth", default=None,
+                   help="the capture's truth folder (CAPTURE.truth): needed when the scene's truth is montecarlo "
+                        "(its truth images are rendered by disco simulate and read from there)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("demo", help="simulate -> process -> evaluate on the shipped scene; writes a report")

@@ -238,9 +238,32 @@ def figure_baselines(path, truth, full, baselines: dict, mask, title: str = "") 
     return save_figure(fig, path)
 
 
+def _mc_truth(scene: Scene, truth_dir, ls, cam):
+    """The cached Monte Carlo truth images of lights ``ls`` from ``cam`` (rendered by ``disco simulate``
+    into ``truth_dir``): ``(images (n, H, W, 3), mask (H, W) fully covered pixels, se (n, H, W, 3))``."""
+    from ..simulate.montecarlo.truth_folder import read_eval_truth
+
+    where = str(scene.path)
+    if truth_dir is None:
+        raise SchemaError("the scene's truth is Monte Carlo: its truth images are rendered by `disco simulate`",
+                          where, "pass the capture's truth folder (disco evaluate --truth CAPTURE.truth)")
+    imgs, ses, mask = [], [], None
+    for l in ls:
+        got = read_eval_truth(Path(truth_dir), l.name, cam)
+        if got is None:
+            raise SchemaError("no Monte Carlo truth images in the truth folder", str(truth_dir),
+                              "run `disco simulate` on the scene (truth = \"montecarlo\", [montecarlo] eval_images)")
+        img, se, cov, _ = got
+        imgs.append(img)
+        ses.append(se)
+        full = np.asarray(cov) >= 1.0 - 1e-9  # partly covered silhouette pixels are not scored
+        mask = full if mask is None else mask & full
+    return np.stack(imgs), mask, np.stack(ses)
+
+
 def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
              progress: Callable[[str, int, int], None] | None = None, n_samples: int = TRUTH_SAMPLES,
-             figures: bool = True, baselines: bool = True) -> dict:
+             figures: bool = True, baselines: bool = True, truth_dir=None) -> dict:
     """Relight the model at ``model_path`` and the truth under ``scene.eval_lights`` from
     ``scene.eval_camera`` (a light with its own ``[evaluate.lights.camera]`` from that camera:
     ``scene.camera_for(name)``); score F on ``columns`` random columns (seeded by ``scene.seed``).
@@ -255,6 +278,12 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     ``relight.<light>.dipole.*`` (``rel_rmse``, ``psnr_db``, ``mean_ratio``) and their ratios to the
     full model's rel. RMSE (``..._over_full``), the fit's ``dipole.*`` keys and ``seconds_baselines``
     (see :func:`baseline_images`; ``dipole.error`` instead when F has nothing to fit).
+
+    A scene whose ``truth = "montecarlo"`` is scored against the truth images ``disco simulate``
+    rendered into the capture's truth folder ``truth_dir`` (never re-rendered here), on the pixels the
+    object fully covers; ``relight.<light>.truth_noise`` is the truth's noise floor over the scored
+    pixels (RMS of its standard error / RMS of the truth), and F is not scored against the diffusion
+    truth (``F.skipped`` says why).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -273,6 +302,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     for i, l in enumerate(lights):
         groups.setdefault(id(scene.camera_for(l.name)), []).append(i)
     img_m, img_t, masks = [None] * len(lights), [None] * len(lights), [None] * len(lights)
+    mc = scene.truth == "montecarlo"
+    noise = [None] * len(lights)
     base, fit, t_base, t_truth = {}, None, {}, 0.0
     for ids in groups.values():  # loop over cameras (one or two)
         ls = [lights[i] for i in ids]
@@ -280,8 +311,11 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         im_m, mask_m = model_images(model, ls, cam, fresnel)
         step("relight", 1, 1)
         t1 = time.perf_counter()
-        im_t, mask_t = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
-                                   n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
+        if mc:
+            im_t, mask_t, se_t = _mc_truth(scene, truth_dir, ls, cam)
+        else:
+            im_t, mask_t = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
+                                       n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
         t_truth += time.perf_counter() - t1
         mask = mask_m & mask_t
         if baselines:
@@ -298,12 +332,18 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
             step("baselines", 1, 1)
         for j, i in enumerate(ids):
             img_m[i], img_t[i], masks[i] = im_m[j], im_t[j], mask
+            if mc:
+                from ..simulate.montecarlo.truth_folder import noise_floor
+
+                noise[i] = noise_floor(im_t[j], se_t[j], mask)
 
     metrics: dict = {}
     for i, l in enumerate(lights):
         mask = masks[i]
         for k, v in image_metrics(img_m[i], img_t[i], mask).items():
             metrics[f"relight.{l.name}.{k}"] = v
+        if noise[i] is not None:
+            metrics[f"relight.{l.name}.truth_noise"] = noise[i]
         name = _safe_name(l.name)
         write_exr_image(out_dir / f"truth_{name}.exr", img_t[i])
         write_exr_image(out_dir / f"model_{name}.exr", img_m[i])
@@ -324,12 +364,17 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     if baselines:
         metrics.update(fit.metrics() if not isinstance(fit, str) else {"dipole.error": fit})
         metrics["seconds_baselines"] = float(sum(t_base.values()))
-    metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
+    if mc:
+        metrics["F.skipped"] = ("the truth is Monte Carlo: F has no diffusion truth_F to be scored against "
+                                "(the relit images are the score)")
+    else:
+        metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
     step("F", 1, 1)
     if figures:
         f4 = _figure4(model, out_dir, str(Path(model_path) / "diagnostics"))
         metrics["figure4"] = f4.name if f4 is not None else None
-    metrics.update({"seconds": time.perf_counter() - t0, "seconds_truth": t_truth, "n_samples": int(n_samples),
+    metrics.update({"truth": scene.truth, "seconds": time.perf_counter() - t0, "seconds_truth": t_truth,
+                    "n_samples": int(n_samples),
                     "figures_dir": str(out_dir)})
     atomic_write_json(out_dir / "metrics.json", metrics)
     return metrics
