@@ -46,6 +46,16 @@ from .walk import walk
 _WALK_BATCH = 32768
 
 
+def beam_offsets(dirs: np.ndarray, dist: np.ndarray, u: np.ndarray, v: np.ndarray, radius_mm: float,
+                 rng) -> np.ndarray:
+    """``beam_footprint``: unit directions ``(n, 3)`` spread about the central rays ``dirs (n, 3)`` so that
+    they cross the plane normal to the beam at distance ``dist (n,)`` with a 2D Gaussian of 1/e^2 radius
+    ``radius_mm`` (sigma = radius / 2 per axis); ``u, v (n, 3)`` span that plane."""
+    off = rng.normal(0.0, 0.5 * radius_mm, (len(dirs), 2)) / dist[:, None]
+    d = dirs + off[:, :1] * u + off[:, 1:] * v
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def beam_sampler(origin: np.ndarray, dirs: np.ndarray, dist: np.ndarray, radius_mm: float, n_per: int,
                  footprint: bool):
     """A sampler over ``k`` laser spots, ``n_per`` photons each (spot-major), of ``1 / n_per`` mW each:
@@ -64,9 +74,7 @@ def beam_sampler(origin: np.ndarray, dirs: np.ndarray, dist: np.ndarray, radius_
         spot = i // n_per
         d = dirs[spot].copy()
         if footprint and radius_mm > 0:
-            off = rng.normal(0.0, 0.5 * radius_mm, (len(i), 2)) / dist[spot, None]
-            d += off[:, :1] * u[spot] + off[:, 1:] * v[spot]
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            d = beam_offsets(d, dist[spot], u[spot], v[spot], radius_mm, rng)
         half = (i % n_per) % 2
         return np.broadcast_to(origin, (len(i), 3)).copy(), d, np.full(len(i), 1.0 / n_per), 2 * spot + half
 
@@ -224,4 +232,4 @@ def render_eval_truth(scene, camera: Camera, lights, settings: MonteCarloSetting
             "seconds": time.perf_counter() - t0, "stats": walk_stats}
 
 
-__all__ = ["MonteCarloCapture", "beam_sampler", "render_eval_truth"]
+__all__ = ["MonteCarloCapture", "beam_sampler", "beam_offsets", "render_eval_truth"]

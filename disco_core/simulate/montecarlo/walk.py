@@ -148,7 +148,7 @@ def enter(boundary, medium: Medium, o, d, w, src, rng, stochastic: bool = False,
         if medium.eta != 1.0:
             R = fresnel_dielectric(np.einsum("ij,ij->i", di, n), medium.eta)
             if stochastic:
-                refl = rng.random(len(i)) < R
+                refl = fresnel_choice(R, rng)
             else:
                 wi = wi * (1.0 - R)
                 refl = np.zeros(len(i), bool)
@@ -164,6 +164,17 @@ def enter(boundary, medium: Medium, o, d, w, src, rng, stochastic: bool = False,
         r = np.flatnonzero(refl)
         o, d, w, src = y[r] + n[r] * SURFACE_EPS_MM, reflect(di[r], n[r]), wi[r], si[r]
     return Photons.cat(parts)
+
+
+def fresnel_choice(R: np.ndarray, rng) -> np.ndarray:
+    """Interreflection's entry: reflect (True) with probability ``R``, the reflected light traced on."""
+    return rng.random(len(R)) < R
+
+
+def reenter(boundary, medium: Medium, y, n, d_out, w, src, rng, stats: WalkStats) -> Photons:
+    """Interreflection: light that left the object at ``y`` (facet normals ``n``) along ``d_out`` is traced
+    outside and enters the object again where it hits it (Fresnel by choice, all bounces)."""
+    return enter(boundary, medium, y + n * SURFACE_EPS_MM, d_out, w, src, rng, stochastic=True, stats=stats)
 
 
 def walk(source, medium: Medium, boundary, rng: np.random.Generator, hooks: Hooks, n_src: int,
@@ -275,8 +286,7 @@ def walk(source, medium: Medium, boundary, rng: np.random.Generator, hooks: Hook
                 hooks.escape(act.src[ti], yt, dt, wt, face[ti], rng)
                 w[ti] = 0.0
                 if interreflection:
-                    back = enter(boundary, medium, yt + nt * SURFACE_EPS_MM, dt, wt, act.src[ti], rng,
-                                 stochastic=True, stats=stats)
+                    back = reenter(boundary, medium, yt, nt, dt, wt, act.src[ti], rng, stats)
                     if len(back):
                         stats.reentered += len(back)
                         _tally(stats.escaped, back.src, -back.w)  # it did not leave after all
@@ -303,4 +313,4 @@ def walk(source, medium: Medium, boundary, rng: np.random.Generator, hooks: Hook
     return stats
 
 
-__all__ = ["Photons", "Hooks", "WalkStats", "enter", "walk"]
+__all__ = ["Photons", "Hooks", "WalkStats", "enter", "walk", "reenter", "fresnel_choice"]
