@@ -12,6 +12,7 @@
     disco bench accuracy [--quick] [--out DIR] [--docs docs/]
     disco calibrate {intrinsics,pose,projector,white-balance,drift} ...
     disco bench calibration [--out DIR] [--figures DIR]
+    disco bench montecarlo [--quick]
 
 Errors from ``disco_core`` (``DiscoError``) print one line naming what, where and the fix, and exit 2.
 """
@@ -211,8 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration", "all"],
-                   help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all')")
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration",
+                                    "montecarlo", "all"],
+                   help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "
+                        "Monte Carlo truth's speed (a few minutes; not part of 'all')")
     s.add_argument("--out", default="bench_out")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")

@@ -140,6 +140,11 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
 
         parts.append(table(bench_relight(), TITLE))
         parts.append(table(bench_full_relight(figures=Path(figures) if figures is not None else out), FULL_TITLE))
+    if what == "montecarlo":  # minutes: not part of 'all'
+        from ..simulate.montecarlo.bench import TITLE as MC_TITLE
+        from ..simulate.montecarlo.bench import bench_montecarlo
+
+        parts.append(table(bench_montecarlo(quick), MC_TITLE))
     text = "\n".join(parts)
     atomic_write_bytes(out / f"bench_{what}.md", text.encode())
     return text
