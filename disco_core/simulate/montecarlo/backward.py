@@ -55,8 +55,7 @@ class _Gather(Hooks):
                 con = connect(self.b, self.m, x, d_in, g, np.asarray(l.position, float), rng, self.occ[i])
                 le = intensity(l, -con.out, self.c)
             if con.row.size:
-                self.img[i] += np.bincount(src[con.row], weights=w[con.row] * con.value * le,
-                                           minlength=self.img.shape[1])
+                np.add.at(self.img[i], src[con.row], w[con.row] * con.value * le)
 
     def escape(self, src, y, d_out, w, face, rng):
         if not self.env:
@@ -69,7 +68,7 @@ class _Gather(Hooks):
             for occ in self.occ[i]:
                 ok &= ~occ.intersect(o, d_out).hit
             val = np.where(ok, w * environment_radiance(self.lights[i], d_out, self.c), 0.0)
-            self.img[i] += np.bincount(src, weights=val, minlength=self.img.shape[1])
+            np.add.at(self.img[i], src, val)
 
 
 def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.random.Generator,

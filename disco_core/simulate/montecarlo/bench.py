@@ -67,27 +67,33 @@ def bench_montecarlo(quick: bool = False, faces: int = 20480) -> list[dict]:
     rows.append({"run": "walk only, red, one spot", "photons": n, "seconds": round(s, 2),
                  "photons/s": round(n / s), "collisions/photon": round(st.collisions / n, 1),
                  "collisions/s": f"{st.collisions / s:.3g}", "noise": "-"})
-    # 2. one spot with connections to 4 cameras of 128^2
+    # 2. spots streamed through one walk (as a capture does) with connections to 4 cameras of 128^2
     cams = _cams(4, 128)
-    k = max(1, n // 4)
-    hooks = CameraHooks(b, med, cams, 2)
+    n_spots, per = (4, 250) if quick else (16, 1500)
+    ang = np.linspace(0.0, 2 * np.pi, n_spots, endpoint=False)
+    aims = np.array([20.0, 5.0, 25.0]) + 6.0 * np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n_spots)])
+    dd = (aims - proj) / np.linalg.norm(aims - proj, axis=1, keepdims=True)
+    hh = b.intersect(np.broadcast_to(proj, dd.shape), dd)
+    hooks = CameraHooks(b, med, cams, 2 * n_spots)
     t0 = time.perf_counter()
-    walk(RaySource(beam_sampler(proj, d, dist, 1.0, k, True), k, b, med), med, b, rng, hooks, 2)
+    walk(RaySource(beam_sampler(proj, dd, hh.t, 1.0, per, True), n_spots * per, b, med), med, b, rng, hooks,
+         2 * n_spots)
     s = time.perf_counter() - t0
-    img = hooks.images
-    tot = img.sum(axis=0)
-    se = 0.5 * np.abs(img[0] - img[1])
-    sel = tot > 1e-3 * tot.max()
+    img = hooks.images.reshape(n_spots, 2, -1)
+    tot = img.sum(axis=1)
+    se = 0.5 * np.abs(img[:, 0] - img[:, 1])
+    sel = tot > 1e-3 * tot.max(axis=1, keepdims=True)
     rel = float(np.sqrt(np.mean((se[sel] / tot[sel]) ** 2))) if sel.any() else float("nan")
-    rows.append({"run": "one spot, red, 4 cameras 128^2", "photons": k, "seconds": round(s, 2),
-                 "photons/s": round(k / s), "collisions/photon": "-",
+    k = n_spots * per
+    rows.append({"run": f"{n_spots} spots x {per} photons in one walk, red, 4 cameras 128^2", "photons": k,
+                 "seconds": round(s, 2), "photons/s": round(k / s), "collisions/photon": "-",
                  "collisions/s": f"{hooks.n_connections / s:.3g} connections/s",
                  "noise": f"{rel:.2f} rel. SE per lit pixel (RMS, > 1e-3 peak)"})
     per_spot = s / k * 4000
     rows.append({"run": "validation capture, extrapolated: 406 spots x 3 colours, 4000 photons/spot",
                  "photons": 406 * 3 * 4000, "seconds": round(406 * 3 * per_spot), "photons/s": round(k / s),
                  "collisions/photon": "-", "collisions/s": "-",
-                 "noise": f"{rel * np.sqrt(k / 4000):.2f} rel. SE per lit pixel"})
+                 "noise": f"{rel * np.sqrt(per / 4000):.2f} rel. SE per lit pixel"})
     # 3. a truth image: environment lobe, camera-side path tracing, 128^2
     from ...specs import LightSpec
     from .backward import render_backward

@@ -58,7 +58,7 @@ class CameraHooks(Hooks):
             ok = pix >= 0
             val = w[con.row[ok]] * con.value[ok] / omega[ok]
             idx = (src[con.row[ok]] * len(self.cameras) + ci) * (self.H * self.W) + pix[ok]
-            self.images.reshape(-1)[:] += np.bincount(idx, weights=val, minlength=self.images.size)
+            np.add.at(self.images.reshape(-1), idx, val)  # O(connections), not O(image size)
 
 
 def pixel_of(cam: Camera, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

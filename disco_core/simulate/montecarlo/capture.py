@@ -42,8 +42,9 @@ from .settings import MonteCarloSettings
 from .sources import RaySource
 from .walk import walk
 
-#: photons walked together (several spots share one walk: numpy works on large arrays)
-_WALK_BATCH = 32768
+#: one walk serves as many spots as fit this many accumulated image values (float64): the photons of all
+#: its spots stream through one batch, so numpy works on full arrays until the walk's very end
+_WALK_IMAGE_VALUES = 24_000_000
 
 
 def beam_offsets(dirs: np.ndarray, dist: np.ndarray, u: np.ndarray, v: np.ndarray, radius_mm: float,
@@ -114,7 +115,7 @@ class MonteCarloCapture:
             d_c = h.points - proj.position
             dist = np.linalg.norm(d_c, axis=1)
             d_c /= dist[:, None]
-            per_walk = max(1, _WALK_BATCH // max(n_per, 1))
+            per_walk = max(1, _WALK_IMAGE_VALUES // (2 * len(cams) * cams[0].height * cams[0].width))
             for c in range(3):
                 med = self.media[c]
                 for s0 in range(0, k, per_walk):

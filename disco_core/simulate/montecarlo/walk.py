@@ -121,8 +121,9 @@ class WalkStats:
 
 
 def _tally(acc: np.ndarray, src: np.ndarray, w: np.ndarray) -> None:
+    """``acc[src] += w`` (repeated indices add up); O(len(src)), not O(len(acc))."""
     if len(src):
-        acc += np.bincount(src, weights=w, minlength=len(acc))[:len(acc)]
+        np.add.at(acc, src, w)
 
 
 def enter(boundary, medium: Medium, o, d, w, src, rng, stochastic: bool = False,
