@@ -93,3 +93,30 @@ def test_plane_refraction_obeys_snell_and_geometry_term():
         ts.append((yy - x) / np.linalg.norm(yy - x, axis=1, keepdims=True) - t0)
     dw = np.linalg.norm(np.cross(ts[0], ts[1]), axis=1)
     assert dw / h**2 == pytest.approx(G, rel=2e-3)
+
+
+def test_the_engine_imports_no_render_and_no_optics_code():
+    """The truth shares no light, Fresnel or shading code with the model: no module of the Monte Carlo
+    package imports disco_core.render or disco_core.optics (it reads material *numbers* through
+    simulate.material_field, which the diffusion truth owns)."""
+    import ast
+    from pathlib import Path
+
+    import disco_core.simulate.montecarlo as pkg
+
+    bad = []
+    base = ["disco_core", "simulate", "montecarlo"]
+    for f in sorted(Path(pkg.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                root = base[:len(base) - node.level + 1] if node.level else []
+                mods = [".".join(root + ([node.module] if node.module else []))]
+                mods += [m + "." + a.name for m in mods for a in node.names]
+            elif isinstance(node, ast.Import):
+                mods = [a.name for a in node.names]
+            else:
+                continue
+            for m in mods:
+                if m.startswith(("disco_core.render", "disco_core.optics")):
+                    bad.append((f.name, m))
+    assert bad == []

@@ -14,7 +14,6 @@ import numpy as np
 
 from ...geometry.frames import Camera, intrinsics, look_at
 from ...geometry.mesh import make_mesh
-from ..material_field import MaterialField
 from .boundary import MeshBoundary
 from .camera import CameraHooks
 from .capture import beam_sampler
@@ -22,6 +21,8 @@ from .medium import Medium
 from .sources import RaySource
 from .walk import Hooks, walk
 
+#: Jensen et al. 2001's marble, red channel: sigma_s' and sigma_a in mm^-1 (the numbers of optics/dipole.py)
+MARBLE_RED = (2.19, 0.0021)
 TITLE = "Monte Carlo truth: speed on a 70 mm marble sphere (this machine, 2 shared cores)"
 
 
@@ -44,13 +45,10 @@ def _cams(n: int, size: int):
 
 
 def bench_montecarlo(quick: bool = False, faces: int = 20480) -> list[dict]:
-    from ...optics.dipole import Material  # the material's numbers only (data), to build the field
-
     mesh = _sphere(faces)
     b = MeshBoundary(mesh)
     b.safe_distance(np.zeros((1, 3)))
-    field = MaterialField(Material.named("marble"), eta=1.3)
-    med = Medium.from_field(field, 0, 0.0)
+    med = Medium(MARBLE_RED[0], MARBLE_RED[1], 0.0, 1.3)
     rows = []
     rng = np.random.default_rng(0)
     proj = np.array([200.0, 50.0, 150.0])
