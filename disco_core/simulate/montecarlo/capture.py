@@ -100,7 +100,8 @@ class MonteCarloCapture:
         return np.random.default_rng([self.seed & 0xFFFFFFFF, 0x3C4F, *[int(k) for k in key]])
 
     def _angle(self, ai: int) -> dict:
-        """Responses of every camera of turntable angle ``ai``: ``{view index: (k, 3, H*W) float32}``."""
+        """Responses of every camera of turntable angle ``ai``: ``{view index: (k, 3, H*W) float32}``, computed
+        once by one walk per colour for all cameras of the angle and held until each view is served."""
         if ai in self._cache:
             return self._cache[ai]
         t0 = time.perf_counter()
@@ -134,7 +135,7 @@ class MonteCarloCapture:
                         out[vi][s0:s1, c] = both.sum(axis=1)
                         self._noise(vi, c, both)
             self.stats["photons"] += 3 * k * n_per
-        self._cache = {ai: out}
+        self._cache[ai] = out  # kept until each of its views has been served (the views come camera by camera)
         self.stats["seconds_frames"] += time.perf_counter() - t0
         return out
 
@@ -160,7 +161,11 @@ class MonteCarloCapture:
     def response(self, vi: int) -> np.ndarray:
         """``(k, 3, H*W) float32`` radiance per mW of laser power of view ``vi``'s frames."""
         ai = self.poses[vi][1]
-        return self._angle(ai)[vi]
+        views = self._angle(ai)
+        resp = views.pop(vi)
+        if not views:
+            del self._cache[ai]
+        return resp
 
     def lit_image(self, vi: int, cam: Camera, hit: np.ndarray, value_at_full_scale: float) -> np.ndarray:
         """The fully lit image ``(H, W, 3) float32`` (frame values) of view ``vi``; see the module docstring."""
