@@ -12,6 +12,7 @@
     disco bench accuracy [--quick] [--out DIR] [--docs docs/]
     disco calibrate {intrinsics,pose,projector,white-balance,drift} ...
     disco bench calibration [--out DIR] [--figures DIR]
+    disco bench montecarlo [--quick]
 
 Errors from ``disco_core`` (``DiscoError``) print one line naming what, where and the fix, and exit 2.
 """
@@ -112,7 +113,8 @@ def _cmd_evaluate(a) -> int:
     from .render.evaluate import evaluate
     from .simulate.scene import load_scene
 
-    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out), log=lambda s: print(s, file=sys.stderr, flush=True))
+    metrics = evaluate(a.bundle, load_scene(a.scene), Path(a.out), log=lambda s: print(s, file=sys.stderr, flush=True),
+                       truth_dir=Path(a.truth) if a.truth else None)
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -234,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("bundle")
     s.add_argument("--scene", required=True)
     s.add_argument("--out", required=True)
+    s.add_argument("--truth", default=None,
+                   help="the capture's truth folder (CAPTURE.truth): needed when the scene's truth is montecarlo "
+                        "(its truth images are rendered by disco simulate and read from there)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("demo", help="simulate -> process -> evaluate on the shipped scene; writes a report")
@@ -246,8 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration", "all"],
-                   help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all')")
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration",
+                                    "montecarlo", "all"],
+                   help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "
+                        "Monte Carlo truth's speed (a few minutes; not part of 'all')")
     s.add_argument("--out", default="bench_out")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")

@@ -283,9 +283,33 @@ def figure_baselines(path, truth, full, baselines: dict, mask, title: str = "") 
     return save_figure(fig, path)
 
 
+def _mc_truth(scene: Scene, truth_dir, ls, cam):
+    """The cached Monte Carlo truth images of lights ``ls`` from ``cam`` (rendered by ``disco simulate``
+    into ``truth_dir``): ``(images (n, H, W, 3), mask (H, W) fully covered pixels, se (n, H, W, 3))``."""
+    from ..simulate.montecarlo.truth_folder import read_eval_truth
+
+    where = str(scene.path)
+    if truth_dir is None:
+        raise SchemaError("the scene's truth is Monte Carlo: its truth images are rendered by `disco simulate`",
+                          where, "pass the capture's truth folder (disco evaluate --truth CAPTURE.truth)")
+    imgs, ses, mask = [], [], None
+    for l in ls:
+        got = read_eval_truth(Path(truth_dir), l.name, cam)
+        if got is None:
+            raise SchemaError("no Monte Carlo truth images in the truth folder", str(truth_dir),
+                              "run `disco simulate` on the scene (truth = \"montecarlo\", [montecarlo] eval_images)")
+        img, se, cov, _ = got
+        imgs.append(img)
+        ses.append(se)
+        full = np.asarray(cov) >= 1.0 - 1e-9  # partly covered silhouette pixels are not scored
+        mask = full if mask is None else mask & full
+    return np.stack(imgs), mask, np.stack(ses)
+
+
 def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
              progress: Callable[[str, int, int], None] | None = None, n_samples: int = TRUTH_SAMPLES,
-             figures: bool = True, baselines: bool = True, log: Callable[[str], None] | None = None) -> dict:
+             figures: bool = True, baselines: bool = True, log: Callable[[str], None] | None = None,
+             truth_dir=None) -> dict:
     """Relight the model at ``model_path`` and the truth under ``scene.eval_lights`` from
     ``scene.eval_camera`` (a light with its own ``[evaluate.lights.camera]`` from that camera:
     ``scene.camera_for(name)``); score F on ``columns`` random columns (seeded by ``scene.seed``).
@@ -303,6 +327,12 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     receives one line per warning of the dipole fit (:attr:`~disco_core.render.dipole_fit.DipoleFit.warnings`:
     a parameter at its bound, a large energy or shape residual), which ``dipole.warnings`` also holds.
     A bundle that checked itself in processing adds its ``closure.*`` keys (:func:`closure_metrics`).
+
+    A scene whose ``truth = "montecarlo"`` is scored against the truth images ``disco simulate``
+    rendered into the capture's truth folder ``truth_dir`` (never re-rendered here), on the pixels the
+    object fully covers; ``relight.<light>.truth_noise`` is the truth's noise floor over the scored
+    pixels (RMS of its standard error / RMS of the truth), and F is not scored against the diffusion
+    truth (``F.skipped`` says why).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -321,6 +351,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     for i, l in enumerate(lights):
         groups.setdefault(id(scene.camera_for(l.name)), []).append(i)
     img_m, img_t, masks = [None] * len(lights), [None] * len(lights), [None] * len(lights)
+    mc = scene.truth == "montecarlo"
+    noise = [None] * len(lights)
     base, fit, t_base, t_truth = {}, None, {}, 0.0
     for ids in groups.values():  # loop over cameras (one or two)
         ls = [lights[i] for i in ids]
@@ -328,8 +360,11 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         im_m, mask_m = model_images(model, ls, cam, fresnel)
         step("relight", 1, 1)
         t1 = time.perf_counter()
-        im_t, mask_t = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
-                                   n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
+        if mc:
+            im_t, mask_t, se_t = _mc_truth(scene, truth_dir, ls, cam)
+        else:
+            im_t, mask_t = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
+                                       n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
         t_truth += time.perf_counter() - t1
         mask = mask_m & mask_t
         same = same_surface_mask(model.mesh, scene.mesh, cam)  # None unless the model has a mesh of its own
@@ -349,12 +384,18 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
             step("baselines", 1, 1)
         for j, i in enumerate(ids):
             img_m[i], img_t[i], masks[i] = im_m[j], im_t[j], mask
+            if mc:
+                from ..simulate.montecarlo.truth_folder import noise_floor
+
+                noise[i] = noise_floor(im_t[j], se_t[j], mask)
 
     metrics: dict = {}
     for i, l in enumerate(lights):
         mask = masks[i]
         for k, v in image_metrics(img_m[i], img_t[i], mask).items():
             metrics[f"relight.{l.name}.{k}"] = v
+        if noise[i] is not None:
+            metrics[f"relight.{l.name}.truth_noise"] = noise[i]
         name = _safe_name(l.name)
         write_exr_image(out_dir / f"truth_{name}.exr", img_t[i])
         write_exr_image(out_dir / f"model_{name}.exr", img_m[i])
@@ -377,13 +418,18 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         for w in ([] if isinstance(fit, str) or log is None else fit.warnings):
             log(f"dipole baseline ({fit.mode} fit): warning: {w}")
         metrics["seconds_baselines"] = float(sum(t_base.values()))
-    metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
+    if mc:
+        metrics["F.skipped"] = ("the truth is Monte Carlo: F has no diffusion truth_F to be scored against "
+                                "(the relit images are the score)")
+    else:
+        metrics.update(score_F(model, scene.material, columns, seed=scene.seed))
     step("F", 1, 1)
     metrics.update(closure_metrics(model, out_dir if figures else None, Path(model_path)))
     if figures:
         f4 = _figure4(model, out_dir, str(Path(model_path) / "diagnostics"))
         metrics["figure4"] = f4.name if f4 is not None else None
-    metrics.update({"seconds": time.perf_counter() - t0, "seconds_truth": t_truth, "n_samples": int(n_samples),
+    metrics.update({"truth": scene.truth, "seconds": time.perf_counter() - t0, "seconds_truth": t_truth,
+                    "n_samples": int(n_samples),
                     "figures_dir": str(out_dir)})
     atomic_write_json(out_dir / "metrics.json", metrics)
     return metrics
