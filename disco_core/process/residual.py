@@ -14,8 +14,13 @@ carried half the truth's energy; the relit images were blotchy and lost to a hom
     q_sr = y_sr / P_spot(s, r)          (the spot's residual at row r; ~1 where the prior is right)
 
 The residual varies slowly with where the light enters (the prior carries the steep part), so it is
-moved to the vertices near the spot with a Gaussian weight of the distance (bandwidth ``h``: half the
-scan's median spot spacing, out to ``reach`` bandwidths, across surfaces whose normals agree) — each
+moved to the vertices near the spot as a *ratio of sums* — ``q[r, k] = sum_s w_sk y_sr / sum_s w_sk
+P_spot(s, r)`` — so that near the diagonal the spots whose prior predicts the most light at r (the
+nearest) dominate, as in the paper's splat, and a sharp change of the surface (a painted patch's edge)
+is not smeared by far spots' equal votes; the weights ``w_sk`` are Gaussian in the distance with a Gaussian weight of the distance — per vertex the bandwidth
+``h_j`` is the distance to its ``neighbours``-th nearest distinct spot (so dense and sparse parts of a
+scan, and a mesh coarser or finer than the spots, all get a few spots' worth), at least half the
+mesh's median edge, out to ``reach`` bandwidths, across surfaces whose normals agree — each
 vertex's column is a weighted mean of its nearby spots' residuals (confidence-weighted like §6.1's
 splat: viewing and incidence cosines). Entries whose mean lies below ``detect_sigma`` noise sigmas are
 censored (as in :mod:`.resample`). The residual matrix is then hole-filled with the paper's own filters
@@ -53,14 +58,19 @@ _ROW_BLOCK = 128
 class ResidualOptions:
     """The transfer of spot residuals to vertices (module docstring)."""
 
-    bandwidth_mm: float | None = None  # Gaussian bandwidth h (mm); None: half the median spot spacing
-    reach: float = 2.0  # vertices within reach * h of a spot receive its residual
+    bandwidth_mm: float | None = None  # a fixed Gaussian bandwidth h (mm); None: adaptive, per vertex
+    neighbours: int = 1  # adaptive: h_j = distance from vertex j to its neighbours-th nearest distinct spot
+    max_bandwidth_spacings: float = 4.0  # ... but at most this many median spot spacings (beyond: not reached)
+    reach: float = 2.0  # vertices within reach * h_j of a spot receive its residual
     min_normal_cos: float = 0.5  # ... and only where the vertex normal agrees with the spot's
     detect_sigma: float = DETECT_SIGMA  # censoring threshold (noise sigmas of the mean)
+    min_prior_snr: float = 1.0  # an entry steers the fill only where the prior predicts this many noise sigmas
 
     def check(self) -> None:
         if self.bandwidth_mm is not None and not (self.bandwidth_mm > 0 and np.isfinite(self.bandwidth_mm)):
             raise InputError(f"bandwidth_mm = {self.bandwidth_mm}", "ResidualOptions", "give a length > 0 (mm)")
+        if int(self.neighbours) < 1:
+            raise InputError(f"neighbours = {self.neighbours}", "ResidualOptions", "give a whole number >= 1")
         if not (self.reach > 0 and np.isfinite(self.reach)):
             raise InputError(f"reach = {self.reach}", "ResidualOptions", "give a number of bandwidths > 0")
 
@@ -91,26 +101,44 @@ class ResidualResult:
     columns_known: np.ndarray | None = None
 
 
-def transfer_weights(mesh: Mesh, points, normals, conf, h: float, reach: float, min_cos: float) -> sp.csr_matrix:
-    """``(n_spots, N)`` weights ``conf_s exp(-d^2 / 2 h^2)`` of the vertices within ``reach h`` of each spot
-    whose normals agree (``n_s . n_j >= min_cos``)."""
+def bandwidths(mesh: Mesh, points, options: ResidualOptions) -> tuple[np.ndarray, float]:
+    """``(h (N,) mm, spacing mm)``: each vertex's transfer bandwidth (module docstring; 0 = not reached)."""
+    u = np.unique(np.round(np.asarray(points, float), 4), axis=0)
+    spacing = spot_spacing_mm(u)
+    N = mesh.n_vertices
+    if options.bandwidth_mm is not None:
+        return np.full(N, float(options.bandwidth_mm)), spacing
+    k = min(int(options.neighbours), len(u))
+    d, _ = cKDTree(u).query(mesh.vertices, k=k)
+    dk = d if d.ndim == 1 else d[:, -1]
+    h = np.maximum(dk, 0.5 * float(np.median(mesh.edge_lengths)))
+    h = np.where(dk <= options.max_bandwidth_spacings * max(spacing, 1e-6), h, 0.0)
+    return h, spacing
+
+
+def transfer_weights(mesh: Mesh, points, normals, conf, h: np.ndarray, reach: float, min_cos: float) -> sp.csr_matrix:
+    """``(n_spots, N)`` weights ``conf_s exp(-d^2 / 2 h_j^2)`` of the vertices j within ``reach h_j`` of each
+    spot whose normals agree (``n_s . n_j >= min_cos``); ``h (N,)`` per vertex (0: never)."""
     X = mesh.vertices
     tree = cKDTree(X)
     P = np.asarray(points, float).reshape(-1, 3)
-    lists = tree.query_ball_point(P, reach * h)
+    lists = tree.query_ball_point(P, reach * float(h.max(initial=0.0)))
     cnt = np.array([len(l) for l in lists], np.int64)
     rows = np.repeat(np.arange(len(P)), cnt)
     cols = np.concatenate([np.asarray(l, np.int64) for l in lists]) if cnt.sum() else np.zeros(0, np.int64)
     d = np.linalg.norm(X[cols] - P[rows], axis=1)
-    w = np.exp(-0.5 * (d / h) ** 2) * np.asarray(conf, float)[rows]
-    ok = np.einsum("ij,ij->i", mesh.vertex_normals[cols], np.asarray(normals, float)[rows]) >= min_cos
-    return sp.csr_matrix((w[ok], (rows[ok], cols[ok])), shape=(len(P), mesh.n_vertices))
+    hj = h[cols]
+    ok = (hj > 0) & (d < reach * hj)
+    ok &= np.einsum("ij,ij->i", mesh.vertex_normals[cols], np.asarray(normals, float)[rows]) >= min_cos
+    w = np.exp(-0.5 * (d[ok] / hj[ok]) ** 2) * np.asarray(conf, float)[rows[ok]]
+    return sp.csr_matrix((w, (rows[ok], cols[ok])), shape=(len(P), mesh.n_vertices))
 
 
 def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions,
-               h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """``(num, den, nsg)`` each ``(N, N, 3) float32`` — the confidence-weighted sums of residuals, of
-    weights and of the residuals' noise sigmas, ``[r, k]`` = row r, column k — and statistics."""
+               h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """``(num, den, nsg)`` each ``(N, N, 3) float32`` — the transfer- and confidence-weighted sums of the
+    samples, of the prior's predictions for them and of their noise sigmas, ``[r, k]`` = row r, column k
+    (the residual is ``num / den``) — and statistics."""
     N = mesh.n_vertices
     num = np.zeros((N, N, 3), np.float32)
     den = np.zeros((N, N, 3), np.float32)
@@ -149,12 +177,10 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
             if cols.size == 0:
                 continue
             Tc = Tb[:, cols].T.tocsr()  # (|cols|, a)
-            q = b.values / Pc
-            qs = b.sigma() / Pc
-            ix = np.ix_(rows, cols)
-            num[ix + (c,)] += np.asarray(Tc @ (q * w_rows)).T
-            den[ix + (c,)] += np.asarray(Tc @ w_rows).T
-            nsg[ix + (c,)] += np.asarray(Tc @ (qs * w_rows)).T
+            ix = np.ix_(rows, cols)  # ratio of sums: measured over predicted, weight x confidence
+            num[ix + (c,)] += np.asarray(Tc @ (b.values * w_rows)).T
+            den[ix + (c,)] += np.asarray(Tc @ (Pc * w_rows)).T
+            nsg[ix + (c,)] += np.asarray(Tc @ (b.sigma() * w_rows)).T
             st["samples"] += int(m.sum())
         st["transfer_seconds"] += time.perf_counter() - t1
     return num, den, nsg, st
@@ -166,17 +192,20 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
     options = options or ResidualOptions()
     options.check()
     t0 = time.perf_counter()
-    spacing = spot_spacing_mm(spots["point"])
-    h = float(options.bandwidth_mm) if options.bandwidth_mm is not None else 0.5 * max(spacing, 1e-3)
+    h, spacing = bandwidths(mesh, spots["point"], options)
     num, den, nsg, st = accumulate(mesh, samples, spots, beams, prior, options, h)
     N = mesh.n_vertices
     seen = den > 0
     q = np.where(seen, num / np.maximum(den, 1e-30), 0.0).astype(np.float32)
     censored = seen & (num < np.float32(options.detect_sigma) * nsg)
+    measured = seen & ~censored
+    # the residual of an entry the prior predicts far below its noise says more about the noise than the
+    # material: such entries keep their measured value but do not steer the fill
+    informative = den >= np.float32(options.min_prior_snr) * nsg
     bound = np.where(seen, np.float32(options.detect_sigma) * nsg / np.maximum(den, 1e-30), 0.0).astype(np.float32)
     del num, nsg
-    known = seen.all(axis=2) & ~censored.any(axis=2)
-    partial = seen.all(axis=2) & censored.any(axis=2) & ~censored.all(axis=2)
+    known = (measured & informative).all(axis=2)
+    partial = measured.any(axis=2) & ~known
     reached = known.any(axis=0)
     cols = diagnostic_columns(reached, known)
     cols_before = np.where(known[:, cols, None], q[:, cols], 0.0).astype(np.float32)
@@ -187,16 +216,17 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
                      progress=progress)
     t_fill = time.perf_counter() - t1
     Q = res.F
-    # partly censored entries: the measured channels win, the censored ones stay below their bound
+    # entries measured in some channel but not used by the fill: the measured channels win, the censored
+    # ones stay below their bound
     pr, pk = np.nonzero(partial)
     if pr.size:
-        meas = ~censored[pr, pk]
-        Q[pr, pk] = np.where(meas, q[pr, pk], np.minimum(Q[pr, pk], bound[pr, pk]))
+        Q[pr, pk] = np.where(measured[pr, pk], q[pr, pk], np.minimum(Q[pr, pk], bound[pr, pk]))
     cr, ck = np.nonzero(censored.all(axis=2))
     if cr.size:
         Q[cr, ck] = np.minimum(Q[cr, ck], bound[cr, ck])
     del bound
-    st.update(spot_spacing_mm=spacing, bandwidth_mm=h, reached_fraction=float(reached.mean()),
+    st.update(spot_spacing_mm=spacing, bandwidth_mm_median=float(np.median(h[h > 0])) if np.any(h > 0) else 0.0,
+              reached_fraction=float(reached.mean()),
               known_fraction=float(known.mean()), censored_fraction=float(censored.any(axis=2).mean()),
               fill=res.stats, fill_seconds=t_fill, seconds=time.perf_counter() - t0)
     return ResidualResult(Q, known | known.T, reached, st, cols, cols_before, cols_known)
@@ -234,4 +264,4 @@ def form(prior: Prior, mesh: Mesh, q: np.ndarray, P: sp.csr_matrix | None = None
     return F
 
 
-__all__ = ["ResidualOptions", "ResidualResult", "estimate", "form", "accumulate", "transfer_weights", "spot_spacing_mm"]
+__all__ = ["ResidualOptions", "ResidualResult", "estimate", "form", "accumulate", "bandwidths", "transfer_weights", "spot_spacing_mm"]
