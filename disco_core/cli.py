@@ -163,6 +163,14 @@ def _cmd_bench(a) -> int:
         print(table(res["rows"], "Calibration: recovered errors against the issue's limits"))
         print("seconds: " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
         return 0 if all(r["result"] != "FAIL" for r in res["rows"]) else 1
+    if a.what == "validation":
+        from .report.validation import run_validation
+
+        res = run_validation(Path(a.out), a.split, a.scenes.split(",") if a.scenes else None, sweep=a.sweep,
+                             docs=Path(a.docs) if a.docs else None,
+                             log=None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+        print(f"{len(res)} scene runs; results in {Path(a.out) / 'validation.json'}")
+        return 0
     print(run_bench(a.what, Path(a.out), quick=a.quick, figures=Path(a.figures) if a.figures else None))
     return 0
 
@@ -252,14 +260,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
     s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration",
-                                    "montecarlo", "all"],
+                                    "montecarlo", "validation", "all"],
                    help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "
                         "Monte Carlo truth's speed (a few minutes; not part of 'all')")
     s.add_argument("--out", default="bench_out")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")
-    s.add_argument("--docs", help="accuracy: also write accuracy-vs-time.md and figures/ into this folder (docs/)")
+    s.add_argument("--docs", help="accuracy: also write accuracy-vs-time.md and figures/ into this folder (docs/); "
+                   "validation: validation.md (tuning.md with --sweep)")
+    s.add_argument("--split", choices=["tuning", "held-out", "all"], default="held-out",
+                   help="validation: the scenes to run (disco_core/data/validation/index.toml)")
+    s.add_argument("--scenes", help="validation: only these scenes (comma-separated names)")
+    s.add_argument("--sweep", action="store_true", help="validation: the tuning sweep of processing variants")
     s.set_defaults(func=_cmd_bench)
 
     from .rig.acquire_cli import add_parsers as _rig_parsers   # disco plan, disco acquire (the real rig)

@@ -15,7 +15,8 @@ rule is chosen per (pair, fan face), vectorised over pairs:
   with a polar rule graded towards ``p`` (exact in the limit of any peak width: a laser spot's
   response is peaked within ``1/sigma_t`` of it, far below the edge length);
 - the point is a corner of the face (a vertex point, ``avg_k f(x_r)``): the polar rule at that corner;
-- the face is near (centroid within ``NEAR_FACTOR`` longest edges): a 100-point centroid rule;
+- the face is near (centroid within ``NEAR_FACTOR`` longest edges): Dunavant's rule on its
+  ``NEAR_LEVEL^2`` sub-triangles;
 - far (beyond ``FAR_FACTOR`` longest edges): Strang's 3-point degree-2 rule;
 - otherwise Dunavant's 7-point degree-5 rule.
 
@@ -35,8 +36,8 @@ from .mesh import Mesh
 NEAR_FACTOR = 2.0
 #: ... and beyond this many, the 3-point rule
 FAR_FACTOR = 5.0
-#: the fine rule: centroids of the NEAR_LEVEL^2 regular sub-triangles
-NEAR_LEVEL = 10
+#: the fine rule: Dunavant's rule on each of the NEAR_LEVEL^2 regular sub-triangles (degree 5 on each)
+NEAR_LEVEL = 2
 #: polar rule: Gauss-Legendre panels in the radial parameter s (graded towards the corner), POLAR_S
 #: points each, POLAR_T points in the angle
 POLAR_PANELS = (0.0, 1e-3, 1e-2, 0.1, 0.4, 1.0)
@@ -62,6 +63,18 @@ def centroid_rule(m: int) -> tuple[np.ndarray, np.ndarray]:
     b1 = np.r_[(3 * i[up] + 1), (3 * i[down] + 2)] / (3.0 * m)
     b2 = np.r_[(3 * j[up] + 1), (3 * j[down] + 2)] / (3.0 * m)
     return np.column_stack([1.0 - b1 - b2, b1, b2]), np.full(m * m, 1.0 / (m * m))
+
+
+def subdivided_rule(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dunavant's 7-point rule on each of the ``m^2`` regular sub-triangles: ``(bary (7 m^2, 3), weights)``."""
+    i, j = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+    up, down = (i + j) <= m - 1, (i + j) <= m - 2
+    cu = np.stack([np.c_[i[up], j[up]], np.c_[i[up] + 1, j[up]], np.c_[i[up], j[up] + 1]], axis=1)
+    cd = np.stack([np.c_[i[down] + 1, j[down]], np.c_[i[down], j[down] + 1], np.c_[i[down] + 1, j[down] + 1]], axis=1)
+    corners = np.concatenate([cu, cd]).astype(float) / m  # (t, 3, 2) in (b1, b2)
+    b, w = DUNAVANT7
+    b12 = np.einsum("qk,tkd->tqd", b, corners).reshape(-1, 2)
+    return np.column_stack([1.0 - b12.sum(axis=1), b12]), np.tile(w, len(corners)) / (m * m)
 
 
 def polar_st() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -148,7 +161,7 @@ def fan_quadrature(mesh: Mesh, points, vertices, point_faces=None, point_bary=No
     rest = ~inside & (corner < 0)
     near = rest & (dist < NEAR_FACTOR * longest)
     far = rest & (dist >= far_factor * longest)
-    rules = [(rest & ~near & ~far, DUNAVANT7), (near, centroid_rule(NEAR_LEVEL)), (far, STRANG3)]
+    rules = [(rest & ~near & ~far, DUNAVANT7), (near, subdivided_rule(NEAR_LEVEL)), (far, STRANG3)]
     rules += [(corner == m, corner_rule(m)) for m in range(3)]
     for sel, (b, w) in rules:
         idx = np.flatnonzero(sel)
@@ -195,7 +208,7 @@ def face_quadrature(mesh: Mesh, points, faces, point_faces=None, point_bary=None
     dist = np.linalg.norm(tri.mean(axis=1) - P, axis=1)
     rest = ~inside & (corner < 0)
     near = rest & (dist < NEAR_FACTOR * longest)
-    rules = [(rest & ~near, DUNAVANT7), (near, centroid_rule(NEAR_LEVEL))]
+    rules = [(rest & ~near, DUNAVANT7), (near, subdivided_rule(NEAR_LEVEL))]
     rules += [(corner == m, corner_rule(m)) for m in range(3)]
     for sel, (b, w) in rules:
         idx = np.flatnonzero(sel)

@@ -338,41 +338,95 @@ def _corner_matrix(mesh: Mesh):
     return sps.csr_matrix((np.ones(3 * F), (mesh.faces.ravel(), np.arange(3 * F))), shape=(mesh.n_vertices, 3 * F))
 
 
-#: vertex_prior uses the fan-moment expansion for far pairs when sigma_tr x the median fan radius is below
-#: this (its error, ~(sigma_tr rho)^4 / 24, stays under ~1.5 %); Dunavant's rule on every face otherwise
-EXPANSION_MAX_DECAY = 0.8
+#: the second-moment expansion is used for a fan (or, for larger fans, each of its faces) when sigma_tr times
+#: its radius is below this: the expansion's relative error, ~(sigma_tr rho)^4 / 24, stays under ~0.5 %
+EXPANSION_MAX_DECAY = 0.6
+#: ... for pairs beyond this many fan radii (nearer ones: quadrature)
+VERTEX_FAR_FAN_RADII = 2.5
+
+
+@dataclass(frozen=True, eq=False)
+class CornerMoments:
+    """Per (face, corner) slot: ``vertex (3F,)``, weight ``w (3F,)`` = ``∫_f b_j dA / A_j``, the hat-weighted
+    mean point ``mean (3F, 3)`` and covariance ``cov (3F, 3, 3)`` — the pieces of a fan for the
+    expansion when the whole fan is too large for it."""
+
+    vertex: np.ndarray
+    w: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    radius: np.ndarray
+
+
+@lru_cache(maxsize=8)
+def corner_moments(mesh: Mesh) -> CornerMoments:
+    b, wq = DUNAVANT7
+    tri = mesh.vertices[mesh.faces]  # (F, 3, 3)
+    pts = np.einsum("qj,fjk->fqk", b, tri)  # (F, q, 3)
+    hw = (wq[:, None] * b)[None] * mesh.face_areas[:, None, None]  # (F, q, 3 corners)
+    W = hw.sum(axis=1)  # (F, 3)
+    mean = np.einsum("fqj,fqk->fjk", hw, pts) / W[..., None]
+    rel = pts[:, None, :, :] - mean[:, :, None, :]  # (F, 3, q, 3)
+    cov = np.einsum("fqj,fjqk,fjql->fjkl", hw, rel, rel) / W[..., None, None]
+    radius = np.linalg.norm(tri[:, None, :, :] - mean[:, :, None, :], axis=3).max(axis=2)  # (F, 3)
+    v = mesh.faces.ravel()
+    return CornerMoments(v, (W / mesh.vertex_areas[mesh.faces]).ravel(), mean.reshape(-1, 3), cov.reshape(-1, 3, 3),
+                         radius.ravel())
+
+
+def _expansion(tab: "RadialTable", centre: np.ndarray, cov: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(b, n, 3)`` the second-moment expansion of ``avg R(|y - p|)`` for points ``(b, 3)`` against
+    spreads with means ``centre (n, 3)`` and covariances ``cov (n, 3, 3)`` (float32)."""
+    d = centre[None] - points[:, None, :].astype(np.float32)
+    r = np.maximum(np.linalg.norm(d, axis=2), np.float32(1e-6))
+    n = d / r[..., None]
+    nCn = np.einsum("bni,nij,bnj->bn", n, cov, n, optimize=True)
+    tr = np.trace(cov, axis1=1, axis2=2)
+    f0, f1, f2 = tab.derivatives(r.ravel())
+    shp = r.shape + (3,)
+    return f0.reshape(shp) + 0.5 * (f2.reshape(shp) * nCn[..., None]
+                                    + (f1.reshape(shp) / r[..., None]) * (tr[None] - nCn)[..., None])
 
 
 def vertex_prior(prior: Prior, mesh: Mesh, rows) -> np.ndarray:
     """``(len(rows), N, 3)`` the model-side prior ``P[r, k] = avg_k R(|y - x_r|)`` for vertex ``rows``
     against every column k (the prior is radial, so this is also the hat average over r's fan seen
-    from x_k: the matrix is symmetric up to the quadrature). Fine meshes (fans small against the
-    diffusion length) take the fan-moment expansion for far pairs and quadrature for the near ones;
-    coarse ones Dunavant's rule on every face (:func:`rows_from_points`)."""
+    from x_k: the matrix is symmetric up to the quadrature). Far pairs take the second-moment expansion
+    of the fan, or of each of its faces where the fan is large against the diffusion length; near pairs
+    (within ``VERTEX_FAR_FAN_RADII`` fan radii) are integrated (:func:`hat_average`). A mesh whose faces
+    are themselves too large for the expansion gets Dunavant's rule on every face (:func:`rows_from_points`)."""
     rows = np.asarray(rows, np.int64).reshape(-1)
     fm = fan_moments(mesh)
+    cm = corner_moments(mesh)
     s_tr = float(np.max(1.0 / prior.diffusion_length_mm))
-    if s_tr * float(np.median(fm.radius)) >= EXPANSION_MAX_DECAY:
+    if s_tr * float(np.median(cm.radius)) >= EXPANSION_MAX_DECAY:
         return rows_from_points(prior, mesh, mesh.vertices[rows][:, None, :], np.ones((rows.size, 1)))
     X = mesh.vertices
     N = mesh.n_vertices
-    centre = (X + fm.mu).astype(np.float32)
-    cov = fm.cov.astype(np.float32)
-    tr = np.trace(cov, axis1=1, axis2=2)
+    big = s_tr * fm.radius >= EXPANSION_MAX_DECAY  # these fans are expanded face by face
+    small = np.flatnonzero(~big)
+    slots = np.flatnonzero(big[cm.vertex])
+    sv = cm.vertex[slots]
+    gather = None
+    if slots.size:
+        import scipy.sparse as sps
+
+        gather = sps.csr_matrix((cm.w[slots], (sv, np.arange(slots.size))), shape=(N, slots.size)).astype(np.float32)
+    c_small, v_small = (X[small] + fm.mu[small]).astype(np.float32), fm.cov[small].astype(np.float32)
+    c_slot, v_slot = cm.mean[slots].astype(np.float32), cm.cov[slots].astype(np.float32)
     tab = prior.table()
     out = np.empty((rows.size, N, 3), np.float32)
     for b0 in range(0, rows.size, 32):  # blocks of rows x all columns
         rb = rows[b0:b0 + 32]
-        d = centre[None] - X[rb][:, None, :].astype(np.float32)  # (b, N, 3)
-        r = np.maximum(np.linalg.norm(d, axis=2), np.float32(1e-6))
-        n = d / r[..., None]
-        nCn = np.einsum("bni,nij,bnj->bn", n, cov, n, optimize=True)
-        f0, f1, f2 = tab.derivatives(r.ravel())
-        shp = r.shape + (3,)
-        val = f0.reshape(shp) + 0.5 * (f2.reshape(shp) * nCn[..., None]
-                                       + (f1.reshape(shp) / r[..., None]) * (tr[None] - nCn)[..., None])
-        near = (r <= FAR_FAN_RADII * fm.radius[None]) | (s_tr * fm.radius[None] >= FAR_MAX_DECAY)
-        bi, ki = np.nonzero(near)
+        val = np.empty((rb.size, N, 3), np.float32)
+        val[:, small] = _expansion(tab, c_small, v_small, X[rb])
+        if slots.size:
+            e = _expansion(tab, c_slot, v_slot, X[rb])  # (b, slots, 3)
+            big_vals = gather @ e.transpose(1, 0, 2).reshape(slots.size, -1)  # (N, b*3)
+            bigc = np.flatnonzero(big)
+            val[:, bigc] = big_vals.reshape(N, rb.size, 3)[bigc].transpose(1, 0, 2)
+        dist = np.linalg.norm(X[None] + fm.mu[None] - X[rb][:, None, :], axis=2)
+        bi, ki = np.nonzero(dist <= VERTEX_FAR_FAN_RADII * fm.radius[None])
         if bi.size:
             val[bi, ki] = hat_average(mesh, tab, X[rb[bi]], ki, channels=3, far_factor=np.inf)
         out[b0:b0 + rb.size] = val

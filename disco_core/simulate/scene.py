@@ -167,6 +167,11 @@ def load_scene(path: str | Path) -> Scene:
                      scale=m.num("scale", 1.0, lo=1e-9), up=str(m.get("up", "z")),
                      center=bool(m.get("center", False)),
                      target_size_mm=m.num("target_size_mm") if "target_size_mm" in m.d else None)
+    subdivide = int(m.num("subdivide", 0, lo=0, hi=3))
+    if m.d.get("subdivide", 0) != subdivide:
+        raise SchemaError(f"mesh.subdivide = {m.d.get('subdivide')!r}", where, "give a whole number 0..3")
+    if subdivide:
+        mesh = subdivide_smooth(mesh, subdivide)
     mat = top.table("material")
     eta = mat.num("eta", ETA_DEFAULT, lo=1.0, hi=3.0)
     base = _material(mat.get("base"), where, "material.base", eta)
@@ -233,6 +238,18 @@ def load_scene(path: str | Path) -> Scene:
         eval_camera=eval_cam, frame_storage=storage, frame_compression=comp,
         seed=int(top.num("seed", 0, lo=0, hi=2**63 - 1)), raw=raw, eval_light_cameras=light_cams,
         truth=parse_truth(raw, where), montecarlo=parse_settings(raw, where))
+
+
+def subdivide_smooth(mesh: Mesh, levels: int) -> Mesh:
+    """Loop subdivision (``levels`` times): a smoother truth object than its control mesh (the Monte Carlo
+    truth refracts at the facets, so a truth mesh should be fine)."""
+    import trimesh
+
+    from ..geometry.mesh import make_mesh
+
+    v, f = mesh.vertices, mesh.faces
+    v, f = trimesh.remesh.subdivide_loop(v, f, iterations=int(levels))
+    return make_mesh(np.asarray(v), np.asarray(f), name=f"{mesh.name} (subdivided {levels}x)")
 
 
 def default_scene_path() -> Path:
