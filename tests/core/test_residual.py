@@ -1,0 +1,123 @@
+"""The prior-residual global term on a sparse scan against the truth (paper §6.1, §6.2).
+
+A pebble of 642 vertices scanned with spots ~2.5 edges apart: most columns are never lit. The paper's
+splat-and-filter estimator loses the energy of those columns; the prior-residual estimator must carry it
+(column energies and relit radiosity against the truth's F on the same mesh). Also: the prior fit recovers
+a known material, the transport mesh and its interpolation.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+@pytest.fixture(scope="module")
+def sparse(tmp_path_factory):
+    from disco_core.cli import main
+
+    d = tmp_path_factory.mktemp("sparse_pebble")
+    trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(d / "pebble.ply")
+    text = (DATA / "pebble_scene.toml").read_text().replace("grid_step_mm = 2.0", "grid_step_mm = 4.5")
+    (d / "scene.toml").write_text(text)
+    assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
+    return d
+
+
+def _global(d, estimator: str):
+    from disco_core.capture.dataset import CaptureDataset
+    from disco_core.process.global_term import GlobalOptions, _paper, _residual
+    from disco_core.process.holefill import FillOptions
+    from disco_core.process.resample import ResampleOptions
+
+    ds = CaptureDataset(d / "capture")
+    opts = GlobalOptions(estimator=estimator, resolution="mesh")
+    if estimator == "paper":
+        return _paper(ds, ds.mesh, ResampleOptions(), FillOptions(), True, None, None, {})
+    return _residual(ds, ds.mesh, ResampleOptions(), FillOptions(), opts, None, "x", False, None, {})
+
+
+def test_sparse_scan_keeps_the_energy_of_never_lit_columns(sparse):
+    from disco_core.simulate.scene import load_scene
+    from disco_core.simulate.truth_throughput import truth_F
+
+    sc = load_scene(sparse / "scene.toml")
+    res, pap = _global(sparse, "residual"), _global(sparse, "paper")
+    mesh = sc.mesh
+    A = mesh.vertex_areas
+    Ft = truth_F(mesh, sc.material, np.arange(mesh.n_vertices))
+    Et = np.einsum("r,rkc->kc", A, Ft)
+    unlit = ~pap.lit
+    assert unlit.mean() > 0.4  # a sparse scan: many columns were never lit
+    for gt, lo, hi in ((res, 0.9, 1.1),):
+        E = np.einsum("r,rkc->kc", A, np.asarray(gt.F, float))
+        ratio = np.median(E[unlit] / Et[unlit], axis=0)
+        assert np.all((ratio > lo) & (ratio < hi)), ratio
+    Ep = np.einsum("r,rkc->kc", A, np.asarray(pap.F, float))
+    assert np.median(Ep[unlit] / Et[unlit]) < 0.85  # what the paper's fill gives here
+    # relit radiosity under uniform flux: the residual estimate is much closer to the truth's
+    phi = np.broadcast_to(A[:, None], (mesh.n_vertices, 3))
+    Bt = np.einsum("rkc,kc->rc", Ft, phi)
+    err = lambda F: np.sqrt(np.mean((np.einsum("rkc,kc->rc", np.asarray(F, float), phi) - Bt) ** 2) / np.mean(Bt ** 2))
+    assert err(res.F) < 0.5 * err(pap.F) and err(res.F) < 0.15  # measured 0.117 against 0.344
+    assert np.all(np.isfinite(res.F)) and np.allclose(res.F, np.swapaxes(res.F, 0, 1), rtol=1e-5)
+    assert res.stats["prior"]["warnings"] == []
+
+
+def test_prior_fit_recovers_a_homogeneous_material(sparse):
+    """A homogeneous capture of the same pebble: the fitted diffusion lengths within 10 % of the truth's."""
+    from disco_core.capture.dataset import CaptureDataset
+    from disco_core.cli import main
+    from disco_core.optics.dipole import Material
+    from disco_core.process.prior import beam_hits
+    from disco_core.process.prior_fit import fit_prior
+    from disco_core.process.resample import effective_optics, resample_capture
+    from disco_core.process.spot_samples import SpotSamples
+
+    d = sparse / "homogeneous"
+    d.mkdir(exist_ok=True)
+    shutil.copy(sparse / "pebble.ply", d / "pebble.ply")
+    text = (sparse / "scene.toml").read_text()
+    start = text.index("[[material.veins]]")
+    end = text.index("[rig]")
+    (d / "scene.toml").write_text(text[:start] + text[end:])
+    assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
+    ds = CaptureDataset(d / "capture")
+    store = SpotSamples()
+    res = resample_capture(ds, sink=store)
+    sp = res.spots
+    views = {v.index: v for v in ds.views}
+    origins = np.array([views[int(v)].projector.position for v in sp["view"]])
+    eta, beam = effective_optics(ds.manifest)
+    beams = beam_hits(ds.mesh, sp["point"], sp["face"], sp["bary"], origins, beam)
+    fit = fit_prior(ds.mesh, store, sp, beams, eta)
+    m = Material.named("marble")
+    truth_len = 1.0 / np.sqrt(3 * m.sigma_a * (m.sigma_a + m.sigma_s_prime))
+    assert np.all(np.abs(fit.prior.diffusion_length_mm / truth_len - 1) < 0.1), fit.stats()
+    assert np.all(fit.log_rms < 0.3) and not fit.warnings
+
+
+def test_transport_mesh_and_interpolation(sparse):
+    from disco_core.capture.dataset import CaptureDataset
+    from disco_core.geometry.mesh import make_mesh
+    from disco_core.process.transport import choose_transport, interpolation
+
+    ds = CaptureDataset(sparse / "capture")
+    kept = choose_transport(ds, ds.mesh, mode="mesh")
+    assert kept.same and kept.info["decimated"] is False
+    auto = choose_transport(ds, ds.mesh)  # 642 vertices (~1.7 mm edges) against ~4 mm spots: decimated
+    assert not auto.same and auto.mesh.n_vertices >= 200 and "spots" in auto.info["reason"]
+    fine = trimesh.creation.icosphere(subdivisions=5, radius=12.0)
+    fine_mesh = make_mesh(np.asarray(fine.vertices), np.asarray(fine.faces), "fine")
+    tr = choose_transport(ds, fine_mesh)
+    assert not tr.same and tr.mesh.n_vertices < fine_mesh.n_vertices // 4
+    P = tr.P
+    assert np.allclose(np.asarray(P.sum(axis=1)).ravel(), 1.0)
+    lin = tr.mesh.vertices @ np.array([0.3, -0.2, 0.5])  # linear functions: interpolated up to the sagitta
+    err = np.abs(P @ lin - fine_mesh.vertices @ np.array([0.3, -0.2, 0.5]))
+    assert err.max() < 0.5 and np.all(interpolation(tr.mesh, tr.mesh).diagonal() > 0.99)
