@@ -88,6 +88,8 @@ def _cmd_process(a) -> int:
     opts.global_term.resolution = a.f_resolution
     if a.transfer_reach is not None:
         opts.global_term.residual.reach = a.transfer_reach
+    if a.transport_edge is not None:
+        opts.global_term.edge_per_spacing = a.transport_edge
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
     if stats.get("global", {}).get("summary"):
@@ -223,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--f-resolution", choices=["auto", "mesh"], default="auto",
                    help="estimate F on a transport mesh decimated to the spot spacing (default, when the mesh "
                         "is finer) or on the capture's mesh")
+    s.add_argument("--transport-edge", type=float, default=None,
+                   help="the transport mesh's median edge in spot spacings (default 1)")
     s.add_argument("--transfer-reach", type=float, default=None,
                    help="a spot's residual reaches the vertices within this many bandwidths (half spot "
                         "spacings; default 2)")
@@ -259,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "accuracy", "calibration",
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "scan", "accuracy", "calibration",
                                     "montecarlo", "validation", "all"],
                    help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "
                         "Monte Carlo truth's speed (a few minutes; not part of 'all')")

@@ -283,6 +283,32 @@ def figure_baselines(path, truth, full, baselines: dict, mask, title: str = "") 
     return save_figure(fig, path)
 
 
+def _diffusion_truth(scene: Scene, truth_dir, ls, cam, fresnel: bool, n_samples: int, progress):
+    """The diffusion truth's images of lights ``ls`` from ``cam``: rendered, and cached in the capture's truth
+    folder ``truth_dir`` when one is given (keyed by the scene file, the lights, the camera and the samples),
+    so that evaluating several models of one capture renders the truth once."""
+    import hashlib
+    import json
+
+    from ..fsutil import atomic_save_npy, load_npy
+
+    path = None
+    if truth_dir is not None and Path(truth_dir).is_dir() and Path(scene.path).is_file():
+        key = hashlib.sha256(Path(scene.path).read_bytes() + json.dumps(
+            [[l.name for l in ls], cam.to_dict(), int(n_samples), bool(fresnel)], sort_keys=True,
+            default=lambda o: np.asarray(o).tolist()).encode()).hexdigest()[:16]
+        path = Path(truth_dir) / "diffusion_truth" / f"{key}"
+        if (path / "images.npy").is_file() and (path / "mask.npy").is_file():
+            return load_npy(path / "images.npy"), load_npy(path / "mask.npy")
+    im, mask = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
+                           n_samples=n_samples, progress=progress)
+    if path is not None:
+        path.mkdir(parents=True, exist_ok=True)
+        atomic_save_npy(path / "images.npy", np.asarray(im, np.float32))
+        atomic_save_npy(path / "mask.npy", np.asarray(mask, bool))
+    return im, mask
+
+
 def _mc_truth(scene: Scene, truth_dir, ls, cam):
     """The cached Monte Carlo truth images of lights ``ls`` from ``cam`` (rendered by ``disco simulate``
     into ``truth_dir``): ``(images (n, H, W, 3), mask (H, W) fully covered pixels, se (n, H, W, 3))``."""
@@ -363,8 +389,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         if mc:
             im_t, mask_t, se_t = _mc_truth(scene, truth_dir, ls, cam)
         else:
-            im_t, mask_t = truth_image(scene.mesh, scene.material, ls, cam, eta=scene.material.eta, fresnel=fresnel,
-                                       n_samples=n_samples, progress=lambda i, n: step("truth", i, n))
+            im_t, mask_t = _diffusion_truth(scene, truth_dir, ls, cam, fresnel, n_samples,
+                                            lambda i, n: step("truth", i, n))
         t_truth += time.perf_counter() - t1
         mask = mask_m & mask_t
         same = same_surface_mask(model.mesh, scene.mesh, cam)  # None unless the model has a mesh of its own

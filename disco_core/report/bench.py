@@ -124,6 +124,40 @@ def bench_holefill(out: Path, quick: bool = False, figures: Path | None = None) 
     return rows
 
 
+def bench_scan(out: Path) -> list[dict]:
+    """Process ``disco_core/data/bench/scan_8k.toml`` (simulated once into ``out/scan_8k``) with the default
+    options in a child process: its peak memory against F's bytes (``12 N^2``: float32 RGB on the scan's
+    8k vertices), the stages' seconds — the hole filling among them — and the spots against the vertices.
+    The checks of the prior-residual estimator's design: peak memory <= 4 x F's bytes, hole filling <= 60 s."""
+    import json
+    import shutil
+    from importlib import resources
+
+    from .validation import _run
+
+    scene = Path(str(resources.files(__package__.rsplit(".", 1)[0] + ".data").joinpath("bench/scan_8k.toml")))
+    d = Path(out) / "scan_8k"
+    cap = d / "capture"
+    if not (d / "capture.done").is_file():
+        shutil.rmtree(d, ignore_errors=True)
+        d.mkdir(parents=True)
+        _run(["simulate", str(scene), "--out", str(cap)], None)
+        (d / "capture.done").write_text("ok")
+    bundle = d / "scan.disco"
+    shutil.rmtree(bundle, ignore_errors=True)
+    r = _run(["process", str(cap), "--out", str(bundle), "--closure-frames", "0"], None)
+    st = json.loads((bundle / "model.json").read_text())["statistics"]
+    g = st.get("global", {})
+    N = int(st["n_vertices"])
+    fb = 12.0 * N * N / 2**20
+    res = g.get("residual", {})
+    stages = json.JSONDecoder().raw_decode(r["stdout"].lstrip())[0]  # `disco process` prints its stages first
+    return [{"vertices": N, "transport vertices": int(g.get("transport", {}).get("transport_vertices", N)),
+             "spots": int(g.get("transport", {}).get("spots_predicted", 0)), "F MB": fb, "peak MB": r["peak_mb"],
+             "peak / F": r["peak_mb"] / fb, "hole filling s": float(res.get("fill_seconds", float("nan"))),
+             "forming F s": float(stages.get("form", float("nan"))), "total s": r["seconds"]}]
+
+
 def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = None) -> str:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -140,6 +174,8 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
 
         parts.append(table(bench_relight(), TITLE))
         parts.append(table(bench_full_relight(figures=Path(figures) if figures is not None else out), FULL_TITLE))
+    if what in ("scan", "all"):
+        parts.append(table(bench_scan(out), "A sparse 8k-vertex scan: processing time and peak memory"))
     if what == "montecarlo":  # minutes: not part of 'all'
         from ..simulate.montecarlo.bench import TITLE as MC_TITLE
         from ..simulate.montecarlo.bench import bench_montecarlo

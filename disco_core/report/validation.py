@@ -49,6 +49,7 @@ SWEEP = {
     "default": [],
     "paper estimator": ["--global-estimator", "paper"],
     "F on the scan's mesh": ["--f-resolution", "mesh"],
+    "transport edge 0.5 spacing": ["--transport-edge", "0.5"],
     "transfer reach 1.5": ["--transfer-reach", "1.5"],
     "transfer reach 3": ["--transfer-reach", "3"],
 }

@@ -48,8 +48,8 @@ def test_spot_table_is_the_accepted_frames(pebble, resampled):
 
 
 def test_local_samples_are_in_the_units_of_F(pebble):
-    """The example spot's samples 3-4.5 mm from the hit agree with F Gouraud-interpolated there (same inversion
-    of Eq. 1), and both with the truth."""
+    """The example spot's samples 3-4.5 mm from the hit agree with the truth (same inversion of Eq. 1 as F's)
+    and lie below F's Gouraud interpolation there by the hat averaging of F's entries."""
     m = pebble["model"]
     dg = m.diagnostics
     tex = dg["local_example_texel"].astype(np.int64)
@@ -66,9 +66,11 @@ def test_local_samples_are_in_the_units_of_F(pebble):
     truth = pebble["scene"].material.rd_cross(hit[None], m.atlas.point.reshape(-1, 3)[tex][far].astype(float))[0]
     rt = np.median(v[far] / truth, axis=0)
     assert np.all((rt > 0.85) & (rt < 1.2)), rt
-    # F's Gouraud interpolation this close to its light point is good to ~25 % (1.6 mm edges) ...
+    # F holds hat averages of the fall-off (the prior's Galerkin entries): this close to the light point the
+    # average of the convex fall-off over a hat at either end (1.8 mm edges) lies 30-50 % above its point
+    # value, so the pass's samples lie below F's interpolation there, and never above it ...
     r = np.median(v[far] / t_int[far], axis=0)
-    assert np.all((r > 0.75) & (r < 1.33)), r
+    assert np.all((r > 0.6) & (r < 1.0)), r
     # ... farther out (T_rho's samples, > 4 mm, every frame) the pass's samples and F agree: away from the
     # painted patch the detail texture is 1
     ch = _chart(m)
@@ -158,35 +160,41 @@ def test_no_spots_gives_default_kernels(pebble):
     assert np.allclose(out.T_rho.reshape(-1, 3)[ch], 1.0)
 
 
-def test_resume_skips_the_passes_and_global_only_is_the_backbone(pebble, resampled, tmp_path):
-    """A checkpoint of both passes is resumed (no resampling, no second pass); kernel_size=0 without T_rho
-    gives the backbone's global-only bundle (no atlas), with the same F."""
-    from disco_core.capture.dataset import CaptureDataset
+def test_resume_skips_the_passes_and_global_only_is_the_backbone(pebble, tmp_path, monkeypatch):
+    """A run killed while writing its bundle leaves a checkpoint of both passes, which is resumed (no
+    resampling, no prior fit, no second pass); kernel_size=0 without T_rho resumes the same global term into
+    the backbone's global-only bundle (no atlas), with the same F."""
+    import shutil
+
     from disco_core.model.bundle import load_bundle
-    from disco_core.process.local_term import LocalOptions, LocalResult
-    from disco_core.process.pipeline import (ProcessOptions, _capture_fingerprint, _local_fingerprint, _save_checkpoint,
-                                             _save_local, process_capture)
+    from disco_core.process import pipeline
+    from disco_core.process.local_term import LocalOptions
+    from disco_core.process.pipeline import ProcessOptions, process_capture
 
     m = pebble["model"]
-    ds = CaptureDataset(pebble["capture"])
     runs = {"full": ProcessOptions(atlas_size=256), "global": ProcessOptions(local=LocalOptions(kernel_size=0), detail=False)}
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt("killed while writing the bundle")
+
+    monkeypatch.setattr(pipeline, "write_bundle", killed)
+    with pytest.raises(KeyboardInterrupt):
+        process_capture(pebble["capture"], tmp_path / "full.disco", runs["full"])
+    monkeypatch.undo()
+    shutil.copytree(tmp_path / "full.disco.work", tmp_path / "global.disco.work")
+    bundles = {}
     for name, opts in runs.items():
         out = tmp_path / f"{name}.disco"
-        work = out.with_name(out.name + ".work")
-        fp = _capture_fingerprint(ds, opts.resample)
-        _save_checkpoint(work, fp, resampled)  # as an interrupted run leaves it
-        if name == "full":
-            _save_local(work, _local_fingerprint(fp, opts), m.atlas,
-                        LocalResult(m.kernel_params, m.kernel_flags, m.correction, m.T_rho, {"from": "test"}))
         st = process_capture(pebble["capture"], out, opts)
-        assert not {"resample", "local_pass", "atlas"} & set(st["stages"])
-        b = load_bundle(out)
-        assert np.array_equal(np.asarray(b.F), np.asarray(m.F))
+        assert not {"resample", "prior_fit", "residual", "local_pass", "atlas"} & set(st["stages"])
+        bundles[name] = b = load_bundle(out)
         if name == "full":
-            assert np.array_equal(b.kernel_params, m.kernel_params) and np.array_equal(b.T_rho, m.T_rho)
+            assert b.kernel_params is not None and b.T_rho is not None and b.atlas.size == 256
         else:
             assert b.atlas is None and b.kernel_params is None and b.T_rho is None and b.kernel_size == 0
             assert json.loads((out / "model.json").read_text())["local"] is None
+    assert np.array_equal(np.asarray(bundles["global"].F), np.asarray(bundles["full"].F))
+    assert np.allclose(np.asarray(bundles["full"].F), np.asarray(m.F), rtol=1e-5, atol=1e-7)
 
 
 def test_pool_kernels_takes_the_median_of_measured_texels_only():
