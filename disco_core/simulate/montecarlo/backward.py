@@ -73,10 +73,11 @@ class _Gather(Hooks):
 
 def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.random.Generator,
                     occluders=(), n_batches: int = N_BATCHES, interreflection: bool = False,
-                    depth_mfp: float = CONNECT_DEPTH_MFP) -> tuple[np.ndarray, np.ndarray, WalkStats]:
+                    depth_mfp: float = CONNECT_DEPTH_MFP, kernel: str | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                             WalkStats]:
     """Radiance images of one channel (``medium``) under ``lights`` from ``camera``: ``(mean (n_lights,
     H*W), standard error (n_lights, H*W), stats)`` in mW mm^-2 sr^-1. ``occluders``: a list for all
-    lights or a dict light name -> list."""
+    lights or a dict light name -> list. ``kernel``: :func:`~.walk.walk`'s."""
     H, W = camera.height, camera.width
     npix = H * W
     spp = int(spp)
@@ -110,7 +111,7 @@ def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.
             return Photons.cat(out) if out else None
 
     hooks = _Gather(boundary, medium, lights, getattr(medium, "channel", 0), npix * nb, occluders, depth_mfp)
-    stats = walk(_Src(), medium, boundary, rng, hooks, npix * nb, interreflection=interreflection)
+    stats = walk(_Src(), medium, boundary, rng, hooks, npix * nb, interreflection=interreflection, kernel=kernel)
     per_batch = hooks.img.reshape(len(hooks.lights), nb, npix)
     counts = np.array([np.sum((np.arange(spp) % nb) == b) for b in range(nb)], float)  # samples per pixel and batch
     means_b = per_batch * (spp / counts)[None, :, None]  # each batch's own estimate of the pixel value

@@ -127,7 +127,8 @@ class MonteCarloCapture:
                                        self.scene.has("beam_footprint"))
                     ir = self.scene.has("interreflection")
                     st = walk(RaySource(smp, (s1 - s0) * n_per, self.boundary, med, stochastic=ir), med,
-                              self.boundary, self._rng(ai, c, s0), hooks, 2 * (s1 - s0), interreflection=ir)
+                              self.boundary, self._rng(ai, c, s0), hooks, 2 * (s1 - s0), interreflection=ir,
+                              kernel=self.s.kernel)
                     self._merge(st)
                     img = hooks.images.reshape(s1 - s0, 2, len(cams), -1)
                     for j, vi in enumerate(views):
@@ -142,6 +143,10 @@ class MonteCarloCapture:
     def _merge(self, st) -> None:
         for key, v in st.to_dict().items():
             self.stats["walk"][key] = self.stats["walk"].get(key, 0) + v
+        ran = self.stats.setdefault("kernels", {})
+        ran[st.kernel] = ran.get(st.kernel, 0) + 1
+        if st.fallback:
+            self.stats.setdefault("fallbacks", set()).add(st.fallback)
 
     def _noise(self, vi: int, c: int, both: np.ndarray) -> None:
         """Per view and colour: RMS over the frames' pixels above 1e-3 of each frame's peak of the standard
@@ -185,7 +190,7 @@ class MonteCarloCapture:
             light = LightSpec(f"lit{li}", "point", np.full(3, dist * dist), position=p)
             for ch in range(3):
                 m, _, st = render_forward(self.boundary, self.media[ch], cam, light, n, self._rng(vi, 100 + li, ch),
-                                          n_batches=2, depth_mfp=self.s.connect_depth_mfp)
+                                          n_batches=2, depth_mfp=self.s.connect_depth_mfp, kernel=self.s.kernel)
                 self._merge(st)
                 img[:, ch] += m
         peak = float(img.max()) if img.size else 0.0
@@ -205,6 +210,8 @@ class MonteCarloCapture:
                 "media": [{"channel": CHANNELS[m.channel], "sigma_s": m.sigma_s, "sigma_a": m.sigma_a, "g": m.g,
                            "majorant": m.majorant, "veins": len(m.veins)} for m in self.media],
                 "photons": int(self.stats["photons"]), "walk": self.stats["walk"],
+                "kernel": {"asked": self.s.kernel, "ran": dict(self.stats.get("kernels", {})),
+                           "fallbacks": sorted(self.stats.get("fallbacks", ()))},
                 "seconds_frames": round(self.stats["seconds_frames"], 3),
                 "seconds_lit": round(self.stats["seconds_lit"], 3),
                 "frame_noise": {"pixel_rel_se_rms_median": float(np.median([x["pixel_rel_se_rms"] for x in noise]))
@@ -229,7 +236,8 @@ def render_eval_truth(scene, camera: Camera, lights, settings: MonteCarloSetting
         med = Medium.from_field(scene.material, c, settings.g, eta)
         rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xE7A1, c])
         m, s, st = render_backward(b, med, camera, lights, settings.image_spp, rng, n_batches=settings.batches,
-                                   interreflection=scene.has("interreflection"), depth_mfp=settings.connect_depth_mfp)
+                                   interreflection=scene.has("interreflection"), depth_mfp=settings.connect_depth_mfp,
+                                   kernel=settings.kernel)
         imgs[:, :, c], ses[:, :, c] = m, s
         for k, v in st.to_dict().items():
             walk_stats[k] = walk_stats.get(k, 0) + v

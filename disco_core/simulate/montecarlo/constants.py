@@ -32,6 +32,11 @@ REFILL_FRACTION = 0.5
 #: camera/light connections are always made within this many mean free paths (1/sigma_t,min) of the
 #: boundary; deeper vertices connect with probability exp(-(depth*sigma_t,min - this)) (weighted 1/q)
 CONNECT_DEPTH_MFP = 3.0
+#: laser frames: each real collision connects (to every camera) with this probability, weighted 1/q (unbiased).
+#: A photon's ~50-100 connections within the depth are strongly correlated, so thinning them costs little noise:
+#: measured on the bench's marble sphere, 4 cameras, q = 0.25 raises the far-field pixel noise per photon by
+#: ~8 % and the bright core's by ~30 % but runs 3.6x faster (2-3x more efficient for both; docs/montecarlo.md)
+CONNECT_PROBABILITY = 0.25
 #: refraction-path search: fixed-point iterations facet -> refraction point -> ray -> facet
 CONNECT_ITERATIONS = 6
 #: Newton-bisection steps of the planar refraction solve (quartic in one unknown; quadratic convergence)
@@ -47,3 +52,14 @@ SDF_SAMPLES_PER_CELL = 4
 
 #: independent batches for standard errors (images, tallies)
 N_BATCHES = 8
+
+#: the walk's implementations (``[montecarlo] kernel``): "numba", the compiled kernel (kernel.py), and "numpy",
+#: the vectorised reference (walk.py, connect.py); both compute the same estimators
+KERNELS = ("numba", "numpy")
+#: the default: the compiled kernel (the walk falls back to numpy where numba or a feature is missing)
+KERNEL_DEFAULT = "numba"
+#: photons the compiled walk takes from the source per round (memory: ~100 bytes each)
+FAST_ROUND_PHOTONS = 65536
+#: chunks per round, walked in parallel (each owns whole sources: no two threads write one tally); fixed,
+#: not the thread count, so that a seed gives the same result on any machine
+FAST_CHUNKS = 64

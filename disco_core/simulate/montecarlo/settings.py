@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from ...errors import SchemaError
-from .constants import CONNECT_DEPTH_MFP, G_DEFAULT, G_MAX, N_BATCHES
+from .constants import CONNECT_DEPTH_MFP, CONNECT_PROBABILITY, G_DEFAULT, G_MAX, KERNEL_DEFAULT, KERNELS, N_BATCHES
 
 TRUTHS = ("diffusion", "montecarlo")
 
@@ -25,10 +25,11 @@ class MonteCarloSettings:
     lit_photons: int = 60000
     image_spp: int = 64
     connect_depth_mfp: float = CONNECT_DEPTH_MFP
-    connect_probability: float = 1.0
+    connect_probability: float = CONNECT_PROBABILITY
     batches: int = N_BATCHES
     seed: int | None = None  # None: the scene's seed
     eval_images: bool = True
+    kernel: str = KERNEL_DEFAULT  # "numba" (compiled, kernel.py) or "numpy" (the reference); same estimators
     g: float = G_DEFAULT
     roughness: float = 0.0
 
@@ -78,6 +79,9 @@ def parse_settings(raw: dict, where: str) -> MonteCarloSettings:
     eval_images = mc.get("eval_images", d.eval_images)
     if not isinstance(eval_images, bool):
         raise SchemaError(f"montecarlo.eval_images must be true or false, got {eval_images!r}", where)
+    kernel = mc.get("kernel", d.kernel)
+    if kernel not in KERNELS:
+        raise SchemaError(f"montecarlo.kernel = {kernel!r}", where, f"use one of {list(KERNELS)}")
     return MonteCarloSettings(
         photons_per_spot=_num(mc, "photons_per_spot", d.photons_per_spot, where, 1, 1e9, True),
         lit_photons=_num(mc, "lit_photons", d.lit_photons, where, 0, 1e10, True),
@@ -85,7 +89,8 @@ def parse_settings(raw: dict, where: str) -> MonteCarloSettings:
         connect_depth_mfp=_num(mc, "connect_depth_mfp", d.connect_depth_mfp, where, 0.0, 100.0),
         connect_probability=_num(mc, "connect_probability", d.connect_probability, where, 1e-6, 1.0),
         batches=_num(mc, "batches", d.batches, where, 2, 1000, True),
-        seed=_num(mc, "seed", None, where, 0, 2**63 - 1, True), eval_images=eval_images, g=g, roughness=rough)
+        seed=_num(mc, "seed", None, where, 0, 2**63 - 1, True), eval_images=eval_images, kernel=str(kernel), g=g,
+        roughness=rough)
 
 
 __all__ = ["TRUTHS", "MonteCarloSettings", "DEFAULTS", "parse_truth", "parse_settings"]

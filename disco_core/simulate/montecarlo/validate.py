@@ -50,7 +50,7 @@ class Estimate:
 
 
 def slab_tallies(sigma_s: float, sigma_a: float, g: float, thickness_mm: float = np.inf, eta: float = 1.0,
-                 n_photons: int = 1_000_000, seed: int = 0, n_batches: int = 20) -> dict:
+                 n_photons: int = 1_000_000, seed: int = 0, n_batches: int = 20, kernel: str | None = None) -> dict:
     """``{"R_d", "T_t", "A"}`` :class:`Estimate` s and the walk's statistics for a unit-power pencil beam at
     normal incidence on a slab of ``thickness_mm`` (inf: half-space) with coefficients in mm^-1.
     With ``eta != 1`` the specular reflection of the entry is not part of R_d (it never enters)."""
@@ -68,7 +68,7 @@ def slab_tallies(sigma_s: float, sigma_a: float, g: float, thickness_mm: float =
 
     tally = _FaceTally(n_batches, 2)
     rng = np.random.default_rng(seed)
-    stats = walk(RaySource(sample, n_photons, b, med), med, b, rng, tally, n_batches)
+    stats = walk(RaySource(sample, n_photons, b, med), med, b, rng, tally, n_batches, kernel=kernel)
     per = np.bincount(np.arange(n_photons) % n_batches, minlength=n_batches).astype(float)
     return {"R_d": Estimate.from_batches(tally.acc[0] / per), "T_t": Estimate.from_batches(tally.acc[1] / per),
             "A": Estimate.from_batches(stats.absorbed / per), "stats": stats}

@@ -36,8 +36,8 @@ from typing import Callable
 import numpy as np
 
 from .boundary import Hits
-from .constants import (BATCH_PHOTONS, MAX_STEPS, REFILL_FRACTION, RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE,
-                        SURFACE_EPS_MM)
+from .constants import (BATCH_PHOTONS, KERNEL_DEFAULT, KERNELS, MAX_STEPS, REFILL_FRACTION, RR_WEIGHT_MIN,
+                        RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
 from .medium import Medium
 from .optics import fresnel_dielectric, hg_sample, reflect, refract
 
@@ -102,6 +102,8 @@ class WalkStats:
     truncated: int = 0
     roulette_killed: int = 0
     reentered: int = 0
+    kernel: str = "numpy"  # which implementation walked ("numba": kernel.py)
+    fallback: str | None = None  # why "numba" was asked for and numpy ran
 
     def __post_init__(self):
         self.escaped = np.zeros(self.n_src) if self.escaped is None else self.escaped
@@ -112,6 +114,8 @@ class WalkStats:
         for k in ("launched", "steps", "collisions", "real_collisions", "boundary_hits", "ray_casts", "leaked",
                   "truncated", "roulette_killed", "reentered"):
             setattr(out, k, getattr(self, k) + getattr(o, k))
+        out.kernel = self.kernel if self.kernel == o.kernel else "mixed"
+        out.fallback = self.fallback or o.fallback
         return out
 
     def to_dict(self) -> dict:
@@ -180,15 +184,27 @@ def reenter(boundary, medium: Medium, y, n, d_out, w, src, rng, stats: WalkStats
 
 def walk(source, medium: Medium, boundary, rng: np.random.Generator, hooks: Hooks, n_src: int,
          interreflection: bool = False, batch: int = BATCH_PHOTONS, use_safe_distance: bool = True,
-         progress: Callable[[int], None] | None = None) -> WalkStats:
+         progress: Callable[[int], None] | None = None, kernel: str | None = None) -> WalkStats:
     """Walk every photon that ``source`` emits until it is absorbed (roulette) or leaves the object.
 
     ``source.emit(n, rng) -> Photons`` gives up to ``n`` photons already inside (None or empty when it
     is exhausted). ``n_src``: number of source indices (per-source tallies). ``interreflection``: a
-    photon that leaves is traced outside and enters again where it hits the object. Returns the
-    :class:`WalkStats`.
+    photon that leaves is traced outside and enters again where it hits the object. ``kernel``: "numba"
+    (default ``KERNEL_DEFAULT``; :mod:`.fast`, where it supports the boundary and hooks, else this numpy
+    code, the reference, with ``WalkStats.fallback`` saying why) or "numpy". Returns the :class:`WalkStats`.
     """
+    kernel = KERNEL_DEFAULT if kernel is None else kernel
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel {kernel!r}: use one of {list(KERNELS)}")
+    fallback = None
+    if kernel == "numba":
+        from .fast import fast_walk, unsupported
+
+        fallback = unsupported(hooks, boundary, medium)
+        if fallback is None:
+            return fast_walk(source, medium, boundary, rng, hooks, n_src, interreflection, use_safe_distance, progress)
     stats = WalkStats(int(n_src))
+    stats.fallback = fallback
     mu = medium.majorant
     eta = medium.eta
     g = medium.g

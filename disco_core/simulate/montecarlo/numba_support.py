@@ -1,0 +1,41 @@
+"""numba for the compiled kernel, optional at import time (the numpy walk is the reference and runs without it).
+
+``njit`` compiles with numba when it is importable (``cache=True`` keeps the machine code next to the source, so a
+process pays the ~1 min compile once per installation), else returns the plain Python function: code that
+calls it is only reached through the ``numba`` kernel, which :func:`available` gates (the walk then runs the
+numpy path and says so in its statistics). """
+from __future__ import annotations
+
+try:  # pragma: no cover - exercised in environments without numba
+    import numba as _numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    _numba = None
+    HAVE_NUMBA = False
+
+
+def njit(*args, **kwargs):
+    """``numba.njit`` (error_model="numpy": a division by zero gives inf/NaN as numpy does, no exception
+    checks in the loops) or the identity decorator without numba."""
+    if HAVE_NUMBA:
+        kwargs.setdefault("error_model", "numpy")
+        return _numba.njit(*args, **kwargs)
+    if len(args) == 1 and callable(args[0]) and not kwargs:
+        return args[0]
+    return lambda f: f
+
+
+def available() -> str | None:
+    """None when the compiled kernel can run here, else why not."""
+    if not HAVE_NUMBA:
+        return "numba is not installed"
+    return None
+
+
+def threads() -> int:
+    """Threads the compiled kernel runs on: ``NUMBA_NUM_THREADS`` (numba's default: every core)."""
+    return int(_numba.config.NUMBA_NUM_THREADS) if HAVE_NUMBA else 1
+
+
+__all__ = ["njit", "HAVE_NUMBA", "available", "threads"]
