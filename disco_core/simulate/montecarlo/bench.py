@@ -1,10 +1,13 @@
-"""``disco bench montecarlo``: the Monte Carlo truth's speed on a validation-sized object (docs/montecarlo.md).
+"""``disco bench montecarlo``: the Monte Carlo truth's speed on a validation-sized object, both kernels in one
+table (docs/montecarlo.md, "Speed").
 
 A 70 mm marble-like sphere (Jensen's marble, eta 1.3, g = 0) as a closed mesh of ``faces`` triangles;
-per row: what was run, photons (or camera samples), seconds, rates, and the resulting noise. The capture
-row is extrapolated from one measured spot batch to the issue's validation capture (406 spots x 3
-colours x 4 cameras of 128^2); the truth-image row from a measured run at ``spp`` samples per pixel to
-3 % relative per-pixel noise (noise falls as 1/sqrt(samples)).
+per row: the kernel, what was run, photons (or camera samples), seconds, rates, noise, and a projection:
+the capture row extrapolates one measured spot batch to a validation capture (``CAPTURE_SPOTS`` spots x 3
+colours x 4 cameras of 128^2, ``CAPTURE_PHOTONS`` photons per spot; the noise scales as 1/sqrt(photons));
+the truth-image rows extrapolate a measured run at ``spp`` samples per pixel to 3 % relative per-pixel noise
+(RMS over the object's pixels) for all three colours. The numpy rows use the numpy path's old default
+(every collision connects, ``connect_probability = 1``), the numba rows both that and the new default.
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from .walk import Hooks, walk
 
 #: Jensen et al. 2001's marble, red channel: sigma_s' and sigma_a in mm^-1 (the numbers of optics/dipole.py)
 MARBLE_RED = (2.19, 0.0021)
-TITLE = "Monte Carlo truth: speed on a 70 mm marble sphere (this machine, 2 shared cores)"
+TITLE = "Monte Carlo truth: speed on a 70 mm marble sphere, numpy and numba kernels (this machine, 2 shared cores)"
 
 
 def _sphere(faces: int):
@@ -44,72 +47,98 @@ def _cams(n: int, size: int):
     return out
 
 
-def bench_montecarlo(quick: bool = False, faces: int = 20480) -> list[dict]:
+#: the validation capture the capture row projects to
+CAPTURE_SPOTS, CAPTURE_PHOTONS = 500, 4000
+
+
+def _spots(b, proj, n_spots):
+    ang = np.linspace(0.0, 2 * np.pi, n_spots, endpoint=False)
+    aims = np.array([20.0, 5.0, 25.0]) + 6.0 * np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n_spots)])
+    dd = (aims - proj) / np.linalg.norm(aims - proj, axis=1, keepdims=True)
+    return dd, b.intersect(np.broadcast_to(proj, dd.shape), dd).t
+
+
+def _row(kernel, run, photons, seconds, rate, conn, noise, projection) -> dict:
+    return {"kernel": kernel, "run": run, "photons": photons, "seconds": round(seconds, 2),
+            "photons/s": round(rate), "connections/s": conn, "noise": noise, "projection": projection}
+
+
+def bench_montecarlo(quick: bool = False, faces: int = 20480, kernels=("numpy", "numba")) -> list[dict]:
+    from ...specs import LightSpec
+    from .backward import render_backward
+    from .constants import CONNECT_PROBABILITY
+
     mesh = _sphere(faces)
     b = MeshBoundary(mesh)
     b.safe_distance(np.zeros((1, 3)))
     med = Medium(MARBLE_RED[0], MARBLE_RED[1], 0.0, 1.3)
     rows = []
-    rng = np.random.default_rng(0)
     proj = np.array([200.0, 50.0, 150.0])
-    aim = np.array([[20.0, 5.0, 25.0]])
-    hit = b.intersect(proj[None], (aim - proj) / np.linalg.norm(aim - proj))
-    y = proj + hit.t[:, None] * (aim - proj) / np.linalg.norm(aim - proj)
-    d = (y - proj) / np.linalg.norm(y - proj)
-    dist = np.linalg.norm(y - proj, axis=1)
-    n = 2000 if quick else 8000
-    # 1. the walk alone (red, the longest walks)
-    t0 = time.perf_counter()
-    st = walk(RaySource(beam_sampler(proj, d, dist, 1.0, n, True), n, b, med), med, b, rng, Hooks(), 2)
-    s = time.perf_counter() - t0
-    rows.append({"run": "walk only, red, one spot", "photons": n, "seconds": round(s, 2),
-                 "photons/s": round(n / s), "collisions/photon": round(st.collisions / n, 1),
-                 "collisions/s": f"{st.collisions / s:.3g}", "noise": "-"})
-    # 2. spots streamed through one walk (as a capture does) with connections to 4 cameras of 128^2
+    d1, t1 = _spots(b, proj, 1)
     cams = _cams(4, 128)
-    n_spots, per = (4, 250) if quick else (16, 1500)
-    ang = np.linspace(0.0, 2 * np.pi, n_spots, endpoint=False)
-    aims = np.array([20.0, 5.0, 25.0]) + 6.0 * np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n_spots)])
-    dd = (aims - proj) / np.linalg.norm(aims - proj, axis=1, keepdims=True)
-    hh = b.intersect(np.broadcast_to(proj, dd.shape), dd)
-    hooks = CameraHooks(b, med, cams, 2 * n_spots)
-    t0 = time.perf_counter()
-    walk(RaySource(beam_sampler(proj, dd, hh.t, 1.0, per, True), n_spots * per, b, med), med, b, rng, hooks,
-         2 * n_spots)
-    s = time.perf_counter() - t0
-    img = hooks.images.reshape(n_spots, 2, -1)
-    tot = img.sum(axis=1)
-    se = 0.5 * np.abs(img[:, 0] - img[:, 1])
-    sel = tot > 1e-3 * tot.max(axis=1, keepdims=True)
-    rel = float(np.sqrt(np.mean((se[sel] / tot[sel]) ** 2))) if sel.any() else float("nan")
-    k = n_spots * per
-    rows.append({"run": f"{n_spots} spots x {per} photons in one walk, red, 4 cameras 128^2", "photons": k,
-                 "seconds": round(s, 2), "photons/s": round(k / s), "collisions/photon": "-",
-                 "collisions/s": f"{hooks.n_connections / s:.3g} connections/s",
-                 "noise": f"{rel:.2f} rel. SE per lit pixel (RMS, > 1e-3 peak)"})
-    per_spot = s / k * 4000
-    rows.append({"run": "validation capture, extrapolated: 406 spots x 3 colours, 4000 photons/spot",
-                 "photons": 406 * 3 * 4000, "seconds": round(406 * 3 * per_spot), "photons/s": round(k / s),
-                 "collisions/photon": "-", "collisions/s": "-",
-                 "noise": f"{rel * np.sqrt(per / 4000):.2f} rel. SE per lit pixel"})
-    # 3. a truth image: environment lobe, camera-side path tracing, 128^2
-    from ...specs import LightSpec
-    from .backward import render_backward
-
     cam = _cams(1, 128)[0]
-    light = LightSpec("sky", "environment", np.full(3, 1.0), lobe_direction=np.array([0.0, 0.3, 1.0]) / np.hypot(0.3, 1.0),
-                      lobe_sharpness=3.0)
-    spp = 4 if quick else 16
-    t0 = time.perf_counter()
-    m, se, _ = render_backward(b, med, cam, [light], spp, rng, n_batches=4)
-    s = time.perf_counter() - t0
-    obj = m[0] > 0
-    rel = float(np.sqrt(np.mean((se[0][obj] / m[0][obj]) ** 2)))
-    need = spp * (rel / 0.03) ** 2
-    rows.append({"run": f"truth image 128^2, environment lobe, red, {spp} spp", "photons": int(obj.sum() * spp),
-                 "seconds": round(s, 1), "photons/s": round(obj.sum() * spp / s), "collisions/photon": "-",
-                 "collisions/s": "-", "noise": f"{rel:.3f} rel. SE per pixel (RMS); 3 % needs {need:.0f} spp "
-                 f"= {s * need / spp:.0f} s per channel"})
+    lights = {"environment lobe": LightSpec("sky", "environment", np.full(3, 1.0),
+                                            lobe_direction=np.array([0.0, 0.3, 1.0]) / np.hypot(0.3, 1.0),
+                                            lobe_sharpness=3.0),
+              "point": LightSpec("key", "point", np.full(3, 5e4), position=np.array([150.0, -150.0, 120.0]))}
+    if "numba" in kernels:  # compile (or load the cached machine code) outside the timings
+        from .fast import kgeom
+
+        kgeom(b)
+        walk(RaySource(beam_sampler(proj, d1, t1, 1.0, 50, True), 50, b, med), med, b, np.random.default_rng(0),
+             CameraHooks(b, med, cams[:1], 2), 2, kernel="numba")
+        render_backward(b, med, _cams(1, 8)[0], list(lights.values()), 1, np.random.default_rng(0), n_batches=2,
+                        kernel="numba")
+    for kern in kernels:
+        fast = kern == "numba"
+        rng = np.random.default_rng(0)
+        # 1. the walk alone (red, the longest walks)
+        n = (2000 if quick else 8000) * (10 if fast else 1)
+        t0 = time.perf_counter()
+        st = walk(RaySource(beam_sampler(proj, d1, t1, 1.0, n, True), n, b, med), med, b, rng, Hooks(), 2,
+                  kernel=kern)
+        s = time.perf_counter() - t0
+        rows.append(_row(kern, "walk only, red, one spot", n, s, n / s, "-",
+                         f"{st.collisions / n:.0f} collisions/photon, {st.collisions / s:.3g} collisions/s", "-"))
+        # 2. spots streamed through one walk (as a capture does) with connections to 4 cameras of 128^2
+        for q in ((1.0, CONNECT_PROBABILITY) if fast else (1.0,)):
+            n_spots, per = ((4, 250) if quick else (8, 500)) if not fast else ((8, 500) if quick else (16, 2000))
+            dd, tt = _spots(b, proj, n_spots)
+            hooks = CameraHooks(b, med, cams, 2 * n_spots, connect_probability=q)
+            t0 = time.perf_counter()
+            walk(RaySource(beam_sampler(proj, dd, tt, 1.0, per, True), n_spots * per, b, med), med, b, rng, hooks,
+                 2 * n_spots, kernel=kern)
+            s = time.perf_counter() - t0
+            img = hooks.images.reshape(n_spots, 2, -1)
+            tot = img.sum(axis=1)
+            se = 0.5 * np.abs(img[:, 0] - img[:, 1])
+            sel = tot > 1e-3 * tot.max(axis=1, keepdims=True)
+            core = tot > 0.1 * tot.max(axis=1, keepdims=True)
+            rel = float(np.sqrt(np.mean((se[sel] / tot[sel]) ** 2)))
+            rel_core = float(np.sqrt(np.mean((se[core] / tot[core]) ** 2)))
+            k = n_spots * per
+            f = np.sqrt(per / CAPTURE_PHOTONS)
+            total = CAPTURE_SPOTS * 3 * CAPTURE_PHOTONS
+            rows.append(_row(kern, f"{n_spots} spots x {per} photons, red, 4 cameras 128^2, connect_probability {q:g}",
+                             k, s, k / s, f"{hooks.n_connections / s:.3g}",
+                             f"rel. SE per lit pixel (RMS, > 1e-3 peak) {rel:.3f}, bright core (> 0.1 peak) {rel_core:.3f}",
+                             f"capture {CAPTURE_SPOTS} spots x 3 colours x {CAPTURE_PHOTONS} photons: "
+                             f"{total / (k / s) / 60:.0f} min, noise {rel * f:.3f} (core {rel_core * f:.3f})"))
+        # 3. truth images, camera-side path tracing, 128^2
+        for name, light in lights.items():
+            spp = (4 if quick else 16) * (4 if fast else 1) // (4 if name == "point" else 1)
+            if name == "point" and not fast:
+                continue  # numpy: minutes for a point light's connections at every collision
+            t0 = time.perf_counter()
+            m, se, _ = render_backward(b, med, cam, [light], max(spp, 1), rng, n_batches=4, kernel=kern)
+            s = time.perf_counter() - t0
+            obj = m[0] > 0
+            rel = float(np.sqrt(np.mean((se[0][obj] / m[0][obj]) ** 2)))
+            need = max(spp, 1) * (rel / 0.03) ** 2
+            rows.append(_row(kern, f"truth image 128^2, {name}, red, {max(spp, 1)} spp", int(obj.sum() * max(spp, 1)),
+                             s, obj.sum() * max(spp, 1) / s, "-", f"rel. SE per pixel (RMS over the object) {rel:.3f}",
+                             f"3 % needs {need:.0f} spp: {s * need / max(spp, 1) / 60:.1f} min per colour, "
+                             f"{3 * s * need / max(spp, 1) / 60:.1f} min for RGB"))
     return rows
 
 
