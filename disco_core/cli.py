@@ -237,8 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene", required=True)
     s.add_argument("--out", required=True)
     s.add_argument("--truth", default=None,
-                   help="the capture's truth folder (CAPTURE.truth): needed when the scene's truth is montecarlo "
-                        "(its truth images are rendered by disco simulate and read from there)")
+                   help="the capture's truth folder (CAPTURE.truth) when the scene's truth is montecarlo (its truth "
+                        "images are rendered by disco simulate and read from there); default: CAPTURE.truth next to "
+                        "the capture named in the bundle's provenance, when it exists")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("demo", help="simulate -> process -> evaluate on the shipped scene; writes a report")

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..constants import EPS_DIV
 from ..errors import ProcessingError, SchemaError
-from ..fsutil import atomic_write_json
+from ..fsutil import atomic_write_json, read_json
 from ..model.bundle import Model, load_bundle
 from ..simulate.scene import Scene
 from ..simulate.truth_render import TRUTH_SAMPLES, truth_image
@@ -283,6 +283,23 @@ def figure_baselines(path, truth, full, baselines: dict, mask, title: str = "") 
     return save_figure(fig, path)
 
 
+def capture_truth_dir(model_path, meta: dict | None = None) -> Path | None:
+    """The truth folder next to the capture a bundle was processed from (``provenance.capture`` +
+    ``.truth``, relative paths against the bundle's folder), or None when it is not there."""
+    try:
+        meta = meta if meta is not None else read_json(Path(model_path) / "model.json")
+    except (OSError, ValueError):
+        return None
+    cap = (meta.get("provenance") or {}).get("capture")
+    if not cap:
+        return None
+    cap = Path(cap)
+    if not cap.is_absolute():
+        cap = Path(model_path).parent / cap
+    d = Path(str(cap) + ".truth")
+    return d if d.is_dir() else None
+
+
 def _mc_truth(scene: Scene, truth_dir, ls, cam):
     """The cached Monte Carlo truth images of lights ``ls`` from ``cam`` (rendered by ``disco simulate``
     into ``truth_dir``): ``(images (n, H, W, 3), mask (H, W) fully covered pixels, se (n, H, W, 3))``."""
@@ -329,7 +346,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     A bundle that checked itself in processing adds its ``closure.*`` keys (:func:`closure_metrics`).
 
     A scene whose ``truth = "montecarlo"`` is scored against the truth images ``disco simulate``
-    rendered into the capture's truth folder ``truth_dir`` (never re-rendered here), on the pixels the
+    rendered into the capture's truth folder ``truth_dir`` (default: ``CAPTURE.truth`` next to the capture
+    the bundle's provenance names, when it exists; never re-rendered here), on the pixels the
     object fully covers; ``relight.<light>.truth_noise`` is the truth's noise floor over the scored
     pixels (RMS of its standard error / RMS of the truth), and F is not scored against the diffusion
     truth (``F.skipped`` says why).
@@ -352,6 +370,8 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
         groups.setdefault(id(scene.camera_for(l.name)), []).append(i)
     img_m, img_t, masks = [None] * len(lights), [None] * len(lights), [None] * len(lights)
     mc = scene.truth == "montecarlo"
+    if mc and truth_dir is None:  # default: the capture's own truth folder, named by the bundle's provenance
+        truth_dir = capture_truth_dir(model_path, getattr(model, "meta", None))
     noise = [None] * len(lights)
     base, fit, t_base, t_truth = {}, None, {}, 0.0
     for ids in groups.values():  # loop over cameras (one or two)

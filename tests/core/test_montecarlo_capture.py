@@ -108,3 +108,17 @@ def test_eval_truth_images_are_cached_with_errors(runs):
     with pytest.raises(SchemaError, match="another camera"):
         read_eval_truth(d / "a.truth", "key", other)
     assert read_eval_truth(d, "key") is None
+
+
+def test_evaluate_finds_the_captures_truth_folder(tmp_path):
+    """`disco evaluate` without --truth: the truth folder next to the capture the bundle's provenance names."""
+    from disco_core.render.evaluate import capture_truth_dir
+
+    (tmp_path / "cap.truth").mkdir()
+    bundle = tmp_path / "model"
+    bundle.mkdir()
+    (bundle / "model.json").write_text(json.dumps({"provenance": {"capture": str(tmp_path / "cap")}}))
+    assert capture_truth_dir(bundle) == tmp_path / "cap.truth"
+    assert capture_truth_dir(bundle, {"provenance": {"capture": "cap"}}) == tmp_path / "cap.truth"  # as blender_compare
+    assert capture_truth_dir(bundle, {"provenance": {"capture": str(tmp_path / "other")}}) is None
+    assert capture_truth_dir(tmp_path / "missing") is None
