@@ -38,7 +38,7 @@ from typing import Callable
 import numpy as np
 
 from ..constants import EPS_DIV
-from ..errors import ProcessingError, SchemaError
+from ..errors import InputError, ProcessingError, SchemaError
 from ..fsutil import atomic_write_json, read_json
 from ..model.bundle import Model, load_bundle
 from ..simulate.scene import Scene
@@ -288,7 +288,7 @@ def capture_truth_dir(model_path, meta: dict | None = None) -> Path | None:
     ``.truth``, relative paths against the bundle's folder), or None when it is not there."""
     try:
         meta = meta if meta is not None else read_json(Path(model_path) / "model.json")
-    except (OSError, ValueError):
+    except (OSError, ValueError, InputError):
         return None
     cap = (meta.get("provenance") or {}).get("capture")
     if not cap:
