@@ -29,19 +29,20 @@ from .walk import Hooks, WalkStats, enter, walk
 
 
 class _Gather(Hooks):
-    def __init__(self, boundary, medium, lights, channel, n_src, occluders, depth_mfp):
+    def __init__(self, boundary, medium, lights, channel, n_src, occluders, depth_mfp, connect_probability=1.0):
         self.b, self.m, self.lights, self.c = boundary, medium, list(lights), int(channel)
         self.occ = [tuple(occluders.get(l.name, ())) if isinstance(occluders, dict) else tuple(occluders)
                     for l in self.lights]
         self.img = np.zeros((len(self.lights), n_src))
         self.depth = depth_mfp
+        self.q0 = float(connect_probability)
         self.nee = [i for i, l in enumerate(self.lights) if l.type in POSITIONED or l.type == "directional"]
         self.env = [i for i, l in enumerate(self.lights) if l.type == "environment"]
 
     def scatter(self, src, x, d_in, w, g, rng):
         if not self.nee:
             return
-        keep, q = roulette(self.b, self.m, x, rng, self.depth)
+        keep, q = roulette(self.b, self.m, x, rng, self.depth, self.q0)
         if not keep.size:
             return
         x, d_in, w, src = x[keep], d_in[keep], w[keep] / q, src[keep]
@@ -73,11 +74,12 @@ class _Gather(Hooks):
 
 def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.random.Generator,
                     occluders=(), n_batches: int = N_BATCHES, interreflection: bool = False,
-                    depth_mfp: float = CONNECT_DEPTH_MFP, kernel: str | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                                             WalkStats]:
+                    depth_mfp: float = CONNECT_DEPTH_MFP, kernel: str | None = None,
+                    connect_probability: float = 1.0) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     """Radiance images of one channel (``medium``) under ``lights`` from ``camera``: ``(mean (n_lights,
     H*W), standard error (n_lights, H*W), stats)`` in mW mm^-2 sr^-1. ``occluders``: a list for all
-    lights or a dict light name -> list. ``kernel``: :func:`~.walk.walk`'s."""
+    lights or a dict light name -> list. ``kernel``: :func:`~.walk.walk`'s. ``connect_probability``: every
+    real collision connects to the positioned and directional lights with this probability (weight 1/q)."""
     H, W = camera.height, camera.width
     npix = H * W
     spp = int(spp)
@@ -110,7 +112,8 @@ def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.
 
             return Photons.cat(out) if out else None
 
-    hooks = _Gather(boundary, medium, lights, getattr(medium, "channel", 0), npix * nb, occluders, depth_mfp)
+    hooks = _Gather(boundary, medium, lights, getattr(medium, "channel", 0), npix * nb, occluders, depth_mfp,
+                    connect_probability)
     stats = walk(_Src(), medium, boundary, rng, hooks, npix * nb, interreflection=interreflection, kernel=kernel)
     per_batch = hooks.img.reshape(len(hooks.lights), nb, npix)
     counts = np.array([np.sum((np.arange(spp) % nb) == b) for b in range(nb)], float)  # samples per pixel and batch

@@ -126,16 +126,19 @@ def bench_montecarlo(quick: bool = False, faces: int = 20480, kernels=("numpy", 
                              f"{total / (k / s) / 60:.0f} min, noise {rel * f:.3f} (core {rel_core * f:.3f})"))
         # 3. truth images, camera-side path tracing, 128^2
         for name, light in lights.items():
-            spp = (4 if quick else 16) * (4 if fast else 1) // (4 if name == "point" else 1)
+            spp = (4 if quick else 16) * (4 if fast else 1) // (2 if name == "point" else 1)
             if name == "point" and not fast:
                 continue  # numpy: minutes for a point light's connections at every collision
             t0 = time.perf_counter()
-            m, se, _ = render_backward(b, med, cam, [light], max(spp, 1), rng, n_batches=4, kernel=kern)
+            q = CONNECT_PROBABILITY if fast else 1.0
+            m, se, _ = render_backward(b, med, cam, [light], max(spp, 1), rng, n_batches=4, kernel=kern,
+                                       connect_probability=q)
             s = time.perf_counter() - t0
             obj = m[0] > 0
             rel = float(np.sqrt(np.mean((se[0][obj] / m[0][obj]) ** 2)))
             need = max(spp, 1) * (rel / 0.03) ** 2
-            rows.append(_row(kern, f"truth image 128^2, {name}, red, {max(spp, 1)} spp", int(obj.sum() * max(spp, 1)),
+            rows.append(_row(kern, f"truth image 128^2, {name}, red, {max(spp, 1)} spp"
+                             + (f", connect_probability {q:g}" if name == "point" else ""), int(obj.sum() * max(spp, 1)),
                              s, obj.sum() * max(spp, 1) / s, "-", f"rel. SE per pixel (RMS over the object) {rel:.3f}",
                              f"3 % needs {need:.0f} spp: {s * need / max(spp, 1) / 60:.1f} min per colour, "
                              f"{3 * s * need / max(spp, 1) / 60:.1f} min for RGB"))

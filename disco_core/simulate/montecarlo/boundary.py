@@ -19,7 +19,8 @@ Two implementations share one interface, so the same walk code runs on both:
 a flight shorter than it cannot reach the boundary, so the walk skips its ray cast, and it sets the
 depth of the connection roulette. For the mesh it is a grid of ``d_kd(cell centre) - half diagonal -
 delta`` (``d_kd``: distance to the nearest of dense surface samples, ``delta`` their covering radius),
-a guaranteed bound since the distance is 1-Lipschitz.
+a guaranteed bound since the distance is 1-Lipschitz; cells farther than ``SDF_NEAR_CELLS`` cells from the
+surface take the (smaller, still guaranteed) bound of a distance transform of the cells that hold samples.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import scipy.sparse as sp
 
 from ...errors import MeshError
 from ...geometry.mesh import Mesh
-from .constants import SDF_CELL_MM, SDF_SAMPLES_PER_CELL
+from .constants import SDF_CELL_MM, SDF_NEAR_CELLS, SDF_SAMPLES_PER_CELL
 
 #: most cells of the safe-distance grid (memory ~ 4 bytes each)
 _SDF_MAX_CELLS = 160 ** 3
@@ -232,6 +233,7 @@ class _SafeGrid:
 
     @staticmethod
     def build(b: MeshBoundary) -> "_SafeGrid":
+        from scipy.ndimage import distance_transform_edt
         from scipy.spatial import cKDTree
 
         lo = b.vertices.min(0) - 1e-3
@@ -250,13 +252,23 @@ class _SafeGrid:
             keep = (i + j) <= m
             bb = np.column_stack([(m - i[keep] - j[keep]), i[keep], j[keep]]) / float(m)
             pts.append(np.einsum("qj,fjk->fqk", bb, tri[f]).reshape(-1, 3))
-        tree = cKDTree(np.concatenate(pts))
+        pts = np.concatenate(pts)
         delta = h  # covering radius of the samples (sub-edges <= h)
+        hd = 0.5 * np.sqrt(3.0) * cell  # half the cell diagonal
+        # far from the surface: the distance transform of the cells holding samples (a cell centre is at least
+        # edt from every occupied cell's centre, so at least edt - hd - delta from the surface); near it (where
+        # the bound matters: flights are ~1 mfp) the exact distance to the nearest sample, by a kd-tree (a
+        # kd-tree query from deep inside a closed shell visits most of it: minutes on a 20k-facet sphere)
+        occ = np.zeros(tuple(shape), bool)
+        ijk = np.clip(np.floor((pts - lo) / cell).astype(np.int64), 0, shape - 1)
+        occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+        dist = (distance_transform_edt(~occ) * cell - hd).ravel()
         g = [lo[k] + cell * (np.arange(shape[k]) + 0.5) for k in range(3)]
         cx, cy, cz = np.meshgrid(*g, indexing="ij")
         centres = np.column_stack([cx.ravel(), cy.ravel(), cz.ravel()])
-        dist, _ = tree.query(centres, workers=1)
-        lb = np.maximum(dist - 0.5 * np.sqrt(3.0) * cell - delta, 0.0).astype(np.float32)
+        near = np.flatnonzero(dist <= SDF_NEAR_CELLS * cell)
+        dist[near], _ = cKDTree(pts).query(centres[near], workers=1)
+        lb = np.maximum(dist - hd - delta, 0.0).astype(np.float32)
         return _SafeGrid(lo, cell, shape, lb.reshape(shape))
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

@@ -190,7 +190,8 @@ class MonteCarloCapture:
             light = LightSpec(f"lit{li}", "point", np.full(3, dist * dist), position=p)
             for ch in range(3):
                 m, _, st = render_forward(self.boundary, self.media[ch], cam, light, n, self._rng(vi, 100 + li, ch),
-                                          n_batches=2, depth_mfp=self.s.connect_depth_mfp, kernel=self.s.kernel)
+                                          n_batches=2, depth_mfp=self.s.connect_depth_mfp, kernel=self.s.kernel,
+                                          connect_probability=self.s.connect_probability)
                 self._merge(st)
                 img[:, ch] += m
         peak = float(img.max()) if img.size else 0.0
@@ -237,7 +238,7 @@ def render_eval_truth(scene, camera: Camera, lights, settings: MonteCarloSetting
         rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xE7A1, c])
         m, s, st = render_backward(b, med, camera, lights, settings.image_spp, rng, n_batches=settings.batches,
                                    interreflection=scene.has("interreflection"), depth_mfp=settings.connect_depth_mfp,
-                                   kernel=settings.kernel)
+                                   kernel=settings.kernel, connect_probability=settings.connect_probability)
         imgs[:, :, c], ses[:, :, c] = m, s
         for k, v in st.to_dict().items():
             walk_stats[k] = walk_stats.get(k, 0) + v

@@ -49,6 +49,9 @@ BARY_SLACK = 1e-9
 SDF_CELL_MM = 1.0
 #: surface samples per cell side used to build the distance grid (the sampling error enters the bound)
 SDF_SAMPLES_PER_CELL = 4
+#: cells within this many cells of the surface get the exact distance to the samples (kd-tree); farther ones
+#: a distance-transform bound (a little smaller: they are never near a flight's length from the surface)
+SDF_NEAR_CELLS = 4
 
 #: independent batches for standard errors (images, tallies)
 N_BATCHES = 8

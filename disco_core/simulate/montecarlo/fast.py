@@ -193,7 +193,7 @@ def hooks_spec(hooks, boundary) -> tuple[dict | None, str | None]:
             else:
                 return None, f"{l.type} light"
             lights.append(row)
-        return _empty_hooks(MODE_LIGHTS if lights else 0, depth_mfp=float(h.depth),
+        return _empty_hooks(MODE_LIGHTS if lights else 0, q0=h.q0, depth_mfp=float(h.depth),
                             lights=np.array(lights, float).reshape(-1, 14), envs=np.array(envs, float).reshape(-1, 6),
                             light_img=h.img), None
     return None, f"hooks {cls.__name__}"
