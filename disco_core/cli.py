@@ -168,7 +168,8 @@ def _cmd_bench(a) -> int:
     if a.what == "validation":
         from .report.validation import run_validation
 
-        res = run_validation(Path(a.out), a.split, a.scenes.split(",") if a.scenes else None, sweep=a.sweep,
+        res = run_validation(Path(a.out), a.split, a.scenes.split(",") if a.scenes else None, sweep=a.sweep or bool(a.variants),
+                             variants=a.variants.split(",") if a.variants else None,
                              docs=Path(a.docs) if a.docs else None,
                              log=None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
         print(f"{len(res)} scene runs; results in {Path(a.out) / 'validation.json'}")
@@ -278,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="validation: the scenes to run (disco_core/data/validation/index.toml)")
     s.add_argument("--scenes", help="validation: only these scenes (comma-separated names)")
     s.add_argument("--sweep", action="store_true", help="validation: the tuning sweep of processing variants")
+    s.add_argument("--variants", default=None,
+                   help="validation: the sweep's variants to run, comma-separated labels (implies --sweep)")
     s.set_defaults(func=_cmd_bench)
 
     from .rig.acquire_cli import add_parsers as _rig_parsers   # disco plan, disco acquire (the real rig)

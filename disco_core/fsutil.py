@@ -52,6 +52,35 @@ def atomic_save_npy(path: str | Path, arr: np.ndarray) -> None:
         raise
 
 
+def atomic_save_npy_blocks(path: str | Path, shape: tuple, dtype, blocks) -> None:
+    """Write an ``.npy`` of ``shape`` and ``dtype`` through a temp file + rename, filled by ``blocks``: an
+    iterable of ``(row_slice, array)`` covering the first axis in order. Memory: one block at a time."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    dtype = np.dtype(dtype)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(dtype),
+                                                     "fortran_order": False, "shape": tuple(shape)})
+            start = 0
+            for rows, arr in blocks:
+                arr = np.ascontiguousarray(arr, dtype)
+                if rows.start != start or arr.shape != (rows.stop - rows.start, *shape[1:]):
+                    raise ValueError(f"block {rows} of shape {arr.shape} does not continue {path} at row {start}")
+                f.write(arr.tobytes())
+                start = rows.stop
+            if start != shape[0]:
+                raise ValueError(f"blocks end at row {start} of {shape[0]} for {path}")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def load_npy(path: str | Path, mmap: bool = False) -> np.ndarray:
     """Load a ``.npy`` without pickles; optionally memory-mapped read-only."""
     path = Path(path)

@@ -34,7 +34,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import SchemaError
-from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json, safe_join
+from ..fsutil import atomic_save_npy, atomic_save_npy_blocks, atomic_write_json, load_npy, read_json, safe_join
 from ..geometry.mesh import Mesh, load_mesh
 
 FORMAT = "disco-model"
@@ -80,6 +80,9 @@ class Model:
         return np.asarray(self.F[:, k, :], dtype=np.float32) * np.float32(self.F_scale)
 
 
+_WRITE_ROWS = 256  # rows of F converted at once (256 x 8k x 3 float64: 50 MB)
+
+
 def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Path:
     """Write ``model`` as a bundle folder; returns the path. ``f_dtype``: ``float32`` or ``float16``.
 
@@ -93,10 +96,12 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     path.mkdir(parents=True, exist_ok=True)
     (path / "diagnostics").mkdir(exist_ok=True)
     model.mesh.trimesh.export(path / "mesh.ply")
-    F = np.asarray(model.F, dtype=np.float64) * model.F_scale
+    F = model.F  # (N, N, 3), any float dtype, maybe a memory map: converted a block of rows at a time
+    N = int(np.shape(F)[0])
+    rows = [slice(r0, min(N, r0 + _WRITE_ROWS)) for r0 in range(0, N, _WRITE_ROWS)]
     scale = 1.0
     if f_dtype == "float16":
-        peak = float(F.max(initial=0.0))
+        peak = max([float(np.max(np.asarray(F[r], np.float64), initial=0.0)) for r in rows] or [0.0]) * model.F_scale
         scale = peak / (F16_MAX / 4) if peak > 0 else 1.0
     atomic_save_npy(path / "observed.npy", np.asarray(model.observed, bool))
     atomic_save_npy(path / "lit.npy", np.asarray(model.lit, bool))
@@ -104,7 +109,9 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     for k, v in model.diagnostics.items():
         atomic_save_npy(path / "diagnostics" / f"{k}.npy", np.asarray(v))
     local = _write_local(path, model)
-    atomic_save_npy(path / "F.npy", (F / scale).astype(F_DTYPES[f_dtype]))
+    atomic_save_npy_blocks(path / "F.npy", np.shape(F), F_DTYPES[f_dtype],
+                           ((r, (np.asarray(F[r], np.float64) * (model.F_scale / scale)).astype(F_DTYPES[f_dtype]))
+                            for r in rows))
     meta = dict(model.meta)
     meta.update({
         "format": FORMAT, "schema_version": SCHEMA_VERSION, "units": "mm", "eta": model.eta,

@@ -189,10 +189,10 @@ class SceneResult:
 
 
 def run_validation(out: Path, split: str = "held-out", scenes: list[str] | None = None, sweep: bool = False,
-                   docs: Path | None = None, log=print) -> list[SceneResult]:
+                   docs: Path | None = None, log=print, variants: list[str] | None = None) -> list[SceneResult]:
     """Simulate (cached), process and evaluate the scenes of ``split``; with ``sweep``, every variant of
-    :data:`SWEEP` (tuning scenes only). Writes ``out/validation.json`` and, with ``docs``,
-    ``docs/validation.md`` and its figures."""
+    :data:`SWEEP` (tuning scenes only), or those named in ``variants``. Writes ``out/validation.json`` and,
+    with ``docs``, ``docs/validation.md`` and its figures."""
     if split not in SPLITS:
         raise InputError(f"split {split!r}", "disco bench validation", f"use one of {SPLITS}")
     out = Path(out)
@@ -203,12 +203,17 @@ def run_validation(out: Path, split: str = "held-out", scenes: list[str] | None 
     if sweep and any(s["split"] != "tuning" for s in chosen):
         raise InputError("the sweep runs on tuning scenes only", "disco bench validation",
                          "use --split tuning with --sweep (defaults are never chosen on held-out scenes)")
+    unknown = sorted(set(variants or []) - set(SWEEP))
+    if unknown:
+        raise InputError(f"unknown sweep variant(s) {unknown}", "disco bench validation --variants",
+                         f"use some of {list(SWEEP)}")
+    runs = [(k, v) for k, v in SWEEP.items() if variants is None or k in variants] if sweep else [("default", [])]
     results = []
     for s in chosen:
         folder = out / s["name"]
         sim = simulate_cached(s, folder, log)
         raw = tomllib.loads(Path(s["path"]).read_text())
-        for label, args in (SWEEP.items() if sweep else [("default", [])]):
+        for label, args in runs:
             bundle, proc = process_scene(folder, label, args, log)
             if log:
                 log(f"  evaluate ({label}) ...")
