@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 BPY_VERSION := 5.0.1
 BLENDER_NUMPY := 1.26.4
 
-.PHONY: test test-numpy2 demo bench bench-accuracy bench-calibration extension clean venv soak
+.PHONY: test test-numpy2 demo bench bench-accuracy bench-calibration validate validate-tuning extension clean venv soak
 
 venv: $(STAMP)
 
@@ -51,6 +51,16 @@ bench: $(STAMP)
 bench-accuracy: $(STAMP)
 	$(VENV)/bin/disco bench accuracy --out bench_out/accuracy
 
+# the held-out validation scenes (disco_core/data/validation): simulate once (cached in validation_out/;
+# the Monte Carlo scenes take tens of minutes each), process with the defaults, evaluate; writes
+# docs/validation.md and its figures. validate-tuning: the tuning scenes' sweep of processing variants
+# (docs/tuning.md), where the defaults are chosen
+validate: $(STAMP)
+	$(VENV)/bin/disco bench validation --split held-out --out validation_out --docs docs
+
+validate-tuning: $(STAMP)
+	$(VENV)/bin/disco bench validation --split tuning --sweep --out validation_out --docs docs
+
 # calibration against known answers (~2-4 min): intrinsics, object pose, projector, laser drift; a table
 # with PASS/FAIL per line against the issue's limits (exit 1 on a FAIL)
 bench-calibration: $(STAMP)
@@ -63,4 +73,4 @@ soak: $(STAMP)
 	$(PY) -m disco_core.rig.soak --runs 200
 
 clean:
-	rm -rf demo_out bench_out .pytest_cache build dist
+	rm -rf demo_out bench_out validation_out .pytest_cache build dist

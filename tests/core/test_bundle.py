@@ -51,3 +51,22 @@ def test_bad_bundle_rejected(tmp_path, sphere_mesh):
     p.write_text(json.dumps(meta))
     with pytest.raises(Exception, match="escapes"):
         load_bundle(tmp_path / "m.disco")
+
+
+def test_F_is_written_a_block_of_rows_at_a_time(tmp_path, sphere_mesh, monkeypatch):
+    """F is converted and written in blocks of rows (the peak memory of processing): the file is the
+    whole F, and a sequence of blocks that leaves a gap is refused without leaving a file behind."""
+    from disco_core.fsutil import atomic_save_npy_blocks
+    from disco_core.model import bundle
+
+    monkeypatch.setattr(bundle, "_WRITE_ROWS", 7)
+    m = _model(sphere_mesh)
+    assert m.F.shape[0] > 3 * 7
+    write_bundle(tmp_path / "m.disco", m, "float32")
+    assert np.array_equal(np.load(tmp_path / "m.disco" / "F.npy"), m.F)
+    a = np.arange(24, dtype=np.float32).reshape(6, 4)
+    with pytest.raises(ValueError, match="does not continue"):
+        atomic_save_npy_blocks(tmp_path / "gap.npy", a.shape, a.dtype, [(slice(0, 2), a[:2]), (slice(3, 6), a[3:])])
+    assert not list(tmp_path.glob("*gap*"))
+    atomic_save_npy_blocks(tmp_path / "ok.npy", a.shape, a.dtype, [(slice(0, 2), a[:2]), (slice(2, 6), a[2:])])
+    assert np.array_equal(np.load(tmp_path / "ok.npy"), a)
