@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from .constants import CLOSURE_FRAMES
-from .errors import DiscoError
+from .errors import DiscoError, InputError
 
 
 class _Progress:
@@ -55,6 +55,19 @@ def _cmd_simulate(a) -> int:
     from .simulate.scene import load_scene
 
     scene = load_scene(a.scene)
+    if a.truth_images_only:
+        from .simulate.montecarlo.truth_folder import write_eval_truth
+
+        truth = Path(a.truth) if a.truth else Path(str(a.out) + ".truth")
+        if scene.truth != "montecarlo" or not scene.eval_lights:
+            raise InputError("--truth-images-only renders a Monte Carlo scene's [[evaluate.lights]]", str(a.scene),
+                             'use it with truth = "montecarlo" and [[evaluate.lights]] in the scene')
+        if not (truth / "truth.json").is_file():
+            raise InputError("no truth folder of a simulated capture", str(truth), "run `disco simulate` first")
+        index = write_eval_truth(scene, truth)
+        print(json.dumps({k: {"truth_noise": v["truth_noise"], "seconds": v["seconds"], "image_spp": v["image_spp"]}
+                          for k, v in index["lights"].items()}, indent=2))
+        return 0
     prog = _Progress(a.quiet)
     stats = simulate_capture(scene, Path(a.out), Path(a.truth) if a.truth else None,
                              progress=lambda i, n: prog("simulate", i, n))
@@ -187,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scene")
     s.add_argument("--out", required=True)
     s.add_argument("--truth", help="ground-truth folder (default: OUT.truth, never read by `disco process`)")
+    s.add_argument("--truth-images-only", action="store_true",
+                   help="Monte Carlo scenes: re-render only the [[evaluate.lights]] truth images into the truth "
+                        "folder of a capture simulated before (e.g. after raising [montecarlo] image_spp)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("process", help="capture dataset -> model bundle (global term, local kernels, T_rho)")

@@ -21,15 +21,27 @@ def _lights(m: dict) -> list[str]:
     return [k.split(".")[1] for k in m if k.startswith("relight.") and k.count(".") == 2 and k.endswith(".rel_rmse")]
 
 
+def denoised(rel_rmse: float | None, noise: float | None) -> float | None:
+    """The error against the noise-free truth: ``sqrt(max(rmse^2 - noise^2, 0))``. The truth's Monte Carlo
+    noise is independent of the render, so ``E|m - t_noisy|^2 = |m - t|^2 + noise^2`` (both relative to the
+    truth's RMS); ``None`` when either is missing."""
+    if rel_rmse is None or noise is None or not np.isfinite(noise):
+        return None
+    return float(np.sqrt(max(float(rel_rmse) ** 2 - float(noise) ** 2, 0.0)))
+
+
 def scene_table(r) -> list[str]:
     m = r.metrics
-    rows = ["| light | full model | global term | dipole | full / dipole | brightness (model / truth) | truth noise |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| light | full model | global term | dipole | full / dipole | brightness (model / truth) | truth noise "
+            "| full / dipole, noise removed |",
+            "|---|---|---|---|---|---|---|---|"]
     for l in _lights(m):
         full, dip = m[f"relight.{l}.rel_rmse"], m.get(f"relight.{l}.dipole.rel_rmse")
+        nz = m.get(f"relight.{l}.truth_noise")
+        fd, dd = denoised(full, nz), denoised(dip, nz)
         rows.append(f"| `{l}` | {_F(full)} | {_F(m.get(f'relight.{l}.global_only.rel_rmse'))} | {_F(dip)} | "
                     f"{_F(full / dip if dip else None, 2)} | {_F(m.get(f'relight.{l}.mean_ratio'))} | "
-                    f"{_F(m.get(f'relight.{l}.truth_noise'))} |")
+                    f"{_F(nz)} | {_F(fd / dd if (fd is not None and dd) else None, 2)} |")
     return rows
 
 
@@ -48,7 +60,15 @@ def checks(r) -> list[tuple[str, bool, str]]:
             out.append((f"brightness under `{l}` within ±{BRIGHTNESS_TOL:.0%}", abs(v - 1) <= BRIGHTNESS_TOL, f"{v:.3f}"))
     for l in _lights(m):
         full, dip = m[f"relight.{l}.rel_rmse"], m.get(f"relight.{l}.dipole.rel_rmse")
-        if dip:
+        if not dip:
+            continue
+        nz = m.get(f"relight.{l}.truth_noise")
+        fd, dd = denoised(full, nz), denoised(dip, nz)
+        if fd is not None and dd:  # a noisy (Monte Carlo) truth: judged without its noise, both shown
+            out.append((f"`{l}`: full model <= {DIPOLE_FACTOR} x dipole (truth noise {nz:.3f} removed)",
+                        fd <= DIPOLE_FACTOR * dd, f"{fd:.3f} vs {dd:.3f} ({fd / dd:.2f}x; with the noise "
+                                                  f"{full:.3f} vs {dip:.3f}, {full / dip:.2f}x)"))
+        else:
             out.append((f"`{l}`: full model <= {DIPOLE_FACTOR} x dipole", full <= DIPOLE_FACTOR * dip,
                         f"{full:.3f} vs {dip:.3f} ({full / dip:.2f}x)"))
     ratio = ((r.stats.get("closure") or {}).get("ratio") or {})
@@ -111,7 +131,9 @@ def write_report(results, docs: Path, out: Path, sweep: bool = False) -> Path:
              "only; the **held-out** scenes (and the demo, `make demo`) are only reported. Relative RMSE over the "
              "pixels every render covers; *brightness* is the mean model / truth; *truth noise* the truth's own "
              "noise floor (Monte Carlo: RMS of its standard error over RMS of the truth; the diffusion truth is a "
-             "quadrature, ~0.5 %). The spot-grid contrast is defined in the module's docstring.", ""]
+             "quadrature, ~0.5 %). The Monte Carlo truth's noise adds to every render's error in quadrature, so "
+             "the last column compares model and dipole with it removed (sqrt(rmse² − noise²)); the checks use "
+             "that ratio and show both. The spot-grid contrast is defined in the module's docstring.", ""]
     for r in results if not sweep else [x for x in results if x.label == "default"]:
         g = (r.stats.get("global") or {})
         tr = g.get("transport") or {}
@@ -154,4 +176,4 @@ def write_report(results, docs: Path, out: Path, sweep: bool = False) -> Path:
     return path
 
 
-__all__ = ["write_report", "scene_table", "checks", "scene_figure"]
+__all__ = ["write_report", "scene_table", "checks", "scene_figure", "denoised"]
