@@ -103,6 +103,8 @@ def _cmd_process(a) -> int:
         opts.global_term.residual.reach = a.transfer_reach
     if a.transport_edge is not None:
         opts.global_term.edge_per_spacing = a.transport_edge
+    if a.exit_factor:
+        opts.global_term.exit_factor = True
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
     if stats.get("global", {}).get("summary"):
@@ -242,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--f-resolution", choices=["auto", "mesh"], default="auto",
                    help="estimate F on a transport mesh decimated to the spot spacing (default, when the mesh "
                         "is finer) or on the capture's mesh")
+    s.add_argument("--exit-factor", action="store_true",
+                   help="residual estimator: a per-vertex exit factor measured on the capture's mesh (F's rows at "
+                        "the mesh's resolution instead of the transport mesh's; experimental, docs/processing.md)")
     s.add_argument("--transport-edge", type=float, default=None,
                    help="the transport mesh's median edge in spot spacings (default 1)")
     s.add_argument("--transfer-reach", type=float, default=None,

@@ -3,7 +3,8 @@
 - ``"residual"`` (default, :mod:`.residual`): on a transport mesh chosen from the spot spacing
   (:mod:`.transport`), the spots' samples are divided by a fitted physical prior at each spot
   (:mod:`.prior`, :mod:`.prior_fit`), moved to the vertices near the spot, hole-filled with the paper's
-  filters (§6.2) in the residual, and F = prior x residual on the user's mesh;
+  filters (§6.2) in the residual, and F = prior x residual on the user's mesh (optionally ``a(r) F a(k)``
+  with ``a`` the per-vertex exit factor measured at the user mesh's vertices, :mod:`.exit_factor`);
 - ``"paper"`` (§6.1 and §6.2 as written, with this project's hat sampling, censoring and consistent
   mass): the splat onto the spot's triangle, then :func:`.holefill.fill_holes` of ``ln F`` and
   :func:`.mass.delump_rows`.
@@ -42,12 +43,16 @@ RESOLUTIONS = ("auto", "mesh")
 class GlobalOptions:
     """``estimator``: one of :data:`ESTIMATORS`; ``resolution``: ``"auto"`` (transport mesh from the spot
     spacing) or ``"mesh"`` (the capture's mesh; the paper estimator always uses it); ``edge_per_spacing``:
-    the transport mesh's median edge in spot spacings; ``residual``: the transfer of spot residuals."""
+    the transport mesh's median edge in spot spacings; ``residual``: the transfer of spot residuals;
+    ``exit_factor``: estimate the per-vertex exit factor on the user's mesh (residual estimator)."""
 
     estimator: str = "residual"
     resolution: str = "auto"
     edge_per_spacing: float = 1.0
     residual: ResidualOptions = field(default_factory=ResidualOptions)
+    exit_factor: bool = False  # the residual estimator's rows at the user mesh's resolution (:mod:`.exit_factor`;
+    # off by default: it fixes a painted patch's interior but brightens a few regions several-fold on the
+    # tuning cow, docs/processing.md)
 
     def check(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -127,6 +132,8 @@ def _load(work: Path, fp: str):
         return None
     try:
         arrays = {k: load_npy(g / f"{k}.npy") for k in _RESIDUAL_ARRAYS}
+        if (g / "exit_factor.npy").is_file():  # optional (GlobalOptions.exit_factor; in the fingerprint)
+            arrays["exit_factor"] = load_npy(g / "exit_factor.npy")
         spots = {k: load_npy(g / f"spots_{k}.npy") for k in SPOT_FIELDS}
     except (OSError, ValueError):
         return None
@@ -168,12 +175,20 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         rr = estimate(tmesh, store, spots, beams, pf.prior, options.residual, fill,
                       progress=(lambda i, n: progress("fill", i, n)) if progress else None)
         stages["residual"] = time.perf_counter() - t
-        del store
         P = tr.P.tocsr()
-        meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "resample": res.stats}
+        ef = None
+        if options.exit_factor:
+            t = time.perf_counter()
+            ef = _exit_factor(ds, mesh, resample, tr, store, spots, beams, pf.prior, rr.q, P, beam_r, progress)
+            stages["exit_factor"] = time.perf_counter() - t
+        del store
+        meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "resample": res.stats,
+                "exit_factor": None if ef is None else ef.stats}
         arrays = {"q": rr.q, "diag_cols": rr.columns, "diag_before": rr.columns_before, "diag_known": rr.columns_known, "known": rr.known, "reached": rr.reached, "row_confidence": res.row_confidence,
                   "t_vertices": tmesh.vertices, "t_faces": tmesh.faces, "P_data": P.data, "P_indices": P.indices,
                   "P_indptr": P.indptr}
+        if ef is not None:
+            arrays["exit_factor"] = ef.a
         if work is not None:
             _save(work, fp, arrays, spots, meta)
     else:
@@ -189,7 +204,8 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
                   float(meta["prior"]["eta"]))
     t = time.perf_counter()
     F = form(prior, mesh, arrays["q"], None if same else P,
-             progress=(lambda i, n: progress("form", i, n)) if progress else None)
+             progress=(lambda i, n: progress("form", i, n)) if progress else None,
+             exit_factor=arrays.get("exit_factor"))
     stages["form"] = time.perf_counter() - t
     known, reached = np.asarray(arrays["known"], bool), np.asarray(arrays["reached"], bool)
     if same:
@@ -205,8 +221,31 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
     stats = {"estimator": "residual", **meta,
              "summary": f"F on {meta['transport'].get('transport_vertices')} transport vertices "
                         f"({meta['transport'].get('reason')}), prior diffusion length "
-                        + "/".join(f"{x:.2f}" for x in prior.diffusion_length_mm) + " mm"}
+                        + "/".join(f"{x:.2f}" for x in prior.diffusion_length_mm) + " mm"
+                        + ("" if not meta.get("exit_factor") else
+                           f", exit factor on {min(meta['exit_factor']['vertices_measured'])}+ vertices (spread "
+                           + "/".join(f"{t:.2f}" for t in meta["exit_factor"]["tau"]) + " in ln a)")}
     return GlobalTerm(F, observed, lit, conf, spots_u, stats, diagnostics)
+
+
+def _exit_factor(ds, mesh: Mesh, resample: ResampleOptions, tr, store, spots, beams, prior: Prior, q, P, beam_r,
+                 progress):
+    """:func:`.exit_factor.estimate_exit_factor` on the user's mesh: the transport mesh's samples when it is
+    that mesh, else the accepted spots' samples read again at the user mesh's vertices (no splatting)."""
+    from .exit_factor import estimate_exit_factor
+
+    if tr.info.get("decimated") is False:
+        return estimate_exit_factor(mesh, store, spots, beams, prior, q, None,
+                                    progress=(lambda i, n: progress("exit_factor", i, n)) if progress else None)
+    store_u = SpotSamples()
+    res_u = resample_capture(ds, resample, mesh=mesh, sink=store_u, splat=False,
+                             progress=(lambda i, n: progress("resample_user", i, n)) if progress else None)
+    sp_u = res_u.spots
+    views = {v.index: v for v in ds.views}
+    origins = np.array([views[int(v)].projector.position for v in sp_u["view"]]).reshape(-1, 3)
+    beams_u = beam_hits(mesh, sp_u["point"], sp_u["face"], sp_u["bary"], origins, beam_r)
+    return estimate_exit_factor(mesh, store_u, sp_u, beams_u, prior, q, P,
+                                progress=(lambda i, n: progress("exit_factor", i, n)) if progress else None)
 
 
 def _residual_diagnostics(prior: Prior, mesh: Mesh, tmesh: Mesh, P, same: bool, arrays: dict) -> dict:

@@ -295,14 +295,16 @@ def _manifest_saturation(ds: CaptureDataset) -> float | None:
 
 def resample_capture(dataset, options: ResampleOptions | None = None,
                      progress: Callable[[int, int], object] | None = None,
-                     workdir: str | Path | None = None, mesh=None, sink=None) -> Resampled:
+                     workdir: str | Path | None = None, mesh=None, sink=None, splat: bool = True) -> Resampled:
     """Resample a capture into F (§6.1). ``dataset``: a :class:`CaptureDataset` or its folder.
 
     ``progress(done_frames, total_frames)`` is called after every batch; returning ``False``
     cancels (``ProcessingError``). ``workdir``: memory-map the ``(N, N, 3)`` accumulator, which becomes
     ``F``, as ``workdir/F.npy``. ``mesh``: resample onto this mesh instead of the capture's (a transport
     mesh, :mod:`.transport`). ``sink``: a :class:`~.spot_samples.SpotSamples` that also receives every
-    accepted spot's samples (the prior-residual estimator, :mod:`.residual`). Returns :class:`Resampled`.
+    accepted spot's samples (the prior-residual estimator, :mod:`.residual`). ``splat=False`` (with a
+    ``sink``): no ``(N, N, 3)`` matrix is accumulated — only the samples and the spot table are wanted — and
+    the result's ``F``, ``weight``, ``observed`` and ``censored`` are None. Returns :class:`Resampled`.
     """
     options = options or ResampleOptions()
     options.check()
@@ -321,7 +323,9 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     drift_gain = FrameGains.from_dataset(ds)  # laser drift correction (1 / relative power per frame); None: constant
     sat = options.saturation_value if options.saturation_value is not None else _manifest_saturation(ds)
     st = _Stats()
-    glob = GlobalAccumulator(N, workdir)
+    if not splat and sink is None:
+        raise InputError("resampling without splatting keeps nothing", str(ds.root), "pass a sink or splat=True")
+    glob = GlobalAccumulator(N, workdir) if splat else None
     lit = np.zeros(N, bool)
     row_conf = np.zeros(N, np.float32)
     total = 3 * sum(int(v.lasers.size) for v in ds.views)
@@ -374,10 +378,16 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
         finally:
             stream.close()
         t3 = time.perf_counter()
-        glob.flush(acc, pre.idx, pre.conf[pre.idx])
+        if glob is not None:
+            glob.flush(acc, pre.idx, pre.conf[pre.idx])
         st.t["process_s"] += time.perf_counter() - t3
     if sink is not None:
         sink.close()
+    if glob is None:
+        stats = st.as_dict()
+        stats.update(views=len(ds.views), n_vertices=N, frames_total=total, lit_fraction=float(np.mean(lit)))
+        return Resampled(F=None, weight=None, observed=None, lit=lit, row_confidence=row_conf, stats=stats,
+                         censored=None, spots=concat_spots(st.spots))
     t4 = time.perf_counter()
     F, weight, censored, cst = glob.finish(options.censor_statistic if options.censor else None,
                                            options.detect_sigma)

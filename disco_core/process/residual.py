@@ -233,10 +233,11 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
 
 
 def form(prior: Prior, mesh: Mesh, q: np.ndarray, P: sp.csr_matrix | None = None, out: np.ndarray | None = None,
-         progress=None) -> np.ndarray:
-    """``F (N, N, 3) float32`` on ``mesh``: ``F[r, k] = P_vertex(r, k) * q_user[r, k]``, symmetrised, with
-    ``q_user = q`` or, when the residual lives on a transport mesh, ``P q P^T`` (``P``: the barycentric
-    interpolation, :mod:`.transport`). Blocks of rows; ``out`` may be a memory map."""
+         progress=None, exit_factor: np.ndarray | None = None) -> np.ndarray:
+    """``F (N, N, 3) float32`` on ``mesh``: ``F[r, k] = a(r) P_vertex(r, k) q_user[r, k] a(k)``, symmetrised,
+    with ``q_user = q`` or, when the residual lives on a transport mesh, ``P q P^T`` (``P``: the barycentric
+    interpolation, :mod:`.transport`), and ``a = exit_factor (N, 3)`` (:mod:`.exit_factor`; 1 when None).
+    Blocks of rows; ``out`` may be a memory map."""
     N = mesh.n_vertices
     F = np.empty((N, N, 3), np.float32) if out is None else out
     qT = None if P is None else [np.ascontiguousarray(q[:, :, c], np.float32) for c in range(3)]
@@ -251,6 +252,9 @@ def form(prior: Prior, mesh: Mesh, q: np.ndarray, P: sp.csr_matrix | None = None
             Pb = Pf[r0:r1]
             for c in range(3):
                 V[:, :, c] *= np.asarray(Pf @ np.asarray(Pb @ qT[c]).T).T  # (P q P^T) rows r0:r1
+        if exit_factor is not None:
+            V *= exit_factor[r0:r1, None, :]
+            V *= exit_factor[None, :, :]
         F[r0:r1] = V
         if progress is not None:
             progress(i + 1, len(blocks))

@@ -50,6 +50,7 @@ SWEEP = {
     "paper estimator": ["--global-estimator", "paper"],
     "F on the scan's mesh": ["--f-resolution", "mesh"],
     "transport edge 0.5 spacing": ["--transport-edge", "0.5"],
+    "exit factor": ["--exit-factor"],
     "transfer reach 1.5": ["--transfer-reach", "1.5"],
     "transfer reach 3": ["--transfer-reach", "3"],
 }
