@@ -1,4 +1,4 @@
-"""Geometric and photometric calibration (paper §4.4, issue #4).
+"""Geometric and photometric calibration (paper §4.4).
 
 - :mod:`.intrinsics` — camera intrinsics from ChArUco board images (:func:`calibrate_intrinsics`);
 - :mod:`.silhouette` — object pose per view by silhouette registration of the lit images

@@ -1,5 +1,5 @@
 """``disco bench calibration`` / ``make bench-calibration``: every calibration step against a known answer
-(issue #4 limits; paper §4.4), printed as one table with PASS/FAIL per line.
+(the limits of docs/calibration.md; paper §4.4), printed as one table with PASS/FAIL per line.
 
 - **intrinsics**: ChArUco board photographs rendered with known ``K`` and distortion
   (:mod:`.synthetic`: blur, vignette, noise, 8 bits) -> reprojection RMS (limit 0.3 px), focal length and

@@ -1,5 +1,5 @@
-"""Synthetic calibration inputs with known answers (issue #4: "board images rendered with known intrinsics
-and noise"; paper §4.4): ChArUco board photographs and laser hit points from a known projector.
+"""Synthetic calibration inputs with known answers (board images rendered with known intrinsics and
+noise; paper §4.4): ChArUco board photographs and laser hit points from a known projector.
 
 Board images are rendered the way a camera forms them, not warped: every (supersampled) pixel of the
 distorted image is undistorted (``cv2.undistortPointsIter``), its ray intersected with the board plane at

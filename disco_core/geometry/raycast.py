@@ -1,6 +1,6 @@
 """Ray casting against a mesh with Embree (through trimesh + embreex), first hits only.
 
-Occlusion of laser and camera by the object itself is geometry and always holds (issue #2): every
+Occlusion of laser and camera by the object itself is geometry and always holds: every
 visibility question in simulate/process/render goes through :func:`first_hits`.
 """
 from __future__ import annotations

@@ -15,7 +15,7 @@ columns. Writes into ``out_dir``:
 
 The model is rendered with :func:`~disco_core.render.relight.relight_full` (local + global term,
 T_rho; a global-only model renders as the backbone did) — :data:`USE_RELIGHT_FULL` switches back to
-the backbone's per-vertex relight. **Baselines** (issue #3 §5, :func:`baseline_images`), scored on
+the backbone's per-vertex relight. **Baselines** (:func:`baseline_images`), scored on
 the same pixels: the model's global term alone (``relight.<light>.global_only.*``) and the best
 homogeneous dipole material fitted to the model's F (:mod:`disco_core.render.dipole_fit`, rendered
 exactly by the truth renderer: ``relight.<light>.dipole.*``, parameters under ``dipole.*``), with

@@ -1,4 +1,4 @@
-"""``disco bench accuracy``: what accuracy costs in time (issue #3 §6; the paper's §5-§8 choices).
+"""``disco bench accuracy``: what accuracy costs in time (the paper's §5-§8 choices).
 
 One capture of one object is processed again and again, varying ONE choice at a time from a base
 configuration: the vertex count of the mesh, the number of views, the kernel size of the local term

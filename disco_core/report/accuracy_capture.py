@@ -1,5 +1,5 @@
 """Capture variants for ``disco bench accuracy`` (:mod:`.accuracy_bench`): the bench rig, decimated
-meshes and subsets of a capture's views (issue #3 §6; the capture format of DESIGN.md "Formats").
+meshes and subsets of a capture's views (the capture format of DESIGN.md "Formats").
 
 - :func:`bench_scene`: the demo scene (cow, material, held-out lights and camera) with a smaller rig
   (:data:`BENCH_RIG`: fewer turntable angles, a coarser laser grid) so one capture simulates in well

@@ -1,4 +1,4 @@
-"""The accuracy-versus-time plot of ``disco bench accuracy`` (issue #3 §6) with its Pareto fronts.
+"""The accuracy-versus-time plot of ``disco bench accuracy`` with its Pareto fronts.
 
 :func:`figure_pareto` draws the rows of :func:`~disco_core.report.accuracy_bench.run_accuracy_bench`:
 mean relative RMSE against the ground truth (held-out lights and cameras) over processing CPU time

@@ -1,4 +1,4 @@
-"""The soak test of the acquisition (issue #4, "Done means"; paper §4: a scan of hours must survive the
+"""The soak test of the acquisition (paper §4: a scan of hours must survive the
 hardware's faults).
 
 A complete simulated scan runs through pyserial over ptys against the device simulators

@@ -27,7 +27,7 @@ makes every function of an effect raise and simulates a capture without it).
   ``floor`` up to ``2^10 floor``, relative steps of ``2^-10`` above (the "denormal" range is the longest
   exposure). Negative readings clip to 0.
 - ``laser_drift``: :func:`drift_factor` — ``P(t) = P (1 + a sin(2π t / T + φ_c))`` with a different,
-  seeded phase per laser; and, to monitor it (issue #4), revisits of a lab-fixed grey reference tile
+  seeded phase per laser; and, to monitor it, revisits of a lab-fixed grey reference tile
   (:class:`ReferenceTile`, :func:`reference_radiance`) every ``[rig.drift] reference_every`` laser frames
   (``disco_core.calibrate.drift`` estimates and corrects the drift from them).
 - ``interreflection``: :class:`Interreflection` — one bounce, see its docstring for the approximation.
@@ -292,7 +292,7 @@ class Interreflection:
 
 
 # ------------------------------------------------------------------------------------------------
-# Drift monitoring (issue #4, disco_core.calibrate.drift): a lab-fixed grey reference tile that the laser
+# Drift monitoring (disco_core.calibrate.drift): a lab-fixed grey reference tile that the laser
 # revisits during the scan. Only simulated with ``laser_drift``; it adds frames, never changes the others.
 
 @dataclass

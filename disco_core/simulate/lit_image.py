@@ -33,7 +33,7 @@ LIT_LIGHT_OFFSET = 0.35
 LIT_EXPOSURE = 0.4
 #: shading floor of the lit image (fraction of a frontal spot light): the object's own glow and the room's
 #: fill light, so that no visible object pixel is black (a shadowed or grazing part of a translucent
-#: object still shows; the silhouette registration needs every object pixel, issue #4)
+#: object still shows; the silhouette registration needs every object pixel)
 LIT_AMBIENT = 0.03
 
 

@@ -1,4 +1,4 @@
-"""Ground-truth, spatially varying diffuse reflectance R_d(x_i, x_o) (issue #2, §1; paper §2.1, §3).
+"""Ground-truth, spatially varying diffuse reflectance R_d(x_i, x_o) (paper §1, §2.1, §3).
 
 Built from the dipole of Jensen et al. 2001 (:mod:`disco_core.optics.dipole`) and made heterogeneous
 the ways the paper's objects were (§9):

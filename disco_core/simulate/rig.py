@@ -27,7 +27,7 @@ Departures from the real rig, and why:
   ``[rig.reference]``) every ``[rig.drift] reference_every`` laser frames per colour, in the order of
   ``disco_core.rig.plan`` (a reference opens each colour, follows every N frames, and closes it); these
   reference frames take frame slots (later laser frames are later) and draw their noise from their own
-  stream, so the laser frames' noise is unchanged (issue #4; ``disco_core.calibrate.drift``).
+  stream, so the laser frames' noise is unchanged (``disco_core.calibrate.drift``).
 """
 from __future__ import annotations
 
@@ -268,7 +268,7 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
     n_lasers = [len(hits[ai].lasers) for _, ai, _, _, _ in poses]
     drift = [fx.DriftCurve(c, scene.drift_amplitude, scene.drift_period_s, float(ph))
              for c, ph in zip(CHANNELS, fx.drift_phases(scene.seed))] if scene.has("laser_drift") else None
-    tile, every = _reference_tile(scene, poses) if drift is not None else (None, 0)  # drift monitoring (issue #4)
+    tile, every = _reference_tile(scene, poses) if drift is not None else (None, 0)  # drift monitoring
     frame_t, t_end, ref_t = _schedule(poses, n_lasers, every)
 
     writer = CaptureWriter(out, scene.frame_storage, scene.frame_compression)
