@@ -200,12 +200,13 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
     censored = seen & (num < np.float32(options.detect_sigma) * nsg)
     measured = seen & ~censored
     # the residual of an entry the prior predicts far below its noise says more about the noise than the
-    # material: such entries keep their measured value but do not steer the fill
+    # material: such entries neither steer the fill nor keep their ratio (below)
     informative = den >= np.float32(options.min_prior_snr) * nsg
     bound = np.where(seen, np.float32(options.detect_sigma) * nsg / np.maximum(den, 1e-30), 0.0).astype(np.float32)
     del num, nsg
-    known = (measured & informative).all(axis=2)
-    partial = measured.any(axis=2) & ~known
+    usable = measured & informative  # per channel: above the noise, and a prior that means something there
+    known = usable.all(axis=2)
+    partial = usable.any(axis=2) & ~known
     reached = known.any(axis=0)
     cols = diagnostic_columns(reached, known)
     cols_before = np.where(known[:, cols, None], q[:, cols], 0.0).astype(np.float32)
@@ -216,11 +217,14 @@ def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, op
                      progress=progress)
     t_fill = time.perf_counter() - t1
     Q = res.F
-    # entries measured in some channel but not used by the fill: the measured channels win, the censored
-    # ones stay below their bound
+    # entries usable in some channel but not used by the fill: the usable channels win, the others stay
+    # below their bound. A channel measured where the prior predicts less than its noise keeps no ratio of
+    # its own: y / P_spot there is noise over a tiny prediction, and times the vertex's prior (a few mm
+    # closer to r than the spot, e^3 more in a short-range channel) it had made far entries of F 10^4 too
+    # large on a thin-limbed skin figure
     pr, pk = np.nonzero(partial)
     if pr.size:
-        Q[pr, pk] = np.where(measured[pr, pk], q[pr, pk], np.minimum(Q[pr, pk], bound[pr, pk]))
+        Q[pr, pk] = np.where(usable[pr, pk], q[pr, pk], np.minimum(Q[pr, pk], bound[pr, pk]))
     cr, ck = np.nonzero(censored.all(axis=2))
     if cr.size:
         Q[cr, ck] = np.minimum(Q[cr, ck], bound[cr, ck])
