@@ -111,6 +111,8 @@ def _cmd_process(a) -> int:
         print(stats["global"]["summary"])
     for w in stats.get("global", {}).get("prior", {}).get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
+    if stats.get("global", {}).get("energy", {}).get("warning"):
+        print(f"warning: {stats['global']['energy']['warning']}", file=sys.stderr)
     if stats.get("atlas", {}).get("stretch_warning"):
         print(f"warning: {stats['atlas']['stretch_warning']}", file=sys.stderr)
     if "closure" in stats:

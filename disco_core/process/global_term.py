@@ -30,7 +30,7 @@ from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .mass import delump_rows
 from .prior import Prior, beam_hits
 from .prior_fit import fit_prior
-from .residual import ResidualOptions, estimate, form
+from .residual import ResidualOptions, conserve_energy, estimate, form
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
 from .spot_samples import SpotSamples
 from .transport import choose_transport
@@ -206,6 +206,13 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
     F = form(prior, mesh, arrays["q"], None if same else P,
              progress=(lambda i, n: progress("form", i, n)) if progress else None,
              exit_factor=arrays.get("exit_factor"))
+    F, energy = conserve_energy(F, mesh.vertex_areas)
+    if any(energy["columns_capped"]):
+        energy["warning"] = (f"{'/'.join(map(str, energy['columns_capped']))} columns of F (R/G/B) held more light "
+                             f"than they received (total diffuse reflectance up to "
+                             f"{'/'.join(f'{x:.2f}' for x in energy['worst_total_before'])}); scaled to "
+                             f"{energy['limit']:g}")
+    meta = {**meta, "energy": energy}
     stages["form"] = time.perf_counter() - t
     known, reached = np.asarray(arrays["known"], bool), np.asarray(arrays["reached"], bool)
     if same:

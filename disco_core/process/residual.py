@@ -45,6 +45,10 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..constants import DETECT_SIGMA
+
+#: a column's total diffuse reflectance (sum_r F[r, k] A_r) may not exceed this: energy conservation
+ENERGY_LIMIT = 1.0
+ENERGY_TOL = 2e-3  # ... to within this fraction (the symmetric scaling converges geometrically)
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
 from .holefill import FillOptions, diagnostic_columns, fill_holes
@@ -272,4 +276,35 @@ def form(prior: Prior, mesh: Mesh, q: np.ndarray, P: sp.csr_matrix | None = None
     return F
 
 
-__all__ = ["ResidualOptions", "ResidualResult", "estimate", "form", "accumulate", "bandwidths", "transfer_weights", "spot_spacing_mm"]
+def conserve_energy(F: np.ndarray, areas: np.ndarray, limit: float = ENERGY_LIMIT,
+                    rounds: int = 12) -> tuple[np.ndarray, dict]:
+    """Cap every column's total diffuse reflectance ``sum_r F[r, k] A_r`` at ``limit`` (energy conservation:
+    light entering at k cannot leave more than once), in place, symmetrically: ``F <- D F D`` with ``d_k =
+    min(1, limit / total_k)^(1/2)`` per channel, rounds until every total is within ``ENERGY_TOL``. Columns within the limit are unchanged up to
+    their neighbours' factors, which are 1 unless those exceed it too. Where the residual's ratio of a
+    steep, short-range channel (diffusion length under an edge) is carried to a vertex the spots missed by
+    a fraction of an edge, a column could otherwise come out with many times the light it received."""
+    A = np.asarray(areas, np.float64)
+    N = F.shape[0]
+    capped = np.zeros((N, 3), bool)
+    worst = np.zeros(3)
+    for _ in range(int(rounds)):
+        tot = np.zeros((N, 3))
+        for r0 in range(0, N, _ROW_BLOCK):
+            r1 = min(N, r0 + _ROW_BLOCK)
+            tot += np.einsum("r,rkc->kc", A[r0:r1], F[r0:r1], dtype=np.float64)
+        over = tot > limit * (1.0 + ENERGY_TOL)
+        if not over.any():
+            break
+        worst = np.maximum(worst, tot.max(axis=0))
+        capped |= over
+        d = np.sqrt(np.where(over, limit / np.maximum(tot, 1e-30), 1.0)).astype(np.float32)
+        for r0 in range(0, N, _ROW_BLOCK):
+            r1 = min(N, r0 + _ROW_BLOCK)
+            F[r0:r1] *= d[r0:r1, None, :]
+            F[r0:r1] *= d[None, :, :]
+    return F, {"limit": float(limit), "columns_capped": [int(x) for x in capped.sum(axis=0)],
+               "worst_total_before": [float(x) for x in worst]}
+
+
+__all__ = ["ResidualOptions", "conserve_energy", "ResidualResult", "estimate", "form", "accumulate", "bandwidths", "transfer_weights", "spot_spacing_mm"]

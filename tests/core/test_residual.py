@@ -121,3 +121,22 @@ def test_transport_mesh_and_interpolation(sparse):
     lin = tr.mesh.vertices @ np.array([0.3, -0.2, 0.5])  # linear functions: interpolated up to the sagitta
     err = np.abs(P @ lin - fine_mesh.vertices @ np.array([0.3, -0.2, 0.5]))
     assert err.max() < 0.5 and np.all(interpolation(tr.mesh, tr.mesh).diagonal() > 0.99)
+
+
+def test_conserve_energy_caps_columns_that_give_more_light_than_they_receive():
+    """A column whose total diffuse reflectance exceeds 1 is scaled down to 1 (symmetrically, F stays
+    symmetric); the others keep their values."""
+    from disco_core.process.residual import conserve_energy
+
+    N = 40
+    rng = np.random.default_rng(1)
+    A = rng.uniform(0.5, 1.5, N)
+    F = rng.uniform(0.0, 0.01, (N, N, 3)).astype(np.float32)
+    F = 0.5 * (F + F.transpose(1, 0, 2))
+    F[3, 7, 2] = F[7, 3, 2] = 5.0  # one pair with several times the light
+    keep = F[20:, 20:].copy()
+    out, st = conserve_energy(F.copy(), A)
+    tot = np.einsum("r,rkc->kc", A, out)
+    assert tot.max() <= 1.0 + 3e-3 and st["columns_capped"][2] >= 2 and st["columns_capped"][0] == 0
+    assert np.allclose(out, out.transpose(1, 0, 2))
+    assert np.allclose(out[20:, 20:, :2], keep[:, :, :2]) and np.all(np.isfinite(out))
