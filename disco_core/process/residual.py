@@ -46,8 +46,12 @@ from scipy.spatial import cKDTree
 
 from ..constants import DETECT_SIGMA
 
-#: a column's total diffuse reflectance (sum_r F[r, k] A_r) may not exceed this: energy conservation
-ENERGY_LIMIT = 1.0
+#: a column's total diffuse reflectance (sum_r F[r, k] A_r) may not exceed this. Energy conservation with
+#: the boundary's transmission divided out at both ends (Eq. 1 inverted) bounds it by 1 / (F_t(0) (1 -
+#: F_dr,ext)) = 1.08 (eta 1.3) to 1.15 (eta 1.5); the lumped sum of hat-averaged entries adds up to ~30 %
+#: near the diagonal. 1.6 leaves a sound F alone (the demo's columns reach 1.29) and catches the gross
+#: excess of a steep channel carried to the wrong distance (thin skin limbs: up to 27)
+ENERGY_LIMIT = 1.6
 ENERGY_TOL = 2e-3  # ... to within this fraction (the symmetric scaling converges geometrically)
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals

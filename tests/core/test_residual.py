@@ -135,7 +135,7 @@ def test_conserve_energy_caps_columns_that_give_more_light_than_they_receive():
     F = 0.5 * (F + F.transpose(1, 0, 2))
     F[3, 7, 2] = F[7, 3, 2] = 5.0  # one pair with several times the light
     keep = F[20:, 20:].copy()
-    out, st = conserve_energy(F.copy(), A)
+    out, st = conserve_energy(F.copy(), A, limit=1.0)
     tot = np.einsum("r,rkc->kc", A, out)
     assert tot.max() <= 1.0 + 3e-3 and st["columns_capped"][2] >= 2 and st["columns_capped"][0] == 0
     assert np.allclose(out, out.transpose(1, 0, 2))
