@@ -78,6 +78,17 @@ def _cmd_simulate(a) -> int:
     return 0
 
 
+def _trust_value(text: str) -> float:
+    """``--residual-trust``: a number in [0, 1]."""
+    try:
+        x = float(text)
+    except ValueError:
+        x = float("nan")
+    if not (0.0 <= x <= 1.0):
+        raise InputError(f"--residual-trust {text}", "disco process", "give cv or a number in [0, 1]")
+    return x
+
+
 def _cmd_process(a) -> int:
     from .process.pipeline import ProcessOptions, process_capture
 
@@ -105,6 +116,7 @@ def _cmd_process(a) -> int:
         opts.global_term.edge_per_spacing = a.transport_edge
     if a.exit_factor:
         opts.global_term.exit_factor = True
+    opts.global_term.residual_trust = None if a.residual_trust == "cv" else _trust_value(a.residual_trust)
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
     if stats.get("global", {}).get("summary"):
@@ -249,6 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--exit-factor", action="store_true",
                    help="residual estimator: a per-vertex exit factor measured on the capture's mesh (F's rows at "
                         "the mesh's resolution instead of the transport mesh's; experimental, docs/processing.md)")
+    s.add_argument("--residual-trust", default="1", metavar="{cv,0..1}",
+                   help="residual estimator: the exponent of the measured residual over the fitted material; "
+                        "1 (default): the residual as estimated; cv: chosen per colour by predicting withheld "
+                        "spots (docs/processing.md); 0: the fitted homogeneous material alone")
     s.add_argument("--transport-edge", type=float, default=None,
                    help="the transport mesh's median edge in spot spacings (default 1)")
     s.add_argument("--transfer-reach", type=float, default=None,

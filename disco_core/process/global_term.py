@@ -3,7 +3,8 @@
 - ``"residual"`` (default, :mod:`.residual`): on a transport mesh chosen from the spot spacing
   (:mod:`.transport`), the spots' samples are divided by a fitted physical prior at each spot
   (:mod:`.prior`, :mod:`.prior_fit`), moved to the vertices near the spot, hole-filled with the paper's
-  filters (§6.2) in the residual, and F = prior x residual on the user's mesh (optionally ``a(r) F a(k)``
+  filters (§6.2) in the residual, raised to the trust the scan's withheld spots choose
+  (:mod:`.residual_trust`), and F = prior x residual on the user's mesh (optionally ``a(r) F a(k)``
   with ``a`` the per-vertex exit factor measured at the user mesh's vertices, :mod:`.exit_factor`);
 - ``"paper"`` (§6.1 and §6.2 as written, with this project's hat sampling, censoring and consistent
   mass): the splat onto the spot's triangle, then :func:`.holefill.fill_holes` of ``ln F`` and
@@ -31,6 +32,7 @@ from .mass import delump_rows
 from .prior import Prior, beam_hits
 from .prior_fit import fit_prior
 from .residual import ResidualOptions, conserve_energy, estimate, form
+from .residual_trust import apply_trust, choose_trust
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
 from .spot_samples import SpotSamples
 from .transport import choose_transport
@@ -44,7 +46,10 @@ class GlobalOptions:
     """``estimator``: one of :data:`ESTIMATORS`; ``resolution``: ``"auto"`` (transport mesh from the spot
     spacing) or ``"mesh"`` (the capture's mesh; the paper estimator always uses it); ``edge_per_spacing``:
     the transport mesh's median edge in spot spacings; ``residual``: the transfer of spot residuals;
-    ``exit_factor``: estimate the per-vertex exit factor on the user's mesh (residual estimator)."""
+    ``exit_factor``: estimate the per-vertex exit factor on the user's mesh (residual estimator);
+    ``residual_trust``: the exponent of the residual, per colour the same (None: chosen by
+    cross-validation over the spots, :mod:`.residual_trust`; 1: the residual as estimated; 0: the fitted
+    homogeneous material alone)."""
 
     estimator: str = "residual"
     resolution: str = "auto"
@@ -53,6 +58,8 @@ class GlobalOptions:
     exit_factor: bool = False  # the residual estimator's rows at the user mesh's resolution (:mod:`.exit_factor`;
     # off by default: it fixes a painted patch's interior but brightens a few regions several-fold on the
     # tuning cow, docs/processing.md)
+    residual_trust: float | None = 1.0  # the residual as estimated; None: cross-validated (:mod:`.residual_trust`;
+    # not the default yet: on the tuning figure it did not reach the prior alone's relit error, tuning.md)
 
     def check(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -61,6 +68,9 @@ class GlobalOptions:
             raise InputError(f"F resolution {self.resolution!r}", "ProcessOptions", f"use one of {RESOLUTIONS}")
         if not (self.edge_per_spacing > 0 and np.isfinite(self.edge_per_spacing)):
             raise InputError(f"edge_per_spacing = {self.edge_per_spacing}", "ProcessOptions", "give a number > 0")
+        if self.residual_trust is not None and not (0.0 <= float(self.residual_trust) <= 1.0):
+            raise InputError(f"residual_trust = {self.residual_trust}", "ProcessOptions",
+                             "give a number in [0, 1] (1: the residual as estimated) or leave it to the cross-validation")
         self.residual.check()
 
 
@@ -175,6 +185,13 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         rr = estimate(tmesh, store, spots, beams, pf.prior, options.residual, fill,
                       progress=(lambda i, n: progress("fill", i, n)) if progress else None)
         stages["residual"] = time.perf_counter() - t
+        t = time.perf_counter()
+        if options.residual_trust is None:
+            trust = choose_trust(tmesh, store, spots, beams, pf.prior, options.residual, fill).stats
+        else:
+            trust = {"lam": [float(options.residual_trust)] * 3, "fixed": True}
+        apply_trust(rr.q, np.asarray(trust["lam"], float))
+        stages["residual_trust"] = time.perf_counter() - t
         P = tr.P.tocsr()
         ef = None
         if options.exit_factor:
@@ -182,7 +199,8 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
             ef = _exit_factor(ds, mesh, resample, tr, store, spots, beams, pf.prior, rr.q, P, beam_r, progress)
             stages["exit_factor"] = time.perf_counter() - t
         del store
-        meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "resample": res.stats,
+        meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "residual_trust": trust,
+                "resample": res.stats,
                 "exit_factor": None if ef is None else ef.stats}
         arrays = {"q": rr.q, "diag_cols": rr.columns, "diag_before": rr.columns_before, "diag_known": rr.columns_known, "known": rr.known, "reached": rr.reached, "row_confidence": res.row_confidence,
                   "t_vertices": tmesh.vertices, "t_faces": tmesh.faces, "P_data": P.data, "P_indices": P.indices,
@@ -229,6 +247,8 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
              "summary": f"F on {meta['transport'].get('transport_vertices')} transport vertices "
                         f"({meta['transport'].get('reason')}), prior diffusion length "
                         + "/".join(f"{x:.2f}" for x in prior.diffusion_length_mm) + " mm"
+                        + (f", residual trust " + "/".join(f"{x:.2f}" for x in meta["residual_trust"]["lam"])
+                           if meta.get("residual_trust") else "")
                         + ("" if not meta.get("exit_factor") else
                            f", exit factor on {min(meta['exit_factor']['vertices_measured'])}+ vertices (spread "
                            + "/".join(f"{t:.2f}" for t in meta["exit_factor"]["tau"]) + " in ln a)")}

@@ -45,6 +45,10 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..constants import DETECT_SIGMA
+from ..errors import InputError
+from ..geometry.mesh import Mesh, interpolated_normals
+from .holefill import FillOptions, diagnostic_columns, fill_holes
+from .prior import BeamHits, Prior, spot_prior, vertex_prior
 
 #: a column's total diffuse reflectance (sum_r F[r, k] A_r) may not exceed this. Energy conservation with
 #: the boundary's transmission divided out at both ends (Eq. 1 inverted) bounds it by 1 / (F_t(0) (1 -
@@ -53,10 +57,6 @@ from ..constants import DETECT_SIGMA
 #: excess of a steep channel carried to the wrong distance (thin skin limbs: up to 27)
 ENERGY_LIMIT = 1.6
 ENERGY_TOL = 2e-3  # ... to within this fraction (the symmetric scaling converges geometrically)
-from ..errors import InputError
-from ..geometry.mesh import Mesh, interpolated_normals
-from .holefill import FillOptions, diagnostic_columns, fill_holes
-from .prior import BeamHits, Prior, spot_prior, vertex_prior
 
 #: rows per block when forming F = P_vertex x q
 _ROW_BLOCK = 128
@@ -143,16 +143,21 @@ def transfer_weights(mesh: Mesh, points, normals, conf, h: np.ndarray, reach: fl
 
 
 def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions,
-               h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+               h: np.ndarray, spot_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """``(num, den, nsg)`` each ``(N, N, 3) float32`` — the transfer- and confidence-weighted sums of the
     samples, of the prior's predictions for them and of their noise sigmas, ``[r, k]`` = row r, column k
-    (the residual is ``num / den``) — and statistics."""
+    (the residual is ``num / den``) — and statistics. ``spot_weight (n_spots,)`` multiplies each spot's
+    weight (0: left out, as the cross-validation of :mod:`.residual_trust` does)."""
     N = mesh.n_vertices
     num = np.zeros((N, N, 3), np.float32)
     den = np.zeros((N, N, 3), np.float32)
     nsg = np.zeros((N, N, 3), np.float32)
     nrm = interpolated_normals(mesh, spots["face"], spots["bary"])
-    T = transfer_weights(mesh, spots["point"], nrm, spots["cos_i"], h, options.reach, options.min_normal_cos)
+    conf = np.asarray(spots["cos_i"], float)
+    if spot_weight is not None:
+        conf = conf * np.asarray(spot_weight, float)
+    T = transfer_weights(mesh, spots["point"], nrm, conf, h, options.reach, options.min_normal_cos)
+    T.eliminate_zeros()
     st = {"prior_seconds": 0.0, "transfer_seconds": 0.0, "samples": 0}
     views = sorted({b.view for b in samples.blocks})
     # one prior evaluation per distinct spot (cameras at one turntable angle see the same spots): all rows
@@ -164,6 +169,10 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
         blocks = [b for b in samples.blocks if b.view == v]
         rows = blocks[0].rows
         vs = np.unique(np.concatenate([b.spots for b in blocks]))
+        if spot_weight is not None:
+            vs = vs[np.asarray(spot_weight)[vs] > 0]
+            if vs.size == 0:
+                continue
         t0 = time.perf_counter()
         need = np.unique(spot_of[vs])
         new = [u for u in need if u not in cache]
@@ -177,31 +186,37 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
             if not np.array_equal(b.rows, rows):
                 raise InputError(f"view {v}: colours with different usable rows", "spot samples")
             c = b.color
-            Pc = np.maximum(P[np.searchsorted(vs, b.spots), :, c], np.float32(1e-30))
-            m = np.ones(b.values.shape, np.float32) if b.mask is None else b.mask.astype(np.float32)
+            keep = np.isin(b.spots, vs)
+            if not keep.any():
+                continue
+            bs = b.spots[keep]
+            Pc = np.maximum(P[np.searchsorted(vs, bs), :, c], np.float32(1e-30))
+            m = np.ones((bs.size, b.values.shape[1]), np.float32) if b.mask is None else b.mask[keep].astype(np.float32)
             w_rows = b.conf[None, :] * m  # (a, n)
-            Tb = T[b.spots]  # (a, N) sparse
+            Tb = T[bs]  # (a, N) sparse
             cols = np.unique(Tb.indices)
             if cols.size == 0:
                 continue
             Tc = Tb[:, cols].T.tocsr()  # (|cols|, a)
             ix = np.ix_(rows, cols)  # ratio of sums: measured over predicted, weight x confidence
-            num[ix + (c,)] += np.asarray(Tc @ (b.values * w_rows)).T
+            num[ix + (c,)] += np.asarray(Tc @ (b.values[keep] * w_rows)).T
             den[ix + (c,)] += np.asarray(Tc @ (Pc * w_rows)).T
-            nsg[ix + (c,)] += np.asarray(Tc @ (b.sigma() * w_rows)).T
+            nsg[ix + (c,)] += np.asarray(Tc @ (b.sigma()[keep] * w_rows)).T
             st["samples"] += int(m.sum())
         st["transfer_seconds"] += time.perf_counter() - t1
     return num, den, nsg, st
 
 
 def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions | None = None,
-             fill: FillOptions | None = None, progress=None) -> ResidualResult:
-    """The hole-filled residual of a capture on ``mesh`` (module docstring); :func:`form` makes F of it."""
+             fill: FillOptions | None = None, progress=None, spot_weight: np.ndarray | None = None) -> ResidualResult:
+    """The hole-filled residual of a capture on ``mesh`` (module docstring); :func:`form` makes F of it.
+    ``spot_weight (n_spots,)``: 0 leaves a spot out (bandwidths from the others too)."""
     options = options or ResidualOptions()
     options.check()
     t0 = time.perf_counter()
-    h, spacing = bandwidths(mesh, spots["point"], options)
-    num, den, nsg, st = accumulate(mesh, samples, spots, beams, prior, options, h)
+    pts = np.asarray(spots["point"], float)
+    h, spacing = bandwidths(mesh, pts if spot_weight is None else pts[np.asarray(spot_weight) > 0], options)
+    num, den, nsg, st = accumulate(mesh, samples, spots, beams, prior, options, h, spot_weight)
     N = mesh.n_vertices
     seen = den > 0
     q = np.where(seen, num / np.maximum(den, 1e-30), 0.0).astype(np.float32)

@@ -51,6 +51,8 @@ SWEEP = {
     "F on the scan's mesh": ["--f-resolution", "mesh"],
     "transport edge 0.5 spacing": ["--transport-edge", "0.5"],
     "exit factor": ["--exit-factor"],
+    "residual trust cv": ["--residual-trust", "cv"],
+    "prior alone (trust 0)": ["--residual-trust", "0"],
     "transfer reach 1.5": ["--transfer-reach", "1.5"],
     "transfer reach 3": ["--transfer-reach", "3"],
 }

@@ -69,15 +69,10 @@ def test_sparse_scan_keeps_the_energy_of_never_lit_columns(sparse):
     assert res.stats["prior"]["warnings"] == []
 
 
-def test_prior_fit_recovers_a_homogeneous_material(sparse):
-    """A homogeneous capture of the same pebble: the fitted diffusion lengths within 10 % of the truth's."""
-    from disco_core.capture.dataset import CaptureDataset
+@pytest.fixture(scope="module")
+def homogeneous(sparse):
+    """The same pebble and rig without the veins (the marble alone)."""
     from disco_core.cli import main
-    from disco_core.optics.dipole import Material
-    from disco_core.process.prior import beam_hits
-    from disco_core.process.prior_fit import fit_prior
-    from disco_core.process.resample import effective_optics, resample_capture
-    from disco_core.process.spot_samples import SpotSamples
 
     d = sparse / "homogeneous"
     d.mkdir(exist_ok=True)
@@ -87,19 +82,60 @@ def test_prior_fit_recovers_a_homogeneous_material(sparse):
     end = text.index("[rig]")
     (d / "scene.toml").write_text(text[:start] + text[end:])
     assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
+    return d
+
+
+def _samples(d):
+    """(dataset, spot samples, spot table, beams, eta) of the capture in ``d``."""
+    from disco_core.capture.dataset import CaptureDataset
+    from disco_core.process.prior import beam_hits
+    from disco_core.process.resample import effective_optics, resample_capture
+    from disco_core.process.spot_samples import SpotSamples
+
     ds = CaptureDataset(d / "capture")
     store = SpotSamples()
-    res = resample_capture(ds, sink=store)
-    sp = res.spots
+    sp = resample_capture(ds, sink=store).spots
     views = {v.index: v for v in ds.views}
     origins = np.array([views[int(v)].projector.position for v in sp["view"]])
     eta, beam = effective_optics(ds.manifest)
-    beams = beam_hits(ds.mesh, sp["point"], sp["face"], sp["bary"], origins, beam)
+    return ds, store, sp, beam_hits(ds.mesh, sp["point"], sp["face"], sp["bary"], origins, beam), eta
+
+
+def test_prior_fit_recovers_a_homogeneous_material(homogeneous):
+    """A homogeneous capture of the same pebble: the fitted diffusion lengths within 10 % of the truth's."""
+    from disco_core.optics.dipole import Material
+    from disco_core.process.prior_fit import fit_prior
+
+    ds, store, sp, beams, eta = _samples(homogeneous)
     fit = fit_prior(ds.mesh, store, sp, beams, eta)
     m = Material.named("marble")
     truth_len = 1.0 / np.sqrt(3 * m.sigma_a * (m.sigma_a + m.sigma_s_prime))
     assert np.all(np.abs(fit.prior.diffusion_length_mm / truth_len - 1) < 0.1), fit.stats()
     assert np.all(fit.log_rms < 0.3) and not fit.warnings
+
+
+def test_residual_trust_follows_what_withheld_spots_say(sparse, homogeneous):
+    """Cross-validation over the spots: on the homogeneous marble the measured residual only adds noise
+    and the fitted material alone predicts the withheld spots best (trust ~0); with the veins the
+    residual predicts them better than the prior in some colour (trust well above 0). Measured: 0/0/0
+    and 1.0/0.58/0.39."""
+    from disco_core.process.prior_fit import fit_prior
+    from disco_core.process.residual_trust import apply_trust, choose_trust
+
+    lam = {}
+    for name, d in (("veins", sparse), ("homogeneous", homogeneous)):
+        ds, store, sp, beams, eta = _samples(d)
+        fit = fit_prior(ds.mesh, store, sp, beams, eta)
+        tr = choose_trust(ds.mesh, store, sp, beams, fit.prior)
+        lam[name] = tr.lam
+        assert np.all((tr.lam >= 0) & (tr.lam <= 1)) and np.all(np.isfinite(tr.stats["cv_rel_error"]))
+        err = np.asarray(tr.stats["cv_rel_error"])
+        if name == "homogeneous":
+            assert np.all(tr.lam <= 0.25) and np.all(err[0] <= err[-1]), tr.stats
+        else:
+            assert tr.lam.max() >= 0.75 and np.any(err.min(axis=0) < 0.8 * err[0]), tr.stats
+    q = np.full((4, 4, 3), 4.0, np.float32)
+    assert np.allclose(apply_trust(q, np.array([1.0, 0.5, 0.0]))[0, 0], [4.0, 2.0, 1.0])
 
 
 def test_transport_mesh_and_interpolation(sparse):
@@ -140,3 +176,16 @@ def test_conserve_energy_caps_columns_that_give_more_light_than_they_receive():
     assert tot.max() <= 1.0 + 3e-3 and st["columns_capped"][2] >= 2 and st["columns_capped"][0] == 0
     assert np.allclose(out, out.transpose(1, 0, 2))
     assert np.allclose(out[20:, 20:, :2], keep[:, :, :2]) and np.all(np.isfinite(out))
+
+
+def test_residual_trust_option_is_checked():
+    """A trust outside [0, 1] is a clear error, from the options and from the command line."""
+    from disco_core.cli import _trust_value
+    from disco_core.errors import InputError
+    from disco_core.process.global_term import GlobalOptions
+
+    with pytest.raises(InputError, match="residual_trust"):
+        GlobalOptions(residual_trust=1.5).check()
+    with pytest.raises(InputError, match="--residual-trust"):
+        _trust_value("half")
+    assert _trust_value("0.25") == 0.25
