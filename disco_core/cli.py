@@ -195,8 +195,13 @@ def _cmd_bench(a) -> int:
         print("seconds: " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
         return 0 if all(r["result"] != "FAIL" for r in res["rows"]) else 1
     if a.what == "validation":
-        from .report.validation import run_validation
+        from .report.validation import report_from_results, run_validation
 
+        if a.report_only:
+            if not a.docs:
+                raise InputError("--report-only writes the report", "disco bench validation", "give --docs (docs/)")
+            print(report_from_results(Path(a.out), Path(a.docs), sweep=a.sweep or bool(a.variants)))
+            return 0
         res = run_validation(Path(a.out), a.split, a.scenes.split(",") if a.scenes else None, sweep=a.sweep or bool(a.variants),
                              variants=a.variants.split(",") if a.variants else None,
                              docs=Path(a.docs) if a.docs else None,
@@ -320,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sweep", action="store_true", help="validation: the tuning sweep of processing variants")
     s.add_argument("--variants", default=None,
                    help="validation: the sweep's variants to run, comma-separated labels (implies --sweep)")
+    s.add_argument("--report-only", action="store_true",
+                   help="validation: write the report (--docs) again from OUT/validation.json and the evaluations "
+                        "under OUT, running nothing")
     s.set_defaults(func=_cmd_bench)
 
     from .rig.acquire_cli import add_parsers as _rig_parsers   # disco plan, disco acquire (the real rig)

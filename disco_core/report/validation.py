@@ -234,6 +234,20 @@ def run_validation(out: Path, split: str = "held-out", scenes: list[str] | None 
     return results
 
 
+def report_from_results(out: Path, docs: Path, sweep: bool = False) -> Path:
+    """Write the report again from ``out/validation.json`` and the evaluations under ``out`` (nothing is run)."""
+    from .validation_report import write_report
+
+    path = Path(out) / "validation.json"
+    if not path.is_file():
+        raise InputError("no validation results", str(path), "run `disco bench validation --out` on this folder first")
+    try:
+        results = [SceneResult(**r) for r in json.loads(path.read_text())]
+    except (TypeError, ValueError) as e:
+        raise InputError(f"unreadable validation results ({e})", str(path), "run `disco bench validation` again") from None
+    return write_report(results, Path(docs), Path(out), sweep=sweep)
+
+
 def _summary_line(r: SceneResult) -> str:
     lights = sorted({k.split(".")[1] for k in r.metrics if k.startswith("relight.") and k.endswith(".rel_rmse")
                      and k.count(".") == 2})

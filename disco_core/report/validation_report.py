@@ -106,7 +106,7 @@ def scene_figure(path: Path, eval_dir: Path, lights: list[str], title: str) -> P
         mask = t.sum(axis=2) > 0
         ex = exposure_for(t, mask)
         for j, (img, name) in enumerate(((t, "truth"), (mo, "model"), (d, "dipole"))):
-            axes[i, j].imshow(tonemap(img, mask, ex))
+            axes[i, j].imshow(tonemap(img, mask, ex)[0])
             axes[i, j].set_title(f"{l}: {name}" if j == 0 else name, fontsize=8)
         err = np.where(mask, (mo.sum(2) - t.sum(2)) / np.maximum(t.sum(2), 1e-30), np.nan)
         im = axes[i, 3].imshow(err, cmap="RdBu_r", vmin=-0.5, vmax=0.5)

@@ -36,3 +36,20 @@ def test_checks_judge_the_dipole_ratio_without_the_truth_noise():
     assert any("brightness" in w for w in failed) and any("closure" in w for w in failed)
     assert any("spot-grid" in w for w in failed)
     assert len(scene_table(_result(0.25, 0.35, 0.2))) == 4  # header, rule, two lights
+
+
+def test_scene_figure_is_written_from_the_evaluation_images(tmp_path):
+    """truth | model | dipole | error per light, read from real EXR files; a light without images has no row."""
+    import numpy as np
+
+    from disco_core.capture.exr import write_rgb
+    from disco_core.report.validation_report import scene_figure
+
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0.1, 1.0, (16, 20, 3)).astype(np.float32)
+    t[:3] = 0.0  # background
+    for name, img in (("truth", t), ("model", 1.1 * t), ("dipole", 0.9 * t)):
+        write_rgb(tmp_path / f"{name}_uniform.exr", img, storage="float")
+    out = scene_figure(tmp_path / "fig.png", tmp_path, ["uniform", "missing"], "test")
+    assert out is not None and out.is_file() and out.stat().st_size > 1000
+    assert scene_figure(tmp_path / "none.png", tmp_path, ["missing"], "test") is None
