@@ -3,8 +3,8 @@
 - ``"residual"`` (default, :mod:`.residual`): on a transport mesh chosen from the spot spacing
   (:mod:`.transport`), the spots' samples are divided by a fitted physical prior at each spot
   (:mod:`.prior`, :mod:`.prior_fit`), moved to the vertices near the spot, hole-filled with the paper's
-  filters (§6.2) in the residual, raised to the trust the scan's withheld spots choose
-  (:mod:`.residual_trust`), and F = prior x residual on the user's mesh (optionally ``a(r) F a(k)``
+  filters (§6.2) in the residual, raised to a trust (:mod:`.residual_trust`: 1 by default, or chosen by
+  the scan's withheld spots), and F = prior x residual on the user's mesh (optionally ``a(r) F a(k)``
   with ``a`` the per-vertex exit factor measured at the user mesh's vertices, :mod:`.exit_factor`);
 - ``"paper"`` (§6.1 and §6.2 as written, with this project's hat sampling, censoring and consistent
   mass): the splat onto the spot's triangle, then :func:`.holefill.fill_holes` of ``ln F`` and
@@ -59,7 +59,7 @@ class GlobalOptions:
     # off by default: it fixes a painted patch's interior but brightens a few regions several-fold on the
     # tuning cow, docs/processing.md)
     residual_trust: float | None = 1.0  # the residual as estimated; None: cross-validated (:mod:`.residual_trust`;
-    # not the default yet: on the tuning figure it did not reach the prior alone's relit error, tuning.md)
+    # not the default: better on the nearly homogeneous tuning figure, worse on the tuning cow, tuning.md)
 
     def check(self) -> None:
         if self.estimator not in ESTIMATORS:
