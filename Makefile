@@ -54,7 +54,7 @@ bench-accuracy: $(STAMP)
 # the held-out validation scenes (disco_core/data/validation): simulate once (cached in validation_out/;
 # the Monte Carlo scenes take tens of minutes each), process with the defaults, evaluate; writes
 # docs/validation.md and its figures. validate-tuning: the tuning scenes' sweep of processing variants
-# (docs/tuning.md), where the defaults are chosen
+# (docs/tuning-sweep.md; docs/tuning.md says what was chosen from it), where the defaults are chosen
 validate: $(STAMP)
 	$(VENV)/bin/disco bench validation --split held-out --out validation_out --docs docs
 

@@ -318,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")
     s.add_argument("--docs", help="accuracy: also write accuracy-vs-time.md and figures/ into this folder (docs/); "
-                   "validation: validation.md (tuning.md with --sweep)")
+                   "validation: validation.md (tuning-sweep.md with --sweep)")
     s.add_argument("--split", choices=["tuning", "held-out", "all"], default="held-out",
                    help="validation: the scenes to run (disco_core/data/validation/index.toml)")
     s.add_argument("--scenes", help="validation: only these scenes (comma-separated names)")

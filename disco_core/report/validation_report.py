@@ -171,7 +171,7 @@ def write_report(results, docs: Path, out: Path, sweep: bool = False) -> Path:
             lines.append(f"| `{r.name}` | {r.label} | {np.mean(full):.4f} | {max(ratio) if ratio else float('nan'):.2f} | "
                          f"{np.nanmin(br):.3f}–{np.nanmax(br):.3f} | {r.process['seconds']:.0f} |")
         lines.append("")
-    path = docs / ("validation.md" if not sweep else "tuning.md")
+    path = docs / ("validation.md" if not sweep else "tuning-sweep.md")  # tuning.md is written by hand from it
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return path
 

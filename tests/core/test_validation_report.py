@@ -53,3 +53,25 @@ def test_scene_figure_is_written_from_the_evaluation_images(tmp_path):
     out = scene_figure(tmp_path / "fig.png", tmp_path, ["uniform", "missing"], "test")
     assert out is not None and out.is_file() and out.stat().st_size > 1000
     assert scene_figure(tmp_path / "none.png", tmp_path, ["missing"], "test") is None
+
+
+def test_report_is_written_again_from_the_results(tmp_path):
+    """``--report-only``: validation.md from OUT/validation.json (no run); a sweep goes to its own page,
+    never over the hand-written tuning.md; a folder without results is a clear error."""
+    import json
+
+    import pytest
+
+    from disco_core.errors import InputError
+    from disco_core.report.validation import report_from_results
+
+    out, docs = tmp_path / "out", tmp_path / "docs"
+    out.mkdir()
+    with pytest.raises(InputError, match="validation results"):
+        report_from_results(out, docs)
+    (out / "validation.json").write_text(json.dumps([_result(0.1, 0.3, 0.02).__dict__]))
+    path = report_from_results(out, docs)
+    assert path.name == "validation.md" and "PASS" in path.read_text()
+    (docs / "tuning.md").write_text("by hand")
+    assert report_from_results(out, docs, sweep=True).name == "tuning-sweep.md"
+    assert (docs / "tuning.md").read_text() == "by hand"
