@@ -189,9 +189,12 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
             keep = np.isin(b.spots, vs)
             if not keep.any():
                 continue
-            bs = b.spots[keep]
+            every = bool(keep.all())  # no copy of the block unless spots are left out
+            bs = b.spots if every else b.spots[keep]
+            vals = b.values if every else b.values[keep]
+            sig = b.sigma() if every else b.sigma()[keep]
             Pc = np.maximum(P[np.searchsorted(vs, bs), :, c], np.float32(1e-30))
-            m = np.ones((bs.size, b.values.shape[1]), np.float32) if b.mask is None else b.mask[keep].astype(np.float32)
+            m = np.ones(vals.shape, np.float32) if b.mask is None else (b.mask if every else b.mask[keep]).astype(np.float32)
             w_rows = b.conf[None, :] * m  # (a, n)
             Tb = T[bs]  # (a, N) sparse
             cols = np.unique(Tb.indices)
@@ -199,9 +202,9 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
                 continue
             Tc = Tb[:, cols].T.tocsr()  # (|cols|, a)
             ix = np.ix_(rows, cols)  # ratio of sums: measured over predicted, weight x confidence
-            num[ix + (c,)] += np.asarray(Tc @ (b.values[keep] * w_rows)).T
+            num[ix + (c,)] += np.asarray(Tc @ (vals * w_rows)).T
             den[ix + (c,)] += np.asarray(Tc @ (Pc * w_rows)).T
-            nsg[ix + (c,)] += np.asarray(Tc @ (b.sigma()[keep] * w_rows)).T
+            nsg[ix + (c,)] += np.asarray(Tc @ (sig * w_rows)).T
             st["samples"] += int(m.sum())
         st["transfer_seconds"] += time.perf_counter() - t1
     return num, den, nsg, st
