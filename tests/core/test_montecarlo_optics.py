@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from disco_core.simulate.montecarlo.connect import generalized_geometry, plane_refraction
-from disco_core.simulate.montecarlo.optics import (fresnel_dielectric, hg_cos, hg_eval, hg_sample, onb, refract,
+from disco_core.simulate.montecarlo.optics import (fresnel_dielectric, hg_cos, hg_phase, hg_sample, onb, refract,
                                                    uniform_sphere)
 
 
@@ -49,8 +49,8 @@ def test_refract_snell_and_tir():
 def test_hg_normalised_and_mean_cosine():
     for g in (0.0, 0.3, 0.75, -0.5, 0.9):
         mu = np.linspace(-1, 1, 200001)
-        integral = 2 * np.pi * np.trapezoid(hg_eval(g, mu), mu) if hasattr(np, "trapezoid") else \
-            2 * np.pi * np.trapz(hg_eval(g, mu), mu)
+        integral = 2 * np.pi * np.trapezoid(hg_phase(g, mu), mu) if hasattr(np, "trapezoid") else \
+            2 * np.pi * np.trapz(hg_phase(g, mu), mu)
         assert integral == pytest.approx(1.0, rel=1e-4)
         c = hg_cos(g, np.random.default_rng(1).random(400_000))
         assert c.mean() == pytest.approx(g, abs=4e-3)

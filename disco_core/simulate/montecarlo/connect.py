@@ -36,7 +36,7 @@ import numpy as np
 
 from .constants import BARY_SLACK, CONNECT_DEPTH_MFP, CONNECT_ITERATIONS, REFRACT_NEWTON_STEPS, SURFACE_EPS_MM
 from .medium import Medium
-from .optics import fresnel_dielectric, hg_eval, refract
+from .optics import fresnel_dielectric, hg_phase, refract
 
 
 def plane_refraction(x: np.ndarray, c: np.ndarray, p0: np.ndarray, n: np.ndarray, eta: float):
@@ -217,7 +217,7 @@ def connect(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarray, g, c: np.
     if not row.size:
         return Connections.empty()
     gg = g if np.ndim(g) == 0 else np.asarray(g)[row]
-    val = hg_eval(gg, np.einsum("ij,ij->i", d_in[row], t))
+    val = hg_phase(gg, np.einsum("ij,ij->i", d_in[row], t))
     eta = medium.eta
     if eta != 1.0:
         val *= 1.0 - fresnel_dielectric(cos_i, 1.0 / eta)
@@ -314,7 +314,7 @@ def connect_directional(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarra
     if not row.size:
         return Connections.empty()
     gg = g if np.ndim(g) == 0 else np.asarray(g)[row]
-    val = hg_eval(gg, np.einsum("ij,ij->i", d_in[row], u)) * cos_o / cos_i
+    val = hg_phase(gg, np.einsum("ij,ij->i", d_in[row], u)) * cos_o / cos_i
     if eta != 1.0:
         val *= (1.0 - fresnel_dielectric(cos_o, eta)) / (eta * eta)
     val *= medium.transmittance(x[row], y - u * SURFACE_EPS_MM, rng)

@@ -10,7 +10,7 @@ visibility) — runs in compiled code, photons in parallel over the cores (chunk
 releasing the GIL; numba's ``prange`` cannot pass the named tuples of arrays into a parallel loop body).
 
 The estimators are the numpy path's, term for term (docs/montecarlo.md, "Method"); only the random
-numbers differ. Per-photon random streams (SplitMix64, Steele, Lea, Flood 2014, seeded by a hash of the
+numbers differ. Per-photon random streams (:mod:`.kernel_scalar`, with the scalar optics; SplitMix64, Steele, Lea, Flood 2014, seeded by a hash of the
 walk's seed and the photon's index) make a run independent of the thread count and deterministic per
 seed; photons are grouped into chunks that own whole sources (``src``), so every tally a chunk writes
 (``images[src]``, ``escaped[src]``, ...) is its own: no races, no atomics, a fixed summation order.
@@ -35,14 +35,13 @@ import math
 import numpy as np
 
 from .bvh import STACK, bvh_cast
-from .constants import (BARY_SLACK, CONNECT_ITERATIONS, G_ISOTROPIC_EPS, MAX_STEPS, REFRACT_NEWTON_STEPS,
+from .constants import (BARY_SLACK, CONNECT_ITERATIONS, MAX_STEPS, REFRACT_NEWTON_STEPS,
                         RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
+from .kernel_scalar import _TWO_PI, fresnel, hg_phase, hg_sample, rand, rand_exp, refract, seed_stream
 from .numba_support import njit
 
 #: most refraction solutions kept per connection (the iteration's facet and its one-ring)
 MAXSOL = 64
-_INV_4PI = 1.0 / (4.0 * math.pi)
-_TWO_PI = 2.0 * math.pi
 
 # counters of a chunk (kernel -> WalkStats / hooks)
 C_STEPS, C_COLL, C_REAL, C_BHIT, C_CASTS, C_LEAK, C_TRUNC, C_RR, C_CONN, C_SOL = range(10)
@@ -52,100 +51,6 @@ N_COUNTERS = 10
 MODE_NONE, MODE_CAMERAS, MODE_LIGHTS = 0, 1, 2
 # light kinds of MODE_LIGHTS
 L_POINT, L_SPOT, L_DIRECTIONAL = 0, 1, 2
-
-
-# ---------------------------------------------------------------------------------------------- random numbers
-@njit(cache=True)
-def _mix(z):
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-@njit(cache=True)
-def seed_stream(seed, index):
-    """The first state of photon ``index``'s stream under walk seed ``seed`` (both uint64)."""
-    return _mix(seed ^ _mix(index + np.uint64(0x9E3779B97F4A7C15)))
-
-
-@njit(cache=True)
-def rand(st):
-    """Uniform in [0, 1) from the SplitMix64 stream ``st`` ((1,) uint64, advanced)."""
-    st[0] += np.uint64(0x9E3779B97F4A7C15)
-    return float(_mix(st[0]) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-
-
-@njit(cache=True)
-def rand_exp(st, mean):
-    return -math.log(1.0 - rand(st)) * mean
-
-
-# ---------------------------------------------------------------------------------------------- optics (scalar)
-@njit(cache=True)
-def fresnel(cos_i, eta):
-    """:func:`~.optics.fresnel_dielectric` for one cosine."""
-    if eta == 1.0:
-        return 0.0
-    c = min(abs(cos_i), 1.0)
-    s2t = (1.0 - c * c) / (eta * eta)
-    if s2t >= 1.0:
-        return 1.0
-    ct = math.sqrt(max(1.0 - s2t, 0.0))
-    ds = c + eta * ct
-    dp = eta * c + ct
-    if ds <= 0.0 or dp <= 0.0:
-        return 1.0
-    rs = (c - eta * ct) / ds
-    rp = (eta * c - ct) / dp
-    return min(max(0.5 * (rs * rs + rp * rp), 0.0), 1.0)
-
-
-@njit(cache=True)
-def refract(dx, dy, dz, nx, ny, nz, eta):
-    """:func:`~.optics.refract` for one direction: ``(tx, ty, tz, ok)`` (the mirror direction under total
-    internal reflection)."""
-    cd = dx * nx + dy * ny + dz * nz
-    ci = abs(cd)
-    inv = 1.0 / eta
-    k = 1.0 - inv * inv * (1.0 - ci * ci)
-    if k < 0.0:
-        return dx - 2.0 * cd * nx, dy - 2.0 * cd * ny, dz - 2.0 * cd * nz, False
-    if cd > 0.0:  # the normal against d
-        nx, ny, nz = -nx, -ny, -nz
-    a = inv * ci - math.sqrt(k)
-    tx, ty, tz = inv * dx + a * nx, inv * dy + a * ny, inv * dz + a * nz
-    L = math.sqrt(tx * tx + ty * ty + tz * tz)
-    return tx / L, ty / L, tz / L, True
-
-
-@njit(cache=True)
-def hg_eval(g, c):
-    den = max(1.0 + g * g - 2.0 * g * c, 1e-300)
-    return _INV_4PI * (1.0 - g * g) / (den * math.sqrt(den))
-
-
-@njit(cache=True)
-def hg_sample(dx, dy, dz, g, st):
-    """:func:`~.optics.hg_sample` for one direction."""
-    xi0 = rand(st)
-    xi1 = rand(st)
-    if abs(g) < G_ISOTROPIC_EPS:
-        c = 2.0 * xi0 - 1.0
-    else:
-        f = (1.0 - g * g) / (1.0 - g + 2.0 * g * xi0)
-        c = (1.0 + g * g - f * f) / (2.0 * g)
-    c = min(max(c, -1.0), 1.0)
-    s = math.sqrt(max(1.0 - c * c, 0.0))
-    phi = _TWO_PI * xi1
-    sign = 1.0 if dz >= 0.0 else -1.0
-    a = -1.0 / (sign + dz)
-    b = dx * dy * a
-    ux, uy, uz = 1.0 + sign * dx * dx * a, sign * b, -sign * dx
-    vx, vy, vz = b, sign + dy * dy * a, -dy
-    cp, sp = s * math.cos(phi), s * math.sin(phi)
-    ox, oy, oz = cp * ux + sp * vx + c * dx, cp * uy + sp * vy + c * dy, cp * uz + sp * vz + c * dz
-    L = math.sqrt(ox * ox + oy * oy + oz * oz)
-    return ox / L, oy / L, oz / L
 
 
 # ---------------------------------------------------------------------------------------------- boundary
@@ -436,7 +341,7 @@ def connect_point(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, veins, pa
         tv, _ = cast(gp, nodes, info, tris, prim, stk, yx + nx * e, yy + ny * e, yz + nz * e, ox, oy, oz, l_o, True)
         if tv < np.inf:
             continue
-        val = hg_eval(mp[2], ix * tx + iy * ty + iz * tz)
+        val = hg_phase(mp[2], ix * tx + iy * ty + iz * tz)
         if eta != 1.0:
             val *= 1.0 - fresnel(cos_i, 1.0 / eta)
         val *= 1.0 / ((l_i + eta * l_o) * (l_i * cos_o / cos_i + eta * l_o * cos_i / cos_o))
@@ -516,7 +421,7 @@ def connect_directional(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, vei
                      True)
         if tv < np.inf:
             continue
-        val = hg_eval(mp[2], ix * ux + iy * uy + iz * uz) * cos_o / cos_i
+        val = hg_phase(mp[2], ix * ux + iy * uy + iz * uz) * cos_o / cos_i
         if eta != 1.0:
             val *= (1.0 - fresnel(cos_o, eta)) / (eta * eta)
         val *= transmittance(mp, veins, cracks, xx, xy, xz, yx - ux * e, yy - uy * e, yz - uz * e, st)
@@ -744,4 +649,4 @@ def walk_chunk(gp, sdf, nodes, info, tris, prim, fac, nbp, nbi, mp, veins, patch
 
 
 __all__ = ["walk_chunk", "connect_point", "connect_directional", "find_exits", "plane_refraction", "fresnel",
-           "refract", "hg_sample", "hg_eval", "seed_stream", "rand", "cast", "safe_distance", "MAXSOL", "N_COUNTERS"]
+           "refract", "hg_sample", "hg_phase", "seed_stream", "rand", "cast", "safe_distance", "MAXSOL", "N_COUNTERS"]

@@ -6,7 +6,7 @@ with the model it scores).
   for light going from index ``n1`` into ``n2`` (``eta = n2 / n1``), total internal reflection
   included (Born & Wolf, *Principles of Optics*, §1.5.2; Pharr, Jakob, Humphreys, *PBRT* 4th ed., §9.5).
 - :func:`refract`, :func:`reflect`: Snell's law and the mirror direction.
-- :func:`hg_sample`, :func:`hg_eval`: the Henyey-Greenstein phase function (Henyey & Greenstein 1941),
+- :func:`hg_sample`, :func:`hg_phase`: the Henyey-Greenstein phase function (Henyey & Greenstein 1941),
   sampled by inverting its cumulative distribution (Wang, Jacques, Zheng 1995, MCML, Eq. 3.28).
 - :func:`onb`: a branchless orthonormal basis (Duff et al. 2017, "Building an orthonormal basis,
   revisited").
@@ -91,7 +91,7 @@ def hg_cos(g, xi) -> np.ndarray:
     return np.clip(np.where(iso, 2.0 * xi - 1.0, c), -1.0, 1.0)
 
 
-def hg_eval(g, cos_theta) -> np.ndarray:
+def hg_phase(g, cos_theta) -> np.ndarray:
     """Henyey-Greenstein phase function ``(n,)`` in sr^-1 (integrates to 1 over the sphere) at the
     cosines ``cos_theta`` between the incoming travel direction and the scattered one."""
     c = np.asarray(cos_theta, dtype=np.float64)
@@ -122,4 +122,4 @@ def uniform_sphere(n: int, rng: np.random.Generator) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
-__all__ = ["fresnel_dielectric", "reflect", "refract", "onb", "hg_cos", "hg_eval", "hg_sample", "uniform_sphere"]
+__all__ = ["fresnel_dielectric", "reflect", "refract", "onb", "hg_cos", "hg_phase", "hg_sample", "uniform_sphere"]
