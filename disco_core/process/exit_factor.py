@@ -45,6 +45,7 @@ import scipy.sparse as sp
 
 from ..geometry.mesh import Mesh
 from .prior import BeamHits, Prior, spot_prior
+from .spot_samples import distinct_spots
 
 FACTOR_MIN_SNR = 3.0  # samples the model predicts at least this many noise sigmas above zero
 FACTOR_CLAMP = 20.0  # a stays within [1 / clamp, clamp]
@@ -90,9 +91,7 @@ def estimate_exit_factor(mesh: Mesh, samples, spots: dict, beams: BeamHits, prio
     t0 = time.perf_counter()
     N = mesh.n_vertices
     C = spot_columns(mesh.faces, spots, P, N)  # (s, Nt)
-    key = np.round(np.asarray(spots["point"], float), 4)  # cameras at one turntable angle share spots
-    _, first, spot_of = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    spot_of = spot_of.ravel()
+    spot_of, first = distinct_spots(spots)  # cameras at one turntable angle share spots
     prior_cache: dict[int, np.ndarray] = {}
     r_all, s_all, c_all, y_all, p_all, w_all = [], [], [], [], [], []
     t_prior = 0.0

@@ -49,6 +49,7 @@ from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
 from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .prior import BeamHits, Prior, spot_prior, vertex_prior
+from .spot_samples import distinct_spots
 
 #: a column's total diffuse reflectance (sum_r F[r, k] A_r) may not exceed this. Energy conservation with
 #: the boundary's transmission divided out at both ends (Eq. 1 inverted) bounds it by 1 / (F_t(0) (1 -
@@ -161,9 +162,7 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
     st = {"prior_seconds": 0.0, "transfer_seconds": 0.0, "samples": 0}
     views = sorted({b.view for b in samples.blocks})
     # one prior evaluation per distinct spot (cameras at one turntable angle see the same spots): all rows
-    key = np.round(np.asarray(spots["point"], float), 4)
-    _, first, spot_of = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    spot_of = spot_of.ravel()
+    spot_of, first = distinct_spots(spots)
     cache: dict[int, np.ndarray] = {}
     for v in views:
         blocks = [b for b in samples.blocks if b.view == v]

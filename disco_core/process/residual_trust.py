@@ -53,6 +53,7 @@ from .exit_factor import spot_columns
 from .holefill import FillOptions
 from .prior import BeamHits, Prior, spot_prior
 from .residual import ResidualOptions, estimate
+from .spot_samples import distinct_spots
 
 TRUST_GRID = (0.0, 0.25, 0.5, 0.75, 1.0)  # the trusts tried (0: prior alone, 1: full residual)
 TRUST_FOLDS = 2  # folds over the distinct spots
@@ -67,14 +68,6 @@ class Trust:
     stats: dict
 
 
-def spot_groups(spots: dict) -> tuple[np.ndarray, np.ndarray]:
-    """``(spot_of (n_spots,), first (n_distinct,))``: the distinct hit point of every row of the spot table
-    (cameras at one turntable angle see the same spot) and one row of each."""
-    key = np.round(np.asarray(spots["point"], float), 4)
-    _, first, spot_of = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    return spot_of.ravel(), first
-
-
 def prediction_errors(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, q: np.ndarray,
                       held: np.ndarray, grid=TRUST_GRID, cache: dict | None = None) -> dict:
     """The errors of predicting the ``held (n_spots,)`` spots' samples by ``P_spot q~^lam`` for each ``lam`` of
@@ -83,7 +76,7 @@ def prediction_errors(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: 
     light, as relit images see it), and ``"spot_energy"``, ``"light_energy"`` ``(3,)`` the weighted sums of
     the squared measurements. ``q (N, N, 3)`` the residual on ``mesh`` (the samples' mesh); ``cache``: spot
     priors by distinct spot."""
-    spot_of, first = spot_groups(spots)
+    spot_of, first = distinct_spots(spots)
     cache = {} if cache is None else cache
     C = spot_columns(mesh.faces, spots, None, mesh.n_vertices)  # (s, N): entry at the spot's barycentrics
     grid = np.asarray(grid, float)
@@ -138,7 +131,7 @@ def choose_trust(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior
         raise InputError(f"criterion {criterion!r}", "choose_trust", "use 'spot' or 'light'")
     t0 = time.perf_counter()
     grid = np.asarray(grid, float)
-    spot_of, first = spot_groups(spots)
+    spot_of, first = distinct_spots(spots)
     n = first.size
     if n < 4 * folds:
         return Trust(np.ones(3), {"skipped": f"{n} distinct spots: too few to withhold any", "lam": [1.0] * 3})
@@ -173,5 +166,5 @@ def apply_trust(q: np.ndarray, lam: np.ndarray) -> np.ndarray:
     return q
 
 
-__all__ = ["Trust", "choose_trust", "apply_trust", "prediction_errors", "spot_groups", "TRUST_GRID", "TRUST_FOLDS",
+__all__ = ["Trust", "choose_trust", "apply_trust", "prediction_errors", "TRUST_GRID", "TRUST_FOLDS",
            "TRUST_SEED"]

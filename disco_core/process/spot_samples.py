@@ -19,6 +19,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def distinct_spots(spots: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(spot_of (n_spots,), first (n_distinct,))``: the distinct hit point of every row of the spot table
+    (cameras at one turntable angle see the same spot; points equal to 0.1 um) and one row of each."""
+    key = np.round(np.asarray(spots["point"], float), 4)
+    _, first, spot_of = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return spot_of.ravel(), first
+
+
 @dataclass
 class SampleBlock:
     """One (view, colour): ``spots (a,)`` rows of the spot table, ``rows (n,)`` vertex indices,
@@ -81,4 +89,4 @@ class SpotSamples:
         return int(sum(b.values.nbytes + (0 if b.mask is None else b.mask.nbytes) for b in self.blocks))
 
 
-__all__ = ["SampleBlock", "SpotSamples"]
+__all__ = ["SampleBlock", "SpotSamples", "distinct_spots"]
