@@ -25,7 +25,7 @@ With ``fresnel=False`` both Fresnel factors are 1 (a scene simulated without the
 effect is relit consistently).
 
 F may be a read-only memory map (float16 or float32, multiplied by ``model.F_scale``): it is read
-in blocks of rows, never converted whole.
+as stored, never converted whole (:mod:`.fphi`: ``F Phi`` at the memory limit).
 """
 from __future__ import annotations
 
@@ -38,10 +38,9 @@ from ..dtypes import MODEL_DTYPE, finite_or_zero
 from ..errors import InputError
 from ..model.bundle import Model
 from ..specs.lights import as_light_list, light_names
+from .fphi import ROW_BLOCK, fphi, kernel_reads
 from .lights import beam_vertex_flux, entering_light, transmittance
 
-#: rows of F read at a time (a float32 block of 256 x N x 3 is 9 MB for N = 3000)
-ROW_BLOCK = 256
 #: :func:`relight_full` keeps a channel-major float32 copy of F in memory up to this size (bytes)
 F_COPY_MAX_BYTES = 1 << 30
 #: the terms a full model renders
@@ -87,25 +86,14 @@ def column_sums(model: Model, cols=None, observed_only: bool = False) -> np.ndar
     return out * float(model.F_scale)
 
 
-def apply_F(F, phi, F_scale: float = 1.0, row_block: int = ROW_BLOCK) -> np.ndarray:
-    """``B[l, r, c] = F_scale * sum_k F[r, k, c] phi[l, k, c]``.
+def apply_F(F, phi, F_scale: float = 1.0) -> np.ndarray:
+    """``B[l, r, c] = F_scale * sum_k F[r, k, c] phi[l, k, c]`` (:func:`~.fphi.fphi`: at the memory
+    limit with the compiled kernel, else by blocks of rows and BLAS).
 
-    ``F (N, N, 3)`` any float dtype, possibly memory-mapped; ``phi (n_lights, N, 3)``.
-    Returns ``(n_lights, N, 3) float64``. Reads F in blocks of ``row_block`` rows.
+    ``F (N, N, 3)`` any float dtype, possibly memory-mapped; ``phi (n_lights, N, 3)`` or ``(N, 3)``.
+    Returns ``(n_lights, N, 3) float64``.
     """
-    phi = np.asarray(phi, dtype=np.float64)
-    if phi.ndim == 2:
-        phi = phi[None]
-    N = F.shape[0]
-    if F.ndim != 3 or F.shape != (N, N, 3) or phi.shape[1:] != (N, 3):
-        raise InputError(f"F has shape {F.shape} and the flux {phi.shape}; expected (N, N, 3) and (n_lights, N, 3)")
-    phi_c = [np.ascontiguousarray(phi[:, :, c].T, dtype=np.float32) for c in range(3)]  # (N, n_lights)
-    B = np.zeros((phi.shape[0], N, 3))
-    for r0 in range(0, N, row_block):  # blocks of rows (memory maps), vectorised inside
-        blk = np.asarray(F[r0:r0 + row_block], dtype=np.float32)
-        for c in range(3):
-            B[:, r0:r0 + len(blk), c] = (np.ascontiguousarray(blk[:, :, c]) @ phi_c[c]).T
-    return finite_or_zero(B * float(F_scale))
+    return fphi(F, phi, F_scale)
 
 
 def relight_vertices(model: Model, lights, fresnel: bool = True) -> np.ndarray:
@@ -149,14 +137,17 @@ def parse_terms(terms) -> tuple[str, ...]:
 
 
 def apply_F_fast(model: Model, phi) -> np.ndarray:
-    """``F Phi`` like :func:`apply_F`, from a channel-major float32 copy of F kept with the model (made on
-    first use when it needs at most ``F_COPY_MAX_BYTES``; otherwise :func:`apply_F` reads the map).
+    """``F Phi`` like :func:`apply_F`. Where the compiled kernel reads F as it is stored
+    (:func:`~.fphi.kernel_reads`: up to a few lights) that is the fastest way; for more lights (the product is
+    then compute-bound) from a channel-major float32 copy of F kept with the model (made on first use when it
+    needs at most ``F_COPY_MAX_BYTES``; otherwise :func:`apply_F` reads the map).
     ``phi (n_lights, N, 3)`` -> ``(n_lights, N, 3) float64``."""
     from .lightmap import object_cache
 
     phi = np.asarray(phi, np.float64)
     N = model.mesh.n_vertices
-    if N * N * 12 > F_COPY_MAX_BYTES or np.shape(model.F) != (N, N, 3) or phi.shape[1:] != (N, 3):
+    if (N * N * 12 > F_COPY_MAX_BYTES or np.shape(model.F) != (N, N, 3) or phi.ndim != 3 or phi.shape[1:] != (N, 3)
+            or kernel_reads(model.F, phi.shape[0])):
         return apply_F(model.F, phi, model.F_scale)
     cache = object_cache(model)
     key = ("F_channels", id(model.F), float(model.F_scale))

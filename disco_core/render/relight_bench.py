@@ -60,6 +60,18 @@ def _best(fn, reps: int):
     return best, out
 
 
+def _best_from_memory(fn, reps: int, scratch: np.ndarray):
+    """``(best seconds, last result)`` of ``reps`` calls of ``fn()``, each after reading ``scratch`` (a
+    buffer larger than the last-level cache), so what ``fn`` reads comes from memory, not from cache."""
+    best, out = float("inf"), None
+    for _ in range(max(1, reps)):
+        float(scratch.sum())
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
 def _dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
@@ -149,6 +161,54 @@ def bench_relight(scene=None, reps: int = 9, scales=(1, 2)) -> list[dict]:
             del m
     return [{"step": step, "unit": unit, **{dt: res[dt].get((step, unit), "-") for dt in dtypes}}
             for step, unit in order]
+
+
+def bench_fphi(scene=None, light_counts=(1, 2, 4), reps: int = 15, bandwidth_bytes: int = 1 << 29) -> dict:
+    """``B = F Phi`` against the memory limit (:mod:`~disco_core.render.fphi`), on the demo cow's synthetic F
+    stored as float32 and float16: for each dtype and number of lights the best of ``reps`` times (ms), the
+    limit ``F bytes / read bandwidth`` and their ratio, and the reference path (blocks + BLAS).
+
+    The read bandwidth is measured in the same run (:func:`~disco_core.render.fphi.read_bandwidth`, a 512 MiB
+    buffer, ``bandwidth_bytes``) before and after the timings, and the higher of the two is used (the stricter limit). Before each
+    timed call a 128 MiB scratch buffer is read, so F comes from memory, not from the last-level cache (the
+    demo's float16 F, 52 MB, would otherwise sit partly in a 32 MB L3 and beat the limit). Returns
+    ``{"rows", "lines", "bandwidth_GBps", "how"}``; ``lines`` are ``"float32 F·Phi: 3.2 ms, bandwidth limit
+    3.1 ms: 1.03x"``, one per dtype (one light). ~10 s on the demo cow."""
+    from ..simulate.scene import default_scene_path, load_scene
+    from .fphi import fphi, fphi_blocks, kernel_reads, read_bandwidth
+
+    scene = load_scene(default_scene_path()) if scene is None else scene
+    N = scene.mesh.n_vertices
+    bw0, how = read_bandwidth(bandwidth_bytes)
+    rng = np.random.default_rng(0)
+    F32 = synthetic_F(scene.mesh)
+    scratch = np.ones(1 << 25, np.float32)  # 128 MiB
+    timings = {}
+    for dt in ("float32", "float16"):
+        F = F32 if dt == "float32" else F32.astype(np.float16)
+        for L in light_counts:
+            phi = rng.random((L, N, 3))
+            fphi(F, phi)  # compile (first call per process), warm the caches
+            timings[(dt, L)] = (_best_from_memory(lambda: fphi(F, phi), reps, scratch)[0],
+                                _best_from_memory(lambda: fphi_blocks(F, phi), 3, scratch)[0],
+                                kernel_reads(F, L), F.nbytes)
+        del F
+    bw1, _ = read_bandwidth(bandwidth_bytes)
+    bw = max(bw0, bw1)
+    rows, lines = [], []
+    for (dt, L), (t, t_ref, compiled, nbytes) in timings.items():
+        limit = nbytes / bw
+        rows.append({"F dtype": dt, "lights": L, "F MB": nbytes / 1e6, "F Phi ms": 1e3 * t,
+                     "limit ms": 1e3 * limit, "ratio": t / limit, "path": "compiled" if compiled else "BLAS blocks",
+                     "BLAS blocks ms": 1e3 * t_ref})
+        if L == light_counts[0]:
+            lines.append(f"{dt} F·Phi: {1e3 * t:.1f} ms, bandwidth limit {1e3 * limit:.1f} ms: {t / limit:.2f}x")
+    return {"rows": rows, "lines": lines, "bandwidth_GBps": bw / 1e9, "how": how}
+
+
+#: the table title for :func:`bench_fphi` rows
+FPHI_TITLE = ("B = F Phi against the memory limit (demo cow, 2930 vertices, SYNTHETIC dense F; limit = F bytes / "
+              "read bandwidth measured in the same run; F read from memory, not cache; best of 15)")
 
 
 #: an edge projector on the cow's flank (the issue's ``shadow_edge`` light) when the scene has no projector
@@ -270,5 +330,5 @@ FULL_TITLE = ("Full relighting per frame (§8: light map, local kernels, global 
 TITLE = ("Relighting time per frame (demo cow, 2930 vertices; SYNTHETIC dense F = exp(-d/5 mm), for timing "
          "only; F memory-mapped; warm, best of 9)")
 
-__all__ = ["bench_relight", "bench_full_relight", "synthetic_F", "synthetic_kernels", "TITLE", "FULL_TITLE",
+__all__ = ["bench_relight", "bench_full_relight", "bench_fphi", "FPHI_TITLE", "synthetic_F", "synthetic_kernels", "TITLE", "FULL_TITLE",
            "SYNTH_LENGTH_MM", "SYNTH_WEIGHTS", "BENCH_PROJECTOR"]

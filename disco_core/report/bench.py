@@ -170,8 +170,11 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
         parts.append(table(bench_holefill(out, quick, figures),
                            "Hole filling: paper's explicit iteration vs direct solve"))
     if what in ("relight", "all"):
-        from ..render.relight_bench import FULL_TITLE, TITLE, bench_full_relight, bench_relight
+        from ..render.relight_bench import FPHI_TITLE, FULL_TITLE, TITLE, bench_fphi, bench_full_relight, bench_relight
 
+        fp = bench_fphi()
+        parts.append(table(fp["rows"], FPHI_TITLE))
+        parts.append(f"read bandwidth {fp['bandwidth_GBps']:.1f} GB/s ({fp['how']})\n" + "\n".join(fp["lines"]) + "\n")
         parts.append(table(bench_relight(), TITLE))
         parts.append(table(bench_full_relight(figures=Path(figures) if figures is not None else out), FULL_TITLE))
     if what in ("scan", "all"):

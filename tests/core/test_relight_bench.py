@@ -52,3 +52,22 @@ def test_bench_full_relight_small_sphere(tmp_path):
         assert np.isfinite(by[step]) and by[step] > 0, step
     assert by["local operator non-zeros per channel"] > 5 * by["chart texels"]  # 5x5 boxes: 9 texels inside w
     assert (tmp_path / "lightmap_64.png").stat().st_size > 1000
+
+
+def test_bench_fphi_prints_one_line_per_dtype():
+    import re
+
+    from disco_core.render.relight_bench import bench_fphi
+
+    tm = trimesh.creation.icosphere(2, radius=12.0)  # 162 vertices
+    mesh = make_mesh(tm.vertices + [0.0, 0.0, 28.0], tm.faces, "ico")
+    scene = dataclasses.replace(load_scene(default_scene_path()), mesh=mesh)
+    res = bench_fphi(scene, light_counts=(1, 3), reps=2, bandwidth_bytes=1 << 22)
+    assert [(r["F dtype"], r["lights"]) for r in res["rows"]] == [("float32", 1), ("float32", 3),
+                                                                  ("float16", 1), ("float16", 3)]
+    for r in res["rows"]:
+        assert r["F MB"] * 1e6 == 162 * 162 * 3 * (4 if r["F dtype"] == "float32" else 2)
+        assert np.isclose(r["ratio"], r["F Phi ms"] / r["limit ms"]) and r["limit ms"] > 0
+    assert len(res["lines"]) == 2
+    for line, dt in zip(res["lines"], ("float32", "float16")):
+        assert re.fullmatch(dt + r" F·Phi: [\d.]+ ms, bandwidth limit [\d.]+ ms: [\d.]+x", line), line

@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .numba_support import njit
+from ...numba_support import njit
 
 #: most triangles in one leaf of the BVH
 BVH_LEAF = 4

@@ -25,7 +25,7 @@ from . import walk as _walk
 from .boundary import MeshBoundary, SlabBoundary
 from .bvh import BVH, build_bvh
 from .constants import FAST_CHUNKS, FAST_ROUND_PHOTONS
-from .numba_support import available, threads
+from ...numba_support import available, threads
 
 
 class KGeom(NamedTuple):

@@ -38,7 +38,7 @@ from .bvh import STACK, bvh_cast
 from .constants import (BARY_SLACK, CONNECT_ITERATIONS, MAX_STEPS, REFRACT_NEWTON_STEPS,
                         RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
 from .kernel_scalar import _TWO_PI, fresnel, hg_phase, hg_sample, rand, rand_exp, refract, seed_stream
-from .numba_support import njit
+from ...numba_support import njit
 
 #: most refraction solutions kept per connection (the iteration's facet and its one-ring)
 MAXSOL = 64

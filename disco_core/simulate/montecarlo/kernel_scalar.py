@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from .constants import G_ISOTROPIC_EPS
-from .numba_support import njit
+from ...numba_support import njit
 
 _INV_4PI = 1.0 / (4.0 * math.pi)
 _TWO_PI = 2.0 * math.pi

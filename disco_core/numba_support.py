@@ -1,9 +1,10 @@
-"""numba for the compiled kernel, optional at import time (the numpy walk is the reference and runs without it).
+"""numba for the compiled kernels, optional at import time: each has a numpy reference path that runs without it.
 
-``njit`` compiles with numba when it is importable (``cache=True`` keeps the machine code next to the source, so a
-process pays the ~1 min compile once per installation), else returns the plain Python function: code that
-calls it is only reached through the ``numba`` kernel, which :func:`available` gates (the walk then runs the
-numpy path and says so in its statistics). """
+Used by the Monte Carlo truth's walk (``simulate/montecarlo``; :func:`available` gates it, and the walk runs the
+numpy path and says so in its statistics) and by ``F Phi`` at the memory limit (``render/fphi.py``, which falls
+back to BLAS on blocks; the Blender extension ships no numba). ``njit`` compiles with numba when it is importable
+(``cache=True`` keeps the machine code next to the source, so a process pays the compile once per
+installation), else returns the plain Python function, only reached through the gated paths. """
 from __future__ import annotations
 
 try:  # pragma: no cover - exercised in environments without numba
