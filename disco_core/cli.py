@@ -209,6 +209,13 @@ def _cmd_bench(a) -> int:
         print(f"{len(res)} scene runs; results in {Path(a.out) / 'validation.json'}")
         return 0
     print(run_bench(a.what, Path(a.out), quick=a.quick, figures=Path(a.figures) if a.figures else None))
+    if a.what == "compact" and a.models:
+        from .report.bench import table
+        from .report.compact_bench import MODELS_TITLE, bench_compact_models
+
+        rows = bench_compact_models(a.models, Path(a.out),
+                                    log=None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+        print(table(rows, MODELS_TITLE))
     return 0
 
 
@@ -243,7 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep hat-sampled rows as fan averages (skip the consistent-mass step)")
     s.add_argument("--no-censor", action="store_true",
                    help="average every sample, also below the noise (paper); default: such entries are observed as 0")
-    s.add_argument("--f-dtype", choices=["float32", "float16"], default="float32")
+    s.add_argument("--f-dtype", choices=["float32", "float16", "compact"], default="float32",
+                   help="how F is stored: float32 (default), float16 (half the size) or compact (an H-matrix of "
+                        "clustered low-rank blocks, ~1/30 of float32 at ~0.4%% error in F Phi)")
     s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
     s.add_argument("--atlas-size", type=int, default=512, help="texels per side of the texture atlas (default 512)")
     s.add_argument("--atlas-strict-stretch", action="store_true",
@@ -309,11 +318,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "scan", "accuracy", "calibration",
-                                    "montecarlo", "validation", "all"],
+    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "compact", "scan", "accuracy",
+                                    "calibration", "montecarlo", "validation", "all"],
                    help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "
                         "Monte Carlo truth's speed (a few minutes; not part of 'all')")
     s.add_argument("--out", default="bench_out")
+    s.add_argument("--models", nargs="+", metavar="DIR",
+                   help="compact: also rewrite these validation scene folders' models (DIR/default.disco) compact "
+                        "and evaluate them against the truth (minutes per scene)")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")

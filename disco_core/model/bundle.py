@@ -7,6 +7,8 @@ Layout (schema in ``docs/formats.md``)::
       mesh.ply          the object in mm (turntable frame)
       F.npy             (N, N, 3) float32 or float16, memory-mappable. F[r, k, c] = R_d from vertex k
                         (light in) to vertex r (light out), channel c, mm^-2 (paper §6: the global term)
+                        — or F.compact-<token>/ (``--f-dtype compact``): the same F as an H-matrix (:mod:`.compact`),
+                        with observed.bits.npy (the mask packed to bits) for observed.npy
       observed.npy      (N, N) bool — entry measured (before hole filling)
       lit.npy           (N,) bool — column k had laser light on its triangle fan
       confidence.npy    (N,) float32 — summed confidence of the measurements per vertex (row)
@@ -45,6 +47,12 @@ READABLE_VERSIONS = (1, 2)
 TEXTURES = {"T_rho": (np.float32, (3,)), "kernel_params": (np.float32, (8,)),
             "kernel_flags": (np.uint8, ()), "correction": (np.float32, (3,))}
 F_DTYPES = {"float32": np.float32, "float16": np.float16}
+#: how F may be stored: dense (``F.npy``) in one of F_DTYPES, or ``compact`` (an H-matrix in ``F.compact/``,
+#: :mod:`.compact`; ``observed`` then packed to bits in ``observed.bits.npy``)
+F_STORAGE = (*F_DTYPES, "compact")
+#: a compact F goes to a new folder ``F.compact-<token>/`` at each write; the folders of earlier writes are
+#: removed only after ``model.json`` names the new one (a kill in between leaves the old bundle whole)
+COMPACT_DIR = "F.compact"
 #: float16 cannot hold values below this (subnormal limit) or above 65504; F is stored scaled
 F16_MAX = 65504.0
 
@@ -84,15 +92,20 @@ _WRITE_ROWS = 256  # rows of F converted at once (256 x 8k x 3 float64: 50 MB)
 
 
 def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Path:
-    """Write ``model`` as a bundle folder; returns the path. ``f_dtype``: ``float32`` or ``float16``.
+    """Write ``model`` as a bundle folder; returns the path. ``f_dtype``: ``float32``, ``float16`` or
+    ``compact``.
 
     float16 storage rescales F so its peak maps to a quarter of the half range (the scale is in
     ``model.json``) and flushes values under the half subnormal limit to zero — the loss is the price
-    of half the size, measured in ``disco bench``.
+    of half the size, measured in ``disco bench``. ``compact`` stores the H-matrix of
+    :func:`~.compact.compress_F` (``model.F`` itself when it is one already), 1/25-1/40 of float32 at
+    ~0.4 % relative error in F Phi on the tuning scenes (docs/benchmarks.md).
     """
+    from .compact import CompactF, compress_F, save_compact
+
     path = Path(path)
-    if f_dtype not in F_DTYPES:
-        raise SchemaError(f"unknown F dtype {f_dtype!r}", str(path), f"use one of {sorted(F_DTYPES)}")
+    if f_dtype not in F_STORAGE:
+        raise SchemaError(f"unknown F storage {f_dtype!r}", str(path), f"use one of {list(F_STORAGE)}")
     path.mkdir(parents=True, exist_ok=True)
     (path / "diagnostics").mkdir(exist_ok=True)
     model.mesh.trimesh.export(path / "mesh.ply")
@@ -100,25 +113,42 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     N = int(np.shape(F)[0])
     rows = [slice(r0, min(N, r0 + _WRITE_ROWS)) for r0 in range(0, N, _WRITE_ROWS)]
     scale = 1.0
+    compact = f_dtype == "compact"
+    if compact:
+        C = F if isinstance(F, CompactF) else compress_F(F, model.F_scale, model.mesh.vertices)
+    elif isinstance(F, CompactF):
+        raise SchemaError("the model's F is compact", str(path), "write it with f_dtype='compact'")
     if f_dtype == "float16":
         peak = max([float(np.max(np.asarray(F[r], np.float64), initial=0.0)) for r in rows] or [0.0]) * model.F_scale
         scale = peak / (F16_MAX / 4) if peak > 0 else 1.0
-    atomic_save_npy(path / "observed.npy", np.asarray(model.observed, bool))
+    obs = np.asarray(model.observed, bool)
+    if compact:  # 1 bit per entry: the mask would otherwise outweigh the compact F
+        atomic_save_npy(path / "observed.bits.npy", np.packbits(obs.reshape(-1)))
+    else:
+        atomic_save_npy(path / "observed.npy", obs)
     atomic_save_npy(path / "lit.npy", np.asarray(model.lit, bool))
     atomic_save_npy(path / "confidence.npy", np.asarray(model.confidence, np.float32))
     for k, v in model.diagnostics.items():
         atomic_save_npy(path / "diagnostics" / f"{k}.npy", np.asarray(v))
     local = _write_local(path, model)
-    atomic_save_npy_blocks(path / "F.npy", np.shape(F), F_DTYPES[f_dtype],
-                           ((r, (np.asarray(F[r], np.float64) * (model.F_scale / scale)).astype(F_DTYPES[f_dtype]))
-                            for r in rows))
+    if compact:
+        import secrets
+
+        fsec = save_compact(path / f"{COMPACT_DIR}-{secrets.token_hex(4)}", C)
+        fsec.update({"dtype": "compact", "scale": 1.0, "shape": [N, N, 3]})
+    else:
+        atomic_save_npy_blocks(path / "F.npy", np.shape(F), F_DTYPES[f_dtype],
+                               ((r, (np.asarray(F[r], np.float64) * (model.F_scale / scale)).astype(F_DTYPES[f_dtype]))
+                                for r in rows))
+        fsec = {"file": "F.npy", "dtype": f_dtype, "scale": scale, "shape": list(np.shape(model.F))}
+    fsec["layout"] = "F[r, k, c]: vertex k (in) -> vertex r (out), channel RGB, mm^-2"
     meta = dict(model.meta)
     meta.update({
         "format": FORMAT, "schema_version": SCHEMA_VERSION, "units": "mm", "eta": model.eta,
         "n_vertices": model.mesh.n_vertices,
-        "F": {"file": "F.npy", "dtype": f_dtype, "scale": scale, "shape": list(np.shape(model.F)),
-              "layout": "F[r, k, c]: vertex k (in) -> vertex r (out), channel RGB, mm^-2"},
-        "files": {"mesh": "mesh.ply", "observed": "observed.npy", "lit": "lit.npy",
+        "F": fsec,
+        "files": {"mesh": "mesh.ply", ("observed_bits" if compact else "observed"):
+                  ("observed.bits.npy" if compact else "observed.npy"), "lit": "lit.npy",
                   "confidence": "confidence.npy",
                   "diagnostics": sorted(f"diagnostics/{k}.npy" for k in model.diagnostics)},
         "local": local,
@@ -126,7 +156,22 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
         "created": meta.get("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")),
     })
     atomic_write_json(path / "model.json", meta)
+    _remove_stale(path, compact, fsec.get("files", {}).get("perm", "").split("/")[0])
     return path
+
+
+def _remove_stale(path: Path, compact: bool, keep: str) -> None:
+    """After ``model.json`` names the new F: remove what earlier writes left (the other storage's files,
+    compact folders other than ``keep``)."""
+    import shutil
+
+    stale = [path / "F.npy", path / "observed.npy"] if compact else [path / "observed.bits.npy"]
+    for p in stale:
+        if p.is_file():
+            p.unlink()
+    for d in path.glob(f"{COMPACT_DIR}-*"):
+        if d.is_dir() and d.name != keep:
+            shutil.rmtree(d)
 
 
 def load_bundle(path: str | Path, mmap: bool = True) -> Model:
@@ -145,12 +190,25 @@ def load_bundle(path: str | Path, mmap: bool = True) -> Model:
         raise SchemaError(f"missing field {exc}", where) from exc
     mesh = load_mesh(safe_join(path, files["mesh"], where), unit="mm")
     n = mesh.n_vertices
-    F = load_npy(safe_join(path, fmeta["file"], where), mmap=mmap)
-    if F.shape != (n, n, 3):
-        raise SchemaError(f"F has shape {F.shape}, expected ({n}, {n}, 3) for a mesh of {n} vertices", where)
-    if F.dtype not in (np.float32, np.float16):
-        raise SchemaError(f"F has dtype {F.dtype}, expected float32 or float16", where)
-    observed = load_npy(safe_join(path, files["observed"], where))
+    if isinstance(fmeta, dict) and fmeta.get("dtype") == "compact":
+        from .compact import load_compact
+
+        F = load_compact(path, fmeta, n, where)
+        try:
+            bits = load_npy(safe_join(path, files["observed_bits"], where))
+        except KeyError as exc:
+            raise SchemaError(f"missing field {exc}", where) from exc
+        if bits.dtype != np.uint8 or bits.shape != ((n * n + 7) // 8,):
+            raise SchemaError(f"{files['observed_bits']} has {bits.shape} {bits.dtype}, expected "
+                              f"({(n * n + 7) // 8},) uint8", where)
+        observed = np.unpackbits(bits, count=n * n).astype(bool).reshape(n, n)
+    else:
+        F = load_npy(safe_join(path, fmeta["file"], where), mmap=mmap)
+        if F.shape != (n, n, 3):
+            raise SchemaError(f"F has shape {F.shape}, expected ({n}, {n}, 3) for a mesh of {n} vertices", where)
+        if F.dtype not in (np.float32, np.float16):
+            raise SchemaError(f"F has dtype {F.dtype}, expected float32 or float16", where)
+        observed = load_npy(safe_join(path, files["observed"], where))
     lit = load_npy(safe_join(path, files["lit"], where))
     conf = load_npy(safe_join(path, files["confidence"], where))
     if observed.shape != (n, n) or lit.shape != (n,) or conf.shape != (n,):

@@ -151,7 +151,7 @@ def _check(F, phi) -> np.ndarray:
 
 def kernel_reads(F, n_lights: int) -> bool:
     """True when :func:`fphi` uses the compiled kernel for this F and number of lights."""
-    return (HAVE_NUMBA and np.dtype(F.dtype) in KERNEL_DTYPES and 1 <= n_lights <= MAX_KERNEL_LIGHTS
+    return (HAVE_NUMBA and isinstance(F, np.ndarray) and np.dtype(F.dtype) in KERNEL_DTYPES and 1 <= n_lights <= MAX_KERNEL_LIGHTS
             and F.shape[0] > 0 and F.flags.c_contiguous)
 
 
@@ -174,9 +174,11 @@ def fphi(F, phi, F_scale: float = 1.0) -> np.ndarray:
     """``B[l, r, c] = F_scale sum_k F[r, k, c] phi[l, k, c]`` at the memory limit where it can be
     (:func:`kernel_reads`), else :func:`fphi_blocks`.
 
-    ``F (N, N, 3)`` float32 or float16, possibly memory-mapped; ``phi (n_lights, N, 3)`` or ``(N, 3)``.
-    Returns ``(n_lights, N, 3) float64``; a non-finite result entry is 0 (as :func:`fphi_blocks`)."""
+    ``F (N, N, 3)`` float32 or float16, possibly memory-mapped, or a :class:`~disco_core.model.compact.CompactF`
+    (its :meth:`~disco_core.model.compact.CompactF.matvec`); ``phi (n_lights, N, 3)`` or ``(N, 3)``. Returns ``(n_lights, N, 3) float64``; a non-finite result entry is 0 (as :func:`fphi_blocks`)."""
     phi = _check(F, phi)
+    if hasattr(F, "matvec"):  # a compact F (model/compact.py): its own product
+        return finite_or_zero(F.matvec(phi) * float(F_scale))
     if not kernel_reads(F, phi.shape[0]):
         return fphi_blocks(F, phi, F_scale)
     N = F.shape[0]

@@ -71,9 +71,12 @@ def column_sums(model: Model, cols=None, observed_only: bool = False) -> np.ndar
     """``(len(cols), 3)`` (all N columns for ``cols=None``): ``E_k = sum_r A_r F[r, k]`` x F_scale, the
     exitant power per unit flux entering in vertex k's hat, over all rows or (``observed_only``) the
     measured ones. Reads F in blocks of ``ROW_BLOCK`` rows (it may be memory-mapped); non-finite entries
-    count as 0."""
+    count as 0. A compact F gives all columns with one transposed product."""
     A = model.mesh.vertex_areas
     N = model.mesh.n_vertices
+    if hasattr(model.F, "rmatvec") and not observed_only:  # a compact F: one transposed product
+        E = model.F.rmatvec(np.repeat(np.asarray(A, np.float64)[:, None], 3, axis=1))[0] * float(model.F_scale)
+        return E if cols is None else E[np.asarray(cols)]
     out = np.zeros((N if cols is None else len(cols), 3))
     for r0 in range(0, N, ROW_BLOCK):  # blocks of rows of the (possibly mapped) F
         blk = np.asarray(model.F[r0:r0 + ROW_BLOCK] if cols is None else model.F[r0:r0 + ROW_BLOCK][:, cols],
@@ -146,8 +149,8 @@ def apply_F_fast(model: Model, phi) -> np.ndarray:
 
     phi = np.asarray(phi, np.float64)
     N = model.mesh.n_vertices
-    if (N * N * 12 > F_COPY_MAX_BYTES or np.shape(model.F) != (N, N, 3) or phi.ndim != 3 or phi.shape[1:] != (N, 3)
-            or kernel_reads(model.F, phi.shape[0])):
+    if (N * N * 12 > F_COPY_MAX_BYTES or not isinstance(model.F, np.ndarray) or np.shape(model.F) != (N, N, 3)
+            or phi.ndim != 3 or phi.shape[1:] != (N, 3) or kernel_reads(model.F, phi.shape[0])):
         return apply_F(model.F, phi, model.F_scale)
     cache = object_cache(model)
     key = ("F_channels", id(model.F), float(model.F_scale))
