@@ -41,16 +41,17 @@ TERMS = (("BOTH", "Local + global", "The full hierarchical model (paper §3.1)")
          ("GLOBAL", "Global only", "F alone, with T_rho"),
          ("LOCAL", "Local only", "The local term's kernels alone"))
 _TERMS = {"BOTH": ("local", "global"), "GLOBAL": ("global",), "LOCAL": ("local",)}
-#: open bundles by path: (F.npy mtime, Model); F stays memory-mapped, the relight caches stay with it
+#: open bundles by path: (model.json mtime, Model); F stays memory-mapped (or compact), the relight caches
+#: stay with it. model.json is written last by every bundle write, so its mtime names the version
 _MODELS: dict = {}
 
 
 def open_model(path: str):
-    """The bundle at ``path`` (memory-mapped F), opened once per file version."""
+    """The bundle at ``path`` (memory-mapped or compact F), opened once per file version."""
     p = Path(path)
-    f = p / "F.npy"
+    f = p / "model.json"
     if not f.is_file():
-        raise InputError("the model's bundle has no F.npy", str(p), "import the model again or fix its Bundle path")
+        raise InputError("the model's bundle has no model.json", str(p), "import the model again or fix its Bundle path")
     key = f.stat().st_mtime_ns
     hit = _MODELS.get(str(p))
     if hit is None or hit[0] != key:

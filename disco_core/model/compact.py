@@ -30,6 +30,7 @@ N products (fine for one-off reads, e.g. the local operator's build); relighting
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -44,6 +45,8 @@ TOL = 0.003
 _F16_PEAK = 65504.0 / 4
 #: one-hot vectors per product when reading rows or columns
 _ONE_HOT_BLOCK = 64
+#: :func:`compress_F` keeps its permuted copy of F in memory up to this size, else memory-maps it on disk
+MAX_MEMORY_BYTES = 1 << 31
 
 
 def _to_f16(a: np.ndarray) -> tuple[np.ndarray, float]:
@@ -337,21 +340,37 @@ def _block_svd(blk: np.ndarray, tau2: np.ndarray, max_rank: int):
 
 
 def compress_F(F, F_scale: float, points: np.ndarray, tol: float = TOL, leaf_size: int = LEAF_SIZE,
-               eta: float = ETA, max_rank: int = MAX_RANK) -> CompactF:
+               eta: float = ETA, max_rank: int = MAX_RANK, workdir=None,
+               max_memory_bytes: int = MAX_MEMORY_BYTES) -> CompactF:
     """The H-matrix of ``F_scale x F`` (``F (N, N, 3)``, any float dtype, may be memory-mapped) on the
-    vertex positions ``points (N, 3)`` mm. F is read once, permuted into cluster order (``12 N^2`` bytes in
-    memory while building)."""
+    vertex positions ``points (N, 3)`` mm. F is read once and permuted into cluster order: a float32 copy of
+    ``12 N^2`` bytes, in memory up to ``max_memory_bytes``, else a temporary memory map under ``workdir``
+    (default: the system's temp folder), removed after."""
+    import tempfile
+
+    N = int(np.shape(F)[0])
+    if 12 * N * N <= max_memory_bytes:
+        return _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, None)
+    with tempfile.TemporaryDirectory(prefix="disco-compact-", dir=workdir) as tmp:
+        return _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, Path(tmp) / "F_perm.npy")
+
+
+def _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, scratch) -> CompactF:
     N = int(np.shape(F)[0])
     if np.shape(F) != (N, N, 3) or np.shape(points) != (N, 3):
         raise InputError(f"F has shape {np.shape(F)} and the vertices {np.shape(points)}; expected (N, N, 3), (N, 3)")
     tree = build_cluster_tree(np.asarray(points, np.float64), leaf_size)
     perm = tree.perm
-    Fp = np.empty((N, N, 3), np.float32)
+    Fp = (np.empty((N, N, 3), np.float32) if scratch is None else
+          np.lib.format.open_memmap(scratch, mode="w+", dtype=np.float32, shape=(N, N, 3)))
+    norm2 = np.zeros(3)
     for r0 in range(0, N, 256):  # rows in cluster order, a block at a time
-        Fp[r0:r0 + 256] = np.asarray(F[perm[r0:r0 + 256]], np.float32)[:, perm] * np.float32(F_scale)
-    if not np.all(np.isfinite(Fp)):
-        raise InputError("F holds NaN or Inf", fix="re-run `disco process`")
-    norm2 = np.einsum("rkc,rkc->c", Fp, Fp, dtype=np.float64)
+        blk = np.asarray(F[np.sort(perm[r0:r0 + 256])], np.float32)  # sorted: a memory map is read forwards
+        blk = blk[np.argsort(np.argsort(perm[r0:r0 + 256]))][:, perm] * np.float32(F_scale)
+        if not np.all(np.isfinite(blk)):
+            raise InputError("F holds NaN or Inf", fix="re-run `disco process`")
+        Fp[r0:r0 + 256] = blk
+        norm2 += np.einsum("rkc,rkc->c", blk, blk, dtype=np.float64)
     leaf = tree.n_levels - 1
     near_pairs, near_blocks = [], []
     buckets: dict = {}
@@ -382,7 +401,7 @@ def compress_F(F, F_scale: float, points: np.ndarray, tol: float = TOL, leaf_siz
         for ci in tree.children[level][I]:
             for cj in tree.children[level][J]:
                 stack.append((level + 1, int(ci), int(cj)))
-    del Fp
+    del Fp  # (a memory map: closed before its folder goes)
     ml = int(tree.sizes[leaf].max())
     near = np.zeros((len(near_blocks), ml, ml, 3), np.float32)
     for i, blk in enumerate(near_blocks):  # one copy per block (blocks have different sizes)
@@ -406,8 +425,6 @@ def compress_F(F, F_scale: float, points: np.ndarray, tol: float = TOL, leaf_siz
 def save_compact(folder, C: CompactF) -> dict:
     """Write ``C``'s arrays into ``folder`` (atomically, one ``.npy`` each); returns the ``F`` section of
     ``model.json`` (relative file names, scales, levels, ranks)."""
-    from pathlib import Path
-
     from ..fsutil import atomic_save_npy
 
     folder = Path(folder)

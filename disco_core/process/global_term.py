@@ -118,6 +118,10 @@ def spots_on_mesh(dataset, spots: dict, mesh: Mesh) -> dict:
 
 # ------------------------------------------------------------------------------------------ checkpoint
 
+#: F larger than this (bytes, float32) is formed into a memory map in the work folder instead of memory, so
+#: processing a large mesh holds blocks of F, not all of it (the page cache does the rest)
+F_MEMORY_MAX_BYTES = 4 << 30
+
 _RESIDUAL_ARRAYS = ("q", "diag_cols", "diag_before", "diag_known", "known", "reached", "row_confidence", "t_vertices", "t_faces", "P_data", "P_indices",
                     "P_indptr")
 
@@ -221,7 +225,12 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
     prior = Prior(np.asarray(meta["prior"]["sigma_s_prime"]), np.asarray(meta["prior"]["sigma_a"]),
                   float(meta["prior"]["eta"]))
     t = time.perf_counter()
-    F = form(prior, mesh, arrays["q"], None if same else P,
+    out = None
+    if work is not None and 12 * mesh.n_vertices ** 2 > F_MEMORY_MAX_BYTES:  # F on disk: a bounded working set
+        (work / "global").mkdir(parents=True, exist_ok=True)
+        out = np.lib.format.open_memmap(work / "global" / "F_formed.npy", mode="w+", dtype=np.float32,
+                                        shape=(mesh.n_vertices, mesh.n_vertices, 3))
+    F = form(prior, mesh, arrays["q"], None if same else P, out=out,
              progress=(lambda i, n: progress("form", i, n)) if progress else None,
              exit_factor=arrays.get("exit_factor"))
     F, energy = conserve_energy(F, mesh.vertex_areas)

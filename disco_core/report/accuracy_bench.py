@@ -57,10 +57,10 @@ from .accuracy_capture import BENCH_RIG, QUICK_RIG, bench_scene, capture_subset,
 #: the sweep, one dimension at a time (the base is the full mesh, all views, float32, direct fill); the
 #: base is measured again at the end (``repeat_base``): the difference of the two is the timing noise
 SWEEP = {"vertices": (1500, 750), "views": (2, 4), "kernel": (0, 5, 7, 9), "detail": (False,), "atlas": (256,),
-         "f_dtype": ("float16",), "hole_fill": (50, 200, 1000), "repeat_base": True}
+         "f_dtype": ("float16", "compact"), "hole_fill": (50, 200, 1000), "repeat_base": True}
 #: ``--quick``: the base mesh decimated to ``base_vertices`` (processing time grows as N^2), a 256^2 atlas
 QUICK_SWEEP = {"base_vertices": 1500, "base_atlas": 256, "vertices": (750,), "views": (2,), "kernel": (0,),
-               "f_dtype": ("float16",), "hole_fill": (50,)}
+               "f_dtype": ("float16", "compact"), "hole_fill": (50,)}
 #: kernel size of the base point when the local term exists (the issue: 7x7 by default)
 BASE_KERNEL = 7
 #: the Pareto fronts of the error against these costs (row key of the mark -> row key of the cost)

@@ -116,6 +116,28 @@ def test_the_node_reads_disco_cores_relight_of_the_same_lights(disco, pebble):
     print(f"relight in Blender: {rec['seconds_relight']:.3f} s for {len(rec['lights'])} lights")
 
 
+def test_a_compact_model_relights_in_blender_as_in_disco_core(disco, pebble, tmp_path):
+    from disco_core.model.bundle import write_bundle
+    from disco_core.model.compact import CompactF
+
+    comp = write_bundle(tmp_path / "pebble_compact.disco", load_bundle(pebble), "compact")
+    model = load_bundle(comp)
+    assert isinstance(model.F, CompactF)
+    obj = import_model(comp)
+    bpy.context.view_layer.objects.active = obj
+    specs = lights()
+    add_lights(disco, obj, specs)
+    assert bpy.ops.disco.relight() == {"FINISHED"}
+    want = relight_full(model, specs).summed()
+    g = np.empty(len(obj.data.vertices) * 4, np.float32)
+    obj.data.color_attributes["disco_global"].data.foreach_get("color", g)
+    peak = float(want.global_vertex.max())
+    assert peak > 0
+    np.testing.assert_allclose(g.reshape(-1, 4)[:, :3], want.global_vertex[0], rtol=1e-3, atol=1e-5 * peak)
+    dense = relight_full(load_bundle(pebble), specs).summed()  # and close to the dense model it was made from
+    assert np.abs(want.global_vertex - dense.global_vertex).max() < 0.02 * float(dense.global_vertex.max())
+
+
 def test_lights_round_trip_through_blender_objects(disco):
     frame = TurntableFrame(np.array(Matrix.Translation((0.1, 0.2, -0.05)) @ Matrix.Rotation(-0.4, 4, "X")), 1000.0)
     specs = lights() + [LightSpec("pt", "point", np.array([5.0, 6.0, 7.0]), position=np.array([10.0, 20.0, 90.0]))]

@@ -146,3 +146,16 @@ def test_damaged_compact_bundle_is_refused(sphere_F, tmp_path):
     (p / "model.json").write_text(json.dumps(meta))
     with pytest.raises(SchemaError, match="scale"):
         load_bundle(p)
+
+
+def test_building_from_a_memory_map_on_disk_gives_the_same_compact_F(sphere_F, tmp_path):
+    mesh, F = sphere_F
+    np.save(tmp_path / "F.npy", F)
+    Fm = np.load(tmp_path / "F.npy", mmap_mode="r")
+    a = compress_F(F, 1.0, mesh.vertices)
+    b = compress_F(Fm, 1.0, mesh.vertices, workdir=tmp_path, max_memory_bytes=0)  # the permuted copy on disk
+    assert not list(tmp_path.glob("disco-compact-*"))  # its scratch folder is gone
+    assert np.array_equal(a.near, b.near) and np.array_equal(a.tree.perm, b.tree.perm)
+    assert [(x["level"], x["rank"]) for x in a.lowrank] == [(x["level"], x["rank"]) for x in b.lowrank]
+    phi = np.random.default_rng(4).random((1, mesh.n_vertices, 3))
+    np.testing.assert_array_equal(a.matvec(phi), b.matvec(phi))

@@ -116,3 +116,35 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, capsys):
     assert main(["process", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.disco")]) == 2
     err = capsys.readouterr().err
     assert "capture folder not found" in err and str(tmp_path / "nothing") in err
+
+
+def test_compact_F_through_process_and_evaluate(pebble, tmp_path):
+    """``disco process --f-dtype compact`` writes the H-matrix F, ``disco validate`` and ``disco evaluate``
+    read it, and the relit errors stay those of the dense model (the compact F's own error is ~1e-3)."""
+    from disco_core.model.compact import CompactF
+
+    out = tmp_path / "compact.disco"
+    assert main(["--quiet", "process", str(pebble / "capture"), "--out", str(out), "--f-dtype", "compact",
+                 "--no-resume"]) == 0
+    assert isinstance(load_bundle(out).F, CompactF) and not (out / "F.npy").exists()
+    assert main(["validate", str(out)]) == 0
+    assert main(["--quiet", "evaluate", str(out), "--scene", str(pebble / "scene.toml"), "--out",
+                 str(tmp_path / "eval")]) == 0
+    dense = json.loads((pebble / "eval" / "metrics.json").read_text())
+    comp = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    for light in ("smooth", "side"):
+        assert abs(comp[f"relight.{light}.rel_rmse"] - dense[f"relight.{light}.rel_rmse"]) < 0.005
+        assert abs(comp[f"relight.{light}.mean_ratio"] / dense[f"relight.{light}.mean_ratio"] - 1) < 0.005
+
+
+def test_F_formed_on_disk_is_the_F_formed_in_memory(pebble, tmp_path, monkeypatch):
+    """A large F is formed into a memory map in the work folder (a bounded working set); the model is the
+    same as when it is formed in memory."""
+    from disco_core.process import global_term
+
+    monkeypatch.setattr(global_term, "F_MEMORY_MAX_BYTES", 0)
+    out = tmp_path / "ondisk.disco"
+    assert main(["--quiet", "process", str(pebble / "capture"), "--out", str(out), "--no-resume",
+                 "--kernel-size", "0", "--closure-frames", "0"]) == 0
+    assert not (tmp_path / "ondisk.disco.work").exists()
+    np.testing.assert_array_equal(np.asarray(load_bundle(out).F), np.asarray(load_bundle(pebble / "pebble.disco").F))
