@@ -327,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compact: also rewrite these validation scene folders' models (DIR/default.disco) compact "
                         "and evaluate them against the truth (minutes per scene)")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
+                   "scan: the 8k scan only (the 20k one takes ~15 min); "
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")
     s.add_argument("--docs", help="accuracy: also write accuracy-vs-time.md and figures/ into this folder (docs/); "

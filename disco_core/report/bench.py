@@ -124,38 +124,105 @@ def bench_holefill(out: Path, quick: bool = False, figures: Path | None = None) 
     return rows
 
 
-def bench_scan(out: Path) -> list[dict]:
-    """Process ``disco_core/data/bench/scan_8k.toml`` (simulated once into ``out/scan_8k``) with the default
-    options in a child process: its peak memory against F's bytes (``12 N^2``: float32 RGB on the scan's
-    8k vertices), the stages' seconds — the hole filling among them — and the spots against the vertices.
-    The checks of the prior-residual estimator's design: peak memory <= 4 x F's bytes, hole filling <= 60 s."""
-    import json
-    import shutil
+#: the scans of ``disco bench scan``: name -> vertex count of the mesh (None: the shipped figure as it is)
+SCANS = {"scan_8k": None, "scan_20k": 20000}
+
+
+def _scan_scene(d: Path, name: str) -> Path:
+    """The scene file of scan ``name``: ``scan_8k.toml`` as shipped; ``scan_20k`` is the same scan on the figure
+    with its long edges split at their midpoints (``trimesh.remesh.subdivide_to_size``) to about 20,000 vertices,
+    written into ``d`` once."""
     from importlib import resources
 
+    shipped = Path(str(resources.files(__package__.rsplit(".", 1)[0] + ".data").joinpath("bench/scan_8k.toml")))
+    if SCANS[name] is None:
+        return shipped
+    scene = d / f"{name}.toml"
+    if scene.is_file() and (d / f"{name}.ply").is_file():
+        return scene
+    import trimesh
+    from trimesh.remesh import subdivide_to_size
+
+    from ..geometry.mesh import make_mesh
+    from ..simulate.scene import load_scene
+
+    base = load_scene(shipped).mesh
+    edge = float(np.median(base.trimesh.edges_unique_length))
+    best = None
+    for q in np.linspace(1.2, 1.6, 9):  # the longest edge allowed, in median edges: the count nearest the target
+        v, f = subdivide_to_size(base.vertices, base.faces, max_edge=q * edge)
+        tm = trimesh.Trimesh(v, f, process=False)
+        tm.merge_vertices()
+        if best is None or abs(len(tm.vertices) - SCANS[name]) < abs(len(best.vertices) - SCANS[name]):
+            best = tm
+    mesh = make_mesh(best.vertices, best.faces, name)
+    d.mkdir(parents=True, exist_ok=True)
+    mesh.trimesh.export(d / f"{name}.ply")
+    text = shipped.read_text().replace('path = "package:figure.ply"', f'path = "{name}.ply"')
+    text = text.replace('center = true', 'center = false').replace('name = "scan_8k"', f'name = "{name}"')
+    scene.write_text(text)
+    return scene
+
+
+def bench_scan(out: Path, scans=("scan_8k",)) -> list[dict]:
+    """Process each scan of ``scans`` (:data:`SCANS`; simulated once into ``out/<scan>``) with the default
+    options in a child process: its peak memory (resident, and anonymous: what it holds itself rather than
+    pages of memory-mapped files) against F's bytes (``12 N^2``: float32 RGB on the scan's vertices), the
+    stages' seconds — the hole filling among them — and the spots against the vertices; then ``F Phi`` of
+    the bundle's memory-mapped F (one light, warm) and its compact form (size, build, product). The checks of
+    the prior-residual estimator's design: peak memory <= 4 x F's bytes, hole filling <= 60 s."""
+    import json
+    import shutil
+
+    from ..model.bundle import load_bundle
+    from ..model.compact import compress_F
+    from ..render.fphi import fphi
     from .validation import _run
 
-    scene = Path(str(resources.files(__package__.rsplit(".", 1)[0] + ".data").joinpath("bench/scan_8k.toml")))
-    d = Path(out) / "scan_8k"
-    cap = d / "capture"
-    if not (d / "capture.done").is_file():
-        shutil.rmtree(d, ignore_errors=True)
-        d.mkdir(parents=True)
-        _run(["simulate", str(scene), "--out", str(cap)], None)
-        (d / "capture.done").write_text("ok")
-    bundle = d / "scan.disco"
-    shutil.rmtree(bundle, ignore_errors=True)
-    r = _run(["process", str(cap), "--out", str(bundle), "--closure-frames", "0"], None)
-    st = json.loads((bundle / "model.json").read_text())["statistics"]
-    g = st.get("global", {})
-    N = int(st["n_vertices"])
-    fb = 12.0 * N * N / 2**20
-    res = g.get("residual", {})
-    stages = json.JSONDecoder().raw_decode(r["stdout"].lstrip())[0]  # `disco process` prints its stages first
-    return [{"vertices": N, "transport vertices": int(g.get("transport", {}).get("transport_vertices", N)),
-             "spots": int(g.get("transport", {}).get("spots_predicted", 0)), "F MB": fb, "peak MB": r["peak_mb"],
-             "peak / F": r["peak_mb"] / fb, "hole filling s": float(res.get("fill_seconds", float("nan"))),
-             "forming F s": float(stages.get("form", float("nan"))), "total s": r["seconds"]}]
+    rows = []
+    for name in scans:
+        d = Path(out) / name
+        cap = d / "capture"
+        if not (d / "capture.done").is_file():
+            shutil.rmtree(cap, ignore_errors=True)
+            d.mkdir(parents=True, exist_ok=True)
+            _run(["simulate", str(_scan_scene(d, name)), "--out", str(cap)], None)
+            (d / "capture.done").write_text("ok")
+        bundle = d / "scan.disco"
+        shutil.rmtree(bundle, ignore_errors=True)
+        r = _run(["process", str(cap), "--out", str(bundle), "--closure-frames", "0"], None)
+        st = json.loads((bundle / "model.json").read_text())["statistics"]
+        g = st.get("global", {})
+        N = int(st["n_vertices"])
+        fb = 12.0 * N * N / 2**20
+        res = g.get("residual", {})
+        stages = json.JSONDecoder().raw_decode(r["stdout"].lstrip())[0]  # `disco process` prints its stages first
+        m = load_bundle(bundle)
+        phi = np.random.default_rng(0).random((1, N, 3)) * m.mesh.vertex_areas[None, :, None]
+        fphi(m.F, phi, m.F_scale)  # pages in
+        t = time.perf_counter()
+        B = fphi(m.F, phi, m.F_scale)
+        t_dense = time.perf_counter() - t
+        t = time.perf_counter()
+        C = compress_F(m.F, m.F_scale, m.mesh.vertices)
+        t_build = time.perf_counter() - t
+        C.matvec(phi)
+        t = time.perf_counter()
+        Bc = C.matvec(phi)
+        t_comp = time.perf_counter() - t
+        err = float(np.sqrt(np.mean((Bc - B) ** 2)) / np.sqrt(np.mean(B ** 2)))
+        c_mb = C.nbytes / 2**20
+        del m, C
+        rows.append({"scan": name, "vertices": N,
+                     "transport vertices": int(g.get("transport", {}).get("transport_vertices", N)),
+                     "spots": int(g.get("transport", {}).get("spots_predicted", 0)), "F MB": fb,
+                     "peak MB": r["peak_mb"], "peak / F": r["peak_mb"] / fb, "peak anon MB": r["peak_anon_mb"],
+                     "anon / F": r["peak_anon_mb"] / fb,
+                     "hole filling s": float(res.get("fill_seconds", float("nan"))),
+                     "forming F s": float(stages.get("form", float("nan"))), "total s": r["seconds"],
+                     "F Phi ms": 1e3 * t_dense, "compact MB": c_mb,
+                     "compact build s": t_build, "compact F Phi ms": 1e3 * t_comp, "compact B rel err": err})
+    return rows
 
 
 def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = None) -> str:
@@ -182,7 +249,9 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
 
         parts.append(table(bench_compact_synthetic(), SYNTH_TITLE))
     if what in ("scan", "all"):
-        parts.append(table(bench_scan(out), "A sparse 8k-vertex scan: processing time and peak memory"))
+        scans = ("scan_8k",) if quick else tuple(SCANS)
+        parts.append(table(bench_scan(out, scans), "Sparse scans of 8k and 20k vertices: processing time and peak "
+                                                   "memory, relighting with F memory-mapped and compact"))
     if what == "montecarlo":  # minutes: not part of 'all'
         from ..simulate.montecarlo.bench import TITLE as MC_TITLE
         from ..simulate.montecarlo.bench import bench_montecarlo

@@ -75,23 +75,40 @@ def scene_index() -> list[dict]:
     return out
 
 
-_CHILD = ("import resource, sys\n"
+#: the child: its peak resident memory (the kernel's high-water mark, which counts the pages of memory-mapped
+#: files it touched) and its peak anonymous memory (RssAnon, polled every 0.1 s: what it holds itself)
+_CHILD = ("import resource, sys, threading, time\n"
+          "peak = [0]\n"
+          "def poll():\n"
+          "    while True:\n"
+          "        try:\n"
+          "            for line in open('/proc/self/status'):\n"
+          "                if line.startswith('RssAnon:'):\n"
+          "                    peak[0] = max(peak[0], int(line.split()[1]))\n"
+          "        except OSError:\n"
+          "            return\n"
+          "        time.sleep(0.1)\n"
+          "threading.Thread(target=poll, daemon=True).start()\n"
           "from disco_core.cli import main\n"
           "rc = main(sys.argv[1:])\n"
           "print('DISCO_PEAK_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+          "print('DISCO_PEAK_ANON_KB', peak[0], file=sys.stderr)\n"
           "sys.exit(rc)\n")
 
 
 def _run(args: list[str], log) -> dict:
-    """Run ``disco ARGS`` in a child process: ``{"seconds", "peak_mb", "stdout"}`` (the child reports its
-    own peak resident memory); raises ``InputError`` with its stderr when it fails."""
+    """Run ``disco ARGS`` in a child process: ``{"seconds", "peak_mb", "peak_anon_mb", "stdout"}`` (the child
+    reports its own peak resident and anonymous memory, :data:`_CHILD`); raises ``InputError`` with its
+    stderr when it fails."""
     t = time.perf_counter()
     p = subprocess.run([sys.executable, "-c", _CHILD, "--quiet", *args], capture_output=True, text=True)
-    peak = float("nan")
+    peak = anon = float("nan")
     lines = []
     for line in p.stderr.splitlines():
         if line.startswith("DISCO_PEAK_KB"):
             peak = float(line.split()[1]) / 1024.0
+        elif line.startswith("DISCO_PEAK_ANON_KB"):
+            anon = float(line.split()[1]) / 1024.0 or float("nan")
         else:
             lines.append(line)
     if p.returncode != 0:
@@ -100,7 +117,7 @@ def _run(args: list[str], log) -> dict:
     if log:
         for line in lines[-5:]:
             log(f"    {line}")
-    return {"seconds": time.perf_counter() - t, "peak_mb": peak, "stdout": p.stdout}
+    return {"seconds": time.perf_counter() - t, "peak_mb": peak, "peak_anon_mb": anon, "stdout": p.stdout}
 
 
 def simulate_cached(scene: dict, folder: Path, log) -> dict:

@@ -80,7 +80,7 @@ def test_enable_disable_cycles_leave_nothing(disco):
 
 #: what the test environment has but a Blender with the extension's wheels does not (tools/build_extension.py)
 NOT_IN_BLENDER = ("disco_core", "disco_addon", "operators", "matplotlib", "tqdm", "cv2", "xatlas",
-                  "fast_simplification", "PIL")
+                  "fast_simplification", "PIL", "numba", "llvmlite")
 _RUN_WITHOUT = r'''
 import importlib.abc, json, sys
 BLOCK = set(sys.argv[3].split(","))
@@ -103,14 +103,23 @@ rig = default_rig(mesh, 64, 48, 3, 2.0)
 path, rep = write_scan_plan(sys.argv[1] + "/plan.toml", mesh, rig)
 sug = suggest_cameras(mesh, rig, 1, n_candidates=8)
 arrays = load_model_arrays(sys.argv[2])
+import numpy as np
+from ext_disco.disco_core.model.bundle import load_bundle, write_bundle
+from ext_disco.disco_core.render.fphi import fphi, kernel_reads
+model = load_bundle(sys.argv[2])
+phi = np.ones((1, model.mesh.n_vertices, 3))
+B = fphi(model.F, phi, model.F_scale)  # without numba: blocks of rows and BLAS
+Bc = fphi(load_bundle(write_bundle(sys.argv[1] + "/compact.disco", model, "compact")).F, phi)
 print(json.dumps({"frames": rep.estimate.frames, "both": rep.coverage.both_fraction, "both_after": sug.both_after,
-                  "images": sorted(arrays.images), "blocked": sorted(m for m in BLOCK if m in sys.modules)}))
+                  "images": sorted(arrays.images), "blocked": sorted(m for m in BLOCK if m in sys.modules),
+                  "compiled": bool(kernel_reads(model.F, 1)),
+                  "compact_diff": float(np.abs(Bc - B).max() / np.abs(B).max())}))
 '''
 
 
 def test_the_extension_runs_on_its_own_dependencies(extension_zip, pebble_bundle, tmp_path):
-    """The extension's disco_core calls (plan, export, suggestion, model import) in a Python where only
-    Blender's own modules and the wheels the build ships can be imported."""
+    """The extension's disco_core calls (plan, export, suggestion, model import, F Phi of a dense and a compact
+    F) in a Python where only Blender's own modules and the wheels the build ships can be imported."""
     import json
     import os
 
@@ -123,6 +132,7 @@ def test_the_extension_runs_on_its_own_dependencies(extension_zip, pebble_bundle
     assert out["frames"] > 0 and 0.0 < out["both"] <= out["both_after"] <= 1.0
     assert out["images"] == ["T_rho", "correction", "kernel_flags", "kernel_params_a", "kernel_params_b"]
     assert out["blocked"] == [] and (tmp_path / "plan_mesh.ply").is_file()
+    assert out["compiled"] is False and out["compact_diff"] < 0.01  # relit without numba, dense and compact
 
 
 class _OperatorProps:
