@@ -118,6 +118,17 @@ def interpolated_normals(mesh: "Mesh", face, bary) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def degenerate_faces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(repeated, zero_area)`` ``(m,) bool`` for faces ``f (m, 3)`` of vertices ``v (n, 3)``: a face that
+    names a vertex twice, and one of area at most ``EPS_AREA_MM2 x`` (the mesh's extent)^2 (the two tests of
+    :func:`check_mesh`)."""
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
+    return repeated, area <= EPS_AREA_MM2 * scale**2
+
+
 def check_mesh(vertices, faces, where: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
     """Validate and return ``(vertices float64 (n,3), faces int64 (m,3))``.
 
@@ -137,14 +148,10 @@ def check_mesh(vertices, faces, where: str = "mesh") -> tuple[np.ndarray, np.nda
         raise MeshError("vertex coordinates contain NaN or Inf", where)
     if f.min() < 0 or f.max() >= len(v):
         raise MeshError(f"face indices out of range [0, {len(v)})", where)
-    bad = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    bad, deg = degenerate_faces(v, f)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} faces repeat a vertex (first: face {int(np.argmax(bad))})", where,
                         "remove degenerate faces")
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
-    deg = area <= EPS_AREA_MM2 * scale**2
     if deg.any():
         raise MeshError(f"{int(deg.sum())} zero-area faces (first: face {int(np.argmax(deg))})", where,
                         "remove or repair degenerate triangles")

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import MeshError
-from ..geometry.mesh import Mesh, make_mesh
+from ..geometry.mesh import Mesh, degenerate_faces, make_mesh
 from ..geometry.raycast import first_hits
 
 #: the transport mesh's median edge, in spot spacings
@@ -70,14 +70,42 @@ def nearest_spacing_mm(points: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
+#: face counts tried, as fractions of the target, when quadric decimation leaves a degenerate triangle
+_DECIMATE_TRIES = (1.0, 0.97, 1.03, 0.94, 1.06)
+
+
 def decimate(mesh: Mesh, target_vertices: int) -> Mesh:
-    """Quadric decimation of ``mesh`` to about ``target_vertices`` (a closed mesh stays closed)."""
+    """Quadric decimation of ``mesh`` to about ``target_vertices`` (a closed mesh stays closed).
+
+    Quadric decimation can leave a sliver (a zero-area or repeated-vertex triangle) that the mesh check
+    refuses; a few nearby face counts are tried, and if each leaves one, the slivers of the first are
+    removed (with the vertices they alone used) — a transport mesh only interpolates the residual, so a
+    pinhole where a sliver was costs nothing, and a valid scan never fails here."""
+    name = f"{mesh.name} (transport)"
+    target = max(4, 2 * int(target_vertices) - 4)
+    first, last = None, None
+    for frac in _DECIMATE_TRIES:
+        try:
+            tm = mesh.trimesh.simplify_quadric_decimation(face_count=max(4, int(round(target * frac))))
+        except ImportError as exc:  # pragma: no cover - a dependency of the project
+            raise MeshError(f"mesh decimation needs the fast-simplification package ({exc})", mesh.name,
+                            "pip install fast-simplification") from exc
+        first = tm if first is None else first
+        try:
+            return make_mesh(np.asarray(tm.vertices), np.asarray(tm.faces), name=name)
+        except MeshError as exc:
+            last = exc
+    v, f = np.asarray(first.vertices, np.float64), np.asarray(first.faces, np.int64)
+    repeated, zero_area = degenerate_faces(v, f)
+    f = f[~repeated & ~zero_area]
+    used = np.unique(f)
+    remap = -np.ones(len(v), np.int64)
+    remap[used] = np.arange(len(used))
     try:
-        tm = mesh.trimesh.simplify_quadric_decimation(face_count=max(4, 2 * int(target_vertices) - 4))
-    except ImportError as exc:  # pragma: no cover - a dependency of the project
-        raise MeshError(f"mesh decimation needs the fast-simplification package ({exc})", mesh.name,
-                        "pip install fast-simplification") from exc
-    return make_mesh(np.asarray(tm.vertices), np.asarray(tm.faces), name=f"{mesh.name} (transport)")
+        return make_mesh(v[used], remap[f], name=name)
+    except MeshError as exc:
+        raise MeshError(f"decimation to {target_vertices} vertices gives no valid mesh ({last}; after removing "
+                        f"slivers: {exc})", mesh.name, "use --f-resolution mesh or repair the scan's mesh") from exc
 
 
 def interpolation(user: Mesh, transport: Mesh) -> sp.csr_matrix:

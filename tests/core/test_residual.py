@@ -189,3 +189,22 @@ def test_residual_trust_option_is_checked():
     with pytest.raises(InputError, match="--residual-trust"):
         _trust_value("half")
     assert _trust_value("0.25") == 0.25
+
+
+def test_transport_decimation_never_fails_on_a_sliver(monkeypatch):
+    """Quadric decimation that leaves a zero-area triangle at every face count tried: the sliver is removed
+    and the transport mesh is valid (a 20k-vertex scan stopped on this once)."""
+    import trimesh
+
+    from disco_core.geometry.mesh import check_mesh, make_mesh
+    from disco_core.process import transport
+
+    ico = trimesh.creation.icosphere(2, radius=10.0)
+    v = np.vstack([ico.vertices, ico.vertices[[0]] + [1e-9, 0.0, 0.0]])  # a vertex on top of vertex 0
+    f = np.vstack([ico.faces, [[0, len(v) - 1, 1]]])  # and a sliver through it
+    monkeypatch.setattr(trimesh.Trimesh, "simplify_quadric_decimation",
+                        lambda self, face_count=None: trimesh.Trimesh(v, f, process=False))
+    user = make_mesh(ico.vertices, ico.faces, "ico")
+    t = transport.decimate(user, 100)
+    check_mesh(t.vertices, t.faces)
+    assert t.n_faces == len(ico.faces) and t.n_vertices == len(ico.vertices)
