@@ -12,12 +12,16 @@ clustered-block SVD schemes for measured scattering use):
 - **block tree**: a pair of clusters (I, J) of one level is *admissible* when
   ``|c_I - c_J| - r_I - r_J >= eta * max(r_I, r_J)`` (centres and bounding radii in mm). An admissible
   block is stored as a truncated SVD per channel, ``F_IJ,c ~ U_c V_c^T`` (one rank for the three channels,
-  the smallest whose discarded singular values stay under the block's share of the tolerance). When that
-  rank exceeds ``max_rank`` the block is split into its four children instead; a non-admissible pair of
-  leaves is stored dense (the near field);
+  the smallest whose discarded singular values stay under the block's share of the tolerance, and at least
+  ``min_rank``). When that rank exceeds ``max_rank`` the block is split into its four children instead; a
+  non-admissible pair of leaves is stored dense (the near field), or low-rank where that is smaller;
 - **tolerance**: ``tol`` is relative Frobenius error per channel, shared out over the blocks in
-  proportion to their area (``tol^2 |F_c|^2 |I||J| / N^2`` per block), so far blocks whose entries are
-  all tiny keep rank 0;
+  proportion to their area (``tol^2 |F_c|^2 |I||J| / N^2`` per block). The Frobenius norm is ruled by
+  the near field, so by that measure alone every far block is small enough to drop. Together, though, the
+  far blocks carry the light that crosses the object: on the tuning cow, dropping them lost 2.4-3.5 % of
+  the light on the side facing away from a directional light. ``min_rank = 1`` keeps each non-zero far
+  block's dominant term. That costs 1.3x the size (tuning cow 9.3 -> 12.0 MB of 365 MB) and cuts the
+  F Phi error tenfold (0.0044 -> 0.0004), with the shadow side within 0.2 %;
 - **storage**: near blocks and factors as float16, each array scaled to a quarter of the half range (the
   scale is stored with it); factor ranks are bucketed per (level, rank), so a product is a few einsums.
 
@@ -41,12 +45,15 @@ LEAF_SIZE = 32
 ETA = 0.5
 MAX_RANK = 8
 TOL = 0.003
+MIN_RANK = 1
 #: float16 arrays are scaled so their peak is this (a quarter of the half range)
 _F16_PEAK = 65504.0 / 4
 #: one-hot vectors per product when reading rows or columns
 _ONE_HOT_BLOCK = 64
 #: :func:`compress_F` keeps its permuted copy of F in memory up to this size, else memory-maps it on disk
 MAX_MEMORY_BYTES = 1 << 31
+#: blocks factored at once (bytes of float32 blocks; the SVD's work arrays are a few times that)
+_SVD_CHUNK_BYTES = 1 << 26
 
 
 def _to_f16(a: np.ndarray) -> tuple[np.ndarray, float]:
@@ -324,24 +331,9 @@ class CompactF:
         return out[(slice(None), b) + rest]
 
 
-def _block_svd(blk: np.ndarray, tau2: np.ndarray, max_rank: int):
-    """``blk (m, n, 3)``, per-channel error budget ``tau2 (3,)`` -> ``(U (m, k, 3), V (n, k, 3))`` with the
-    smallest shared rank k meeting every budget, or None when that rank exceeds ``max_rank``."""
-    us, vs, ks = [], [], []
-    for c in range(3):
-        u, s, vt = np.linalg.svd(blk[:, :, c], full_matrices=False)
-        tail = np.concatenate([np.cumsum((s ** 2)[::-1])[::-1], [0.0]])  # tail[k] = sum_{i >= k} s_i^2
-        ks.append(int(np.argmax(tail <= tau2[c])))
-        us.append(u * s), vs.append(vt.T)
-    k = max(ks)
-    if k > max_rank:
-        return None
-    return (np.stack([u[:, :k] for u in us], axis=-1), np.stack([v[:, :k] for v in vs], axis=-1))
-
-
 def compress_F(F, F_scale: float, points: np.ndarray, tol: float = TOL, leaf_size: int = LEAF_SIZE,
                eta: float = ETA, max_rank: int = MAX_RANK, workdir=None,
-               max_memory_bytes: int = MAX_MEMORY_BYTES) -> CompactF:
+               max_memory_bytes: int = MAX_MEMORY_BYTES, min_rank: int = MIN_RANK) -> CompactF:
     """The H-matrix of ``F_scale x F`` (``F (N, N, 3)``, any float dtype, may be memory-mapped) on the
     vertex positions ``points (N, 3)`` mm. F is read once and permuted into cluster order: a float32 copy of
     ``12 N^2`` bytes, in memory up to ``max_memory_bytes``, else a temporary memory map under ``workdir``
@@ -350,12 +342,12 @@ def compress_F(F, F_scale: float, points: np.ndarray, tol: float = TOL, leaf_siz
 
     N = int(np.shape(F)[0])
     if 12 * N * N <= max_memory_bytes:
-        return _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, None)
+        return _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, min_rank, None)
     with tempfile.TemporaryDirectory(prefix="disco-compact-", dir=workdir) as tmp:
-        return _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, Path(tmp) / "F_perm.npy")
+        return _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, min_rank, Path(tmp) / "F_perm.npy")
 
 
-def _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, scratch) -> CompactF:
+def _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, min_rank, scratch) -> CompactF:
     N = int(np.shape(F)[0])
     if np.shape(F) != (N, N, 3) or np.shape(points) != (N, 3):
         raise InputError(f"F has shape {np.shape(F)} and the vertices {np.shape(points)}; expected (N, N, 3), (N, 3)")
@@ -373,53 +365,80 @@ def _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, scratch) -> Com
         norm2 += np.einsum("rkc,rkc->c", blk, blk, dtype=np.float64)
     leaf = tree.n_levels - 1
     near_pairs, near_blocks = [], []
-    buckets: dict = {}
-    stack = [(0, 0, 0)]
-    while stack:
-        level, I, J = stack.pop()
-        a, m = tree.starts[level][I], tree.sizes[level][I]
-        c, n = tree.starts[level][J], tree.sizes[level][J]
-        gap = np.linalg.norm(tree.centres[level][I] - tree.centres[level][J]) - tree.radii[level][I] - tree.radii[level][J]
-        admissible = gap >= eta * max(tree.radii[level][I], tree.radii[level][J])
-        if admissible:
-            blk = Fp[a:a + m, c:c + n]
-            fac = _block_svd(blk, tol ** 2 * norm2 * (m * n) / float(N * N), max_rank)
-            if fac is not None or level == leaf:
-                if fac is None:  # a leaf pair that needs more than max_rank: dense is smaller
-                    near_pairs.append((I, J)), near_blocks.append(blk)
-                elif fac[0].shape[1] > 0:
-                    buckets.setdefault((level, fac[0].shape[1]), []).append((I, J, fac))
-                continue
-        if level == leaf:  # near: low-rank only where that is smaller than dense
-            blk = Fp[a:a + m, c:c + n]
-            fac = _block_svd(blk, tol ** 2 * norm2 * (m * n) / float(N * N), min(max_rank, (m * n) // (2 * (m + n))))
-            if fac is None:
-                near_pairs.append((I, J)), near_blocks.append(blk)
-            elif fac[0].shape[1] > 0:
-                buckets.setdefault((level, fac[0].shape[1]), []).append((I, J, fac))
-            continue
-        for ci in tree.children[level][I]:
-            for cj in tree.children[level][J]:
-                stack.append((level + 1, int(ci), int(cj)))
+    buckets: dict = {}  # (level, rank) -> [(pairs (n, 2), U (n, m, k, 3), V (n, m, k, 3))]
+    pairs = np.zeros((1, 2), np.int64)
+    for level in range(tree.n_levels):  # the block tree a level at a time: batched SVDs, no loop over blocks
+        if not len(pairs):
+            break
+        I, J = pairs[:, 0], pairs[:, 1]
+        cen, rad = tree.centres[level], tree.radii[level]
+        gap = np.linalg.norm(cen[I] - cen[J], axis=1) - rad[I] - rad[J]
+        adm = gap >= eta * np.maximum(rad[I], rad[J])
+        m = int(tree.sizes[level].max())
+        split = []
+        if level == leaf:  # admissible: up to max_rank; near: low-rank only where smaller than dense
+            limit = np.where(adm, max_rank, min(max_rank, (m * m) // (2 * (m + m))))
+            todo = np.arange(len(pairs))
+        else:
+            limit = np.full(len(pairs), max_rank)
+            todo = np.nonzero(adm)[0]
+            split.append(pairs[~adm])
+        chunk = max(1, _SVD_CHUNK_BYTES // (48 * m * m))
+        for c0 in range(0, len(todo), chunk):
+            sel = todo[c0:c0 + chunk]
+            blocks, k, U, V = _factor_blocks(Fp, tree, level, pairs[sel], tol ** 2 * norm2 / float(N * N),
+                                             np.where(adm[sel], min_rank, 0))
+            fits = k <= limit[sel]
+            if level == leaf:
+                near_pairs.append(pairs[sel][~fits]), near_blocks.append(blocks[~fits])
+            else:
+                split.append(pairs[sel][~fits])
+            for r in np.unique(k[fits & (k > 0)]):
+                w = np.nonzero(fits & (k == r))[0]
+                buckets.setdefault((level, int(r)), []).append((pairs[sel][w], U[w, :, :r], V[w, :, :r]))
+        if level < leaf:
+            sp = np.concatenate(split) if split else np.zeros((0, 2), np.int64)
+            ch = tree.children[level]
+            pairs = np.concatenate([np.stack([ch[sp[:, 0], a], ch[sp[:, 1], b]], axis=1)
+                                    for a in (0, 1) for b in (0, 1)]) if len(sp) else np.zeros((0, 2), np.int64)
     del Fp  # (a memory map: closed before its folder goes)
     ml = int(tree.sizes[leaf].max())
-    near = np.zeros((len(near_blocks), ml, ml, 3), np.float32)
-    for i, blk in enumerate(near_blocks):  # one copy per block (blocks have different sizes)
-        near[i, :blk.shape[0], :blk.shape[1]] = blk
+    near = np.concatenate(near_blocks) if near_blocks else np.zeros((0, ml, ml, 3), np.float32)
     near16, near_scale = _to_f16(near)
     lowrank = []
     for (level, k), items in sorted(buckets.items()):
-        m = int(tree.sizes[level].max())
-        U = np.zeros((len(items), m, k, 3), np.float32)
-        V = np.zeros((len(items), m, k, 3), np.float32)
-        for i, (_, _, (u, v)) in enumerate(items):
-            U[i, :len(u)], V[i, :len(v)] = u, v
-        U16, us = _to_f16(U)
-        V16, vs = _to_f16(V)
-        lowrank.append({"level": level, "rank": k, "pairs": np.array([(I, J) for I, J, _ in items], np.int64),
+        U16, us = _to_f16(np.concatenate([u for _, u, _ in items]))
+        V16, vs = _to_f16(np.concatenate([v for _, _, v in items]))
+        lowrank.append({"level": level, "rank": k, "pairs": np.concatenate([p for p, _, _ in items]),
                         "U": U16, "U_scale": us, "V": V16, "V_scale": vs})
-    return CompactF(tree, np.array(near_pairs, np.int64).reshape(-1, 2), near16, near_scale, lowrank,
-                    {"tol": tol, "leaf_size": leaf_size, "eta": eta, "max_rank": max_rank})
+    return CompactF(tree, np.concatenate(near_pairs) if near_pairs else np.zeros((0, 2), np.int64), near16,
+                    near_scale, lowrank,
+                    {"tol": tol, "leaf_size": leaf_size, "eta": eta, "max_rank": max_rank, "min_rank": min_rank})
+
+
+def _factor_blocks(Fp, tree: ClusterTree, level: int, pairs: np.ndarray, tau2_per_entry: np.ndarray,
+                   min_rank: np.ndarray):
+    """The blocks of cluster pairs ``pairs (n, 2)`` on ``level`` of the permuted ``Fp`` and their SVDs:
+    ``(blocks (n, m, m, 3) zero-padded, k (n,), U (n, m, m, 3), V (n, m, m, 3))``. ``k`` is the smallest
+    rank whose dropped singular values stay under ``tau2_per_entry (3,) x`` the block's entry count in every
+    channel, raised to ``min_rank (n,)`` for a non-zero block; ``U = u s`` and ``V = v`` hold every rank
+    (the caller keeps ``k``)."""
+    N = len(tree.perm)
+    idx = tree.padded_index(level)
+    rows, cols = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    blocks = np.asarray(Fp[np.minimum(rows, N - 1)[:, :, None], np.minimum(cols, N - 1)[:, None, :]], np.float32)
+    blocks *= ((rows < N)[:, :, None] & (cols < N)[:, None, :])[..., None]  # padding is 0: ranks unchanged
+    u, s, vt = np.linalg.svd(blocks.transpose(0, 3, 1, 2), full_matrices=False)  # (n, 3, m, m), (n, 3, m)
+    s2 = s.astype(np.float64) ** 2
+    tail = np.concatenate([np.cumsum(s2[..., ::-1], axis=-1)[..., ::-1], np.zeros(s2.shape[:-1] + (1,))], axis=-1)
+    entries = (tree.sizes[level][pairs[:, 0]] * tree.sizes[level][pairs[:, 1]]).astype(np.float64)
+    budget = tau2_per_entry[None, :] * entries[:, None]  # (n, 3)
+    k = np.argmax(tail <= budget[..., None], axis=-1).max(axis=1)  # (n,): one rank for the three channels
+    nonzero = s.max(axis=(1, 2)) > 0
+    k = np.where(nonzero & (k < min_rank), np.minimum(min_rank, s.shape[-1]), k)
+    U = (u * s[:, :, None, :]).transpose(0, 2, 3, 1)  # (n, m, rank, 3)
+    V = vt.transpose(0, 3, 2, 1)  # (n, m, rank, 3)
+    return blocks, k, U, V
 
 
 def save_compact(folder, C: CompactF) -> dict:
