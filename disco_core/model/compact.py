@@ -54,6 +54,9 @@ _ONE_HOT_BLOCK = 64
 MAX_MEMORY_BYTES = 1 << 31
 #: blocks factored at once (bytes of float32 blocks; the SVD's work arrays are a few times that)
 _SVD_CHUNK_BYTES = 1 << 26
+#: blocks of more rows than this get a randomized SVD of ``max_rank + _OVERSAMPLE`` directions
+_RANDOMIZED_MIN = 64
+_OVERSAMPLE = 8
 
 
 def _to_f16(a: np.ndarray) -> tuple[np.ndarray, float]:
@@ -387,7 +390,7 @@ def _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, min_rank, scrat
         for c0 in range(0, len(todo), chunk):
             sel = todo[c0:c0 + chunk]
             blocks, k, U, V = _factor_blocks(Fp, tree, level, pairs[sel], tol ** 2 * norm2 / float(N * N),
-                                             np.where(adm[sel], min_rank, 0))
+                                             np.where(adm[sel], min_rank, 0), max_rank)
             fits = k <= limit[sel]
             if level == leaf:
                 near_pairs.append(pairs[sel][~fits]), near_blocks.append(blocks[~fits])
@@ -417,23 +420,40 @@ def _compress(F, F_scale, points, tol, leaf_size, eta, max_rank, min_rank, scrat
 
 
 def _factor_blocks(Fp, tree: ClusterTree, level: int, pairs: np.ndarray, tau2_per_entry: np.ndarray,
-                   min_rank: np.ndarray):
+                   min_rank: np.ndarray, max_rank: int):
     """The blocks of cluster pairs ``pairs (n, 2)`` on ``level`` of the permuted ``Fp`` and their SVDs:
     ``(blocks (n, m, m, 3) zero-padded, k (n,), U (n, m, m, 3), V (n, m, m, 3))``. ``k`` is the smallest
     rank whose dropped singular values stay under ``tau2_per_entry (3,) x`` the block's entry count in every
     channel, raised to ``min_rank (n,)`` for a non-zero block; ``U = u s`` and ``V = v`` hold every rank
-    (the caller keeps ``k``)."""
+    found (the caller keeps ``k``). Blocks larger than ``_RANDOMIZED_MIN`` get only their first
+    ``max_rank + _OVERSAMPLE`` directions (randomized); a block that needs more has ``k`` beyond them, so it
+    is split, as with the full SVD."""
     N = len(tree.perm)
     idx = tree.padded_index(level)
     rows, cols = idx[pairs[:, 0]], idx[pairs[:, 1]]
     blocks = np.asarray(Fp[np.minimum(rows, N - 1)[:, :, None], np.minimum(cols, N - 1)[:, None, :]], np.float32)
     blocks *= ((rows < N)[:, :, None] & (cols < N)[:, None, :])[..., None]  # padding is 0: ranks unchanged
-    u, s, vt = np.linalg.svd(blocks.transpose(0, 3, 1, 2), full_matrices=False)  # (n, 3, m, m), (n, 3, m)
+    X = blocks.transpose(0, 3, 1, 2)  # (n, 3, m, m)
+    m = X.shape[-1]
+    r = max_rank + _OVERSAMPLE
+    if m <= max(_RANDOMIZED_MIN, 2 * r):
+        u, s, vt = np.linalg.svd(X, full_matrices=False)  # (n, 3, m, m), (n, 3, m)
+        rest = np.zeros(s.shape[:-1])
+    else:  # a randomized range finder (Halko et al. 2011) with one power iteration: O(m^2 r), not O(m^3)
+        omega = np.random.default_rng(level).standard_normal((m, r)).astype(np.float32)
+        Y = X @ omega
+        Y = X @ (X.transpose(0, 1, 3, 2) @ Y)
+        Q = np.linalg.qr(Y)[0]  # (n, 3, m, r)
+        ub, s, vt = np.linalg.svd(Q.transpose(0, 1, 3, 2) @ X, full_matrices=False)  # (n, 3, r, r), (n, 3, r), (n, 3, r, m)
+        u = Q @ ub
+        total = np.einsum("ncij,ncij->nc", X, X, dtype=np.float64)
+        rest = np.maximum(total - (s.astype(np.float64) ** 2).sum(-1), 0.0)  # what the r directions miss
     s2 = s.astype(np.float64) ** 2
-    tail = np.concatenate([np.cumsum(s2[..., ::-1], axis=-1)[..., ::-1], np.zeros(s2.shape[:-1] + (1,))], axis=-1)
+    tail = np.cumsum(np.concatenate([s2, rest[..., None]], axis=-1)[..., ::-1], axis=-1)[..., ::-1]
     entries = (tree.sizes[level][pairs[:, 0]] * tree.sizes[level][pairs[:, 1]]).astype(np.float64)
     budget = tau2_per_entry[None, :] * entries[:, None]  # (n, 3)
-    k = np.argmax(tail <= budget[..., None], axis=-1).max(axis=1)  # (n,): one rank for the three channels
+    ok = tail <= budget[..., None] * (1 + 1e-12) + 1e-300  # tail[k]: what rank k leaves out
+    k = np.where(ok.any(-1), np.argmax(ok, axis=-1), s.shape[-1] + 1).max(axis=1)  # (n,): one rank for all channels
     nonzero = s.max(axis=(1, 2)) > 0
     k = np.where(nonzero & (k < min_rank), np.minimum(min_rank, s.shape[-1]), k)
     U = (u * s[:, :, None, :]).transpose(0, 2, 3, 1)  # (n, m, rank, 3)

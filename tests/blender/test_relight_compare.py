@@ -335,7 +335,7 @@ def test_errors_become_reports(disco, pebble):
     area.hide_render = True
     spot = bpy.data.objects.new("s", bpy.data.lights.new("s", "SPOT"))
     bpy.context.scene.collection.objects.link(spot)
-    with pytest.raises(RuntimeError, match="F.npy"):
+    with pytest.raises(RuntimeError, match="model.json"):
         bpy.ops.disco.relight()
 
 
