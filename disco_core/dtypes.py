@@ -11,6 +11,9 @@ from .errors import InputError
 IMAGE_DTYPE = np.float32
 MODEL_DTYPE = np.float32
 FIT_DTYPE = np.float64
+#: float16 storage (a float16 F, the compact F's arrays) scales each array so its peak sits here: a quarter of
+#: the half range (65504), so sums of a few stored values cannot overflow
+F16_PEAK = 65504.0 / 4
 
 
 def as_float_array(x, dtype=FIT_DTYPE, shape: tuple | None = None, name: str = "array") -> np.ndarray:

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..dtypes import F16_PEAK
 from ..errors import SchemaError
 from ..fsutil import atomic_save_npy, atomic_save_npy_blocks, atomic_write_json, load_npy, read_json, safe_join
 from ..geometry.mesh import Mesh, load_mesh
@@ -53,8 +54,6 @@ F_STORAGE = (*F_DTYPES, "compact")
 #: a compact F goes to a new folder ``F.compact-<token>/`` at each write; the folders of earlier writes are
 #: removed only after ``model.json`` names the new one (a kill in between leaves the old bundle whole)
 COMPACT_DIR = "F.compact"
-#: float16 cannot hold values below this (subnormal limit) or above 65504; F is stored scaled
-F16_MAX = 65504.0
 
 
 @dataclass
@@ -120,7 +119,7 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
         raise SchemaError("the model's F is compact", str(path), "write it with f_dtype='compact'")
     if f_dtype == "float16":
         peak = max([float(np.max(np.asarray(F[r], np.float64), initial=0.0)) for r in rows] or [0.0]) * model.F_scale
-        scale = peak / (F16_MAX / 4) if peak > 0 else 1.0
+        scale = peak / F16_PEAK if peak > 0 else 1.0
     obs = np.asarray(model.observed, bool)
     if compact:  # 1 bit per entry: the mask would otherwise outweigh the compact F
         atomic_save_npy(path / "observed.bits.npy", np.packbits(obs.reshape(-1)))

@@ -23,7 +23,8 @@ clustered-block SVD schemes for measured scattering use):
   block's dominant term. That costs 1.3x the size (tuning cow 9.3 -> 12.0 MB of 365 MB) and cuts the
   F Phi error tenfold (0.0044 -> 0.0004), with the shadow side within 0.2 %;
 - **storage**: near blocks and factors as float16, each array scaled to a quarter of the half range (the
-  scale is stored with it); factor ranks are bucketed per (level, rank), so a product is a few einsums.
+  scale is stored with it); factor ranks are bucketed per (level, rank), so a product is a few dozen
+  batched matrix products.
 
 :class:`CompactF` reads like the dense ``(N, N, 3)`` array where the code reads F: ``F Phi``
 (:meth:`CompactF.matvec`, a few ms), row blocks ``F[r0:r1]``, columns ``F[:, cols]``, entries
@@ -38,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dtypes import F16_PEAK
 from ..errors import InputError
 
 #: defaults (tuned on the tuning scenes' models, reported in docs/benchmarks.md)
@@ -46,8 +48,6 @@ ETA = 0.5
 MAX_RANK = 8
 TOL = 0.003
 MIN_RANK = 1
-#: float16 arrays are scaled so their peak is this (a quarter of the half range)
-_F16_PEAK = 65504.0 / 4
 #: one-hot vectors per product when reading rows or columns
 _ONE_HOT_BLOCK = 64
 #: :func:`compress_F` keeps its permuted copy of F in memory up to this size, else memory-maps it on disk
@@ -61,7 +61,7 @@ _OVERSAMPLE = 8
 
 def _to_f16(a: np.ndarray) -> tuple[np.ndarray, float]:
     peak = float(np.max(np.abs(a), initial=0.0))
-    scale = peak / _F16_PEAK if peak > 0 else 1.0
+    scale = peak / F16_PEAK if peak > 0 else 1.0
     return (a / scale).astype(np.float16), scale
 
 
