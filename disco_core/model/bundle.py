@@ -97,8 +97,8 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     float16 storage rescales F so its peak maps to a quarter of the half range (the scale is in
     ``model.json``) and flushes values under the half subnormal limit to zero — the loss is the price
     of half the size, measured in ``disco bench``. ``compact`` stores the H-matrix of
-    :func:`~.compact.compress_F` (``model.F`` itself when it is one already), 1/25-1/40 of float32 at
-    ~0.4 % relative error in F Phi on the tuning scenes (docs/benchmarks.md).
+    :func:`~.compact.compress_F` (``model.F`` itself when it is one already), 1/26-1/30 of float32 at
+    ~0.05 % relative error in F Phi on the tuning scenes (docs/benchmarks.md).
     """
     from .compact import CompactF, compress_F, save_compact
 
