@@ -252,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="average every sample, also below the noise (paper); default: such entries are observed as 0")
     s.add_argument("--f-dtype", choices=["float32", "float16", "compact"], default="float32",
                    help="how F is stored: float32 (default), float16 (half the size) or compact (an H-matrix of "
-                        "clustered low-rank blocks, 1/23-1/31 of float32 on the validation models at ~0.05%% error in F Phi)")
+                        "clustered low-rank blocks, 1/23-1/31 of float32 on the validation models at ~0.05%% "
+                        "error in F Phi)")
     s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
     s.add_argument("--atlas-size", type=int, default=512, help="texels per side of the texture atlas (default 512)")
     s.add_argument("--atlas-strict-stretch", action="store_true",

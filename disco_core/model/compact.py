@@ -315,7 +315,8 @@ class CompactF:
     def __getitem__(self, key):
         key = key if isinstance(key, tuple) else (key,)
         if len(key) > 3 or any(k is Ellipsis or k is None for k in key):
-            raise InputError(f"a compact F cannot be indexed with {key!r}")
+            raise InputError(f"a compact F cannot be indexed with {key!r}",
+                             fix="index rows, columns, (row, column) pairs and a channel, as F[r], F[:, k], F[r, k, c]")
         a = key[0]
         b = key[1] if len(key) > 1 else slice(None)
         rest = key[2:]

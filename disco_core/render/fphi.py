@@ -15,8 +15,8 @@ bandwidth; everything else (the flux, the result) is ``O(N)``. :func:`fphi` reac
 
 Without numba, with a non-contiguous F, another dtype or more than :data:`MAX_KERNEL_LIGHTS` lights (then
 the work is compute-bound and BLAS is the better tool), :func:`fphi_blocks` converts blocks of rows to
-float32 and multiplies them per channel with BLAS — the reference path, ~3x (float32) and ~25x (float16)
-the memory limit on two cores (``disco bench relight`` prints both).
+float32 and multiplies them per channel with BLAS — the reference path, ~6x (float32) and ~100x (float16:
+numpy converts half floats at ~1 GB/s) the memory limit on two cores (``disco bench relight`` prints both).
 
 :func:`read_bandwidth` measures the machine's streaming read bandwidth with the same kind of kernel (a
 threaded sum over a buffer far larger than the caches), so the bench states F Phi's time against bytes
@@ -151,8 +151,8 @@ def _check(F, phi) -> np.ndarray:
 
 def kernel_reads(F, n_lights: int) -> bool:
     """True when :func:`fphi` uses the compiled kernel for this F and number of lights."""
-    return (HAVE_NUMBA and isinstance(F, np.ndarray) and np.dtype(F.dtype) in KERNEL_DTYPES and 1 <= n_lights <= MAX_KERNEL_LIGHTS
-            and F.shape[0] > 0 and F.flags.c_contiguous)
+    return (HAVE_NUMBA and isinstance(F, np.ndarray) and np.dtype(F.dtype) in KERNEL_DTYPES
+            and 1 <= n_lights <= MAX_KERNEL_LIGHTS and F.shape[0] > 0 and F.flags.c_contiguous)
 
 
 def fphi_blocks(F, phi, F_scale: float = 1.0, row_block: int = ROW_BLOCK) -> np.ndarray:
@@ -175,7 +175,8 @@ def fphi(F, phi, F_scale: float = 1.0) -> np.ndarray:
     (:func:`kernel_reads`), else :func:`fphi_blocks`.
 
     ``F (N, N, 3)`` float32 or float16, possibly memory-mapped, or a :class:`~disco_core.model.compact.CompactF`
-    (its :meth:`~disco_core.model.compact.CompactF.matvec`); ``phi (n_lights, N, 3)`` or ``(N, 3)``. Returns ``(n_lights, N, 3) float64``; a non-finite result entry is 0 (as :func:`fphi_blocks`)."""
+    (its :meth:`~disco_core.model.compact.CompactF.matvec`); ``phi (n_lights, N, 3)`` or ``(N, 3)``.
+    Returns ``(n_lights, N, 3) float64``; a non-finite result entry is 0 (as :func:`fphi_blocks`)."""
     phi = _check(F, phi)
     if hasattr(F, "matvec"):  # a compact F (model/compact.py): its own product
         return finite_or_zero(F.matvec(phi) * float(F_scale))

@@ -177,6 +177,7 @@ def bench_scan(out: Path, scans=("scan_8k",)) -> list[dict]:
     from ..model.bundle import load_bundle
     from ..model.compact import compress_F
     from ..render.fphi import fphi
+    from .compact_bench import _rel_rms
     from .validation import _run
 
     rows = []
@@ -210,7 +211,7 @@ def bench_scan(out: Path, scans=("scan_8k",)) -> list[dict]:
         t = time.perf_counter()
         Bc = C.matvec(phi)
         t_comp = time.perf_counter() - t
-        err = float(np.sqrt(np.mean((Bc - B) ** 2)) / np.sqrt(np.mean(B ** 2)))
+        err = _rel_rms(Bc, B)
         c_mb = C.nbytes / 2**20
         del m, C
         rows.append({"scan": name, "vertices": N,

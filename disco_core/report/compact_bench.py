@@ -26,8 +26,11 @@ from ..errors import InputError
 
 
 def _rel_rms(a, b) -> float:
-    den = float(np.sqrt(np.mean(np.square(b, dtype=np.float64))))
-    return float(np.sqrt(np.mean(np.square(np.asarray(a, np.float64) - b)))) / max(den, 1e-300)
+    """Relative RMS difference of ``a`` from ``b`` (any equal shapes): :func:`~disco_core.render.evaluate.image_metrics`
+    over every element."""
+    from ..render.evaluate import image_metrics
+
+    return image_metrics(a, b, np.ones(np.shape(b), bool))["rel_rmse"]
 
 
 def bench_compact_synthetic(scene=None) -> list[dict]:
