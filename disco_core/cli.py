@@ -8,7 +8,7 @@
     disco validate PATH
     disco plan scene.toml --out plan.toml
     disco acquire plan.toml --rig rig.toml --out capture/ [--resume]   (or --simulate)
-    disco bench {resampling,holefill,exr,relight} [--quick] [--figures DIR]
+    disco bench {resampling,streaming,scaling,holefill,exr,relight,compact,scan} [--quick] [--figures DIR]
     disco bench accuracy [--quick] [--out DIR] [--docs docs/]
     disco calibrate {intrinsics,pose,projector,white-balance,drift} ...
     disco bench calibration [--out DIR] [--figures DIR]
@@ -92,7 +92,10 @@ def _trust_value(text: str) -> float:
 def _cmd_process(a) -> int:
     from .process.pipeline import ProcessOptions, process_capture
 
-    opts = ProcessOptions(f_dtype=a.f_dtype, resume=not a.no_resume)
+    opts = ProcessOptions(f_dtype=a.f_dtype, resume=not a.no_resume, scheduler=a.scheduler, workers=a.workers)
+    if a.scheduler and a.workers:
+        raise InputError("--scheduler and --workers together", "disco process",
+                         "give the address of a running cluster or a number of local workers, not both")
     opts.fill.solver = a.solver
     opts.fill.psi = a.psi
     if a.iterations is not None:
@@ -129,6 +132,10 @@ def _cmd_process(a) -> int:
         print(f"warning: {stats['atlas']['stretch_warning']}", file=sys.stderr)
     if "closure" in stats:
         print(stats["closure"]["summary"])
+    if "distributed" in stats:
+        d = stats["distributed"]
+        print(f"resampled on {d.get('workers')} Dask workers ({d.get('scheduler')}): {d.get('tasks')} tasks, "
+              f"{d.get('bytes_sent_by_workers', 0) / 1e6:.1f} MB sent by the workers")
     return 0
 
 
@@ -255,6 +262,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "clustered low-rank blocks, 1/23-1/31 of float32 on the validation models at ~0.05%% "
                         "error in F Phi)")
     s.add_argument("--no-resume", action="store_true", help="ignore a checkpoint of an interrupted run")
+    s.add_argument("--scheduler", metavar="ADDRESS",
+                   help="resample on the Dask cluster at this scheduler (tcp://host:8786); every worker must see "
+                        "the capture folder at the same path (docs/scaling.md)")
+    s.add_argument("--workers", type=int, default=0, metavar="N",
+                   help="resample on N local Dask worker processes (a LocalCluster on the loopback)")
     s.add_argument("--atlas-size", type=int, default=512, help="texels per side of the texture atlas (default 512)")
     s.add_argument("--atlas-strict-stretch", action="store_true",
                    help="fail if the atlas's texture stretch misses the bound of 2 (paper §7) even after splitting "
@@ -319,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "holefill", "exr", "relight", "compact", "scan", "accuracy",
+    s.add_argument("what", choices=["resampling", "streaming", "scaling", "holefill", "exr", "relight", "compact",
+                                    "scan", "accuracy",
                                     "calibration", "montecarlo", "validation", "all"],
                    help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "
                         "Monte Carlo truth's speed (a few minutes; not part of 'all')")
@@ -328,6 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compact: also rewrite these validation scene folders' models (DIR/default.disco) compact "
                         "and evaluate them against the truth (minutes per scene)")
     s.add_argument("--quick", action="store_true", help="holefill: fewer explicit iterations (20, 100, 400); "
+                   "streaming: 10^4 frames instead of 10^5; "
                    "scan: the 8k scan only (the 20k one takes ~15 min); "
                    "accuracy: a smaller rig and mesh, one light, six points (~2 min)")
     s.add_argument("--figures", help="holefill: folder for the figures (default: --out)")

@@ -27,6 +27,31 @@ def njit(*args, **kwargs):
     return lambda f: f
 
 
+if HAVE_NUMBA:
+    from llvmlite import ir as _ir
+    from numba import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def to_float32(typingctx, x):
+        """float32 of a float32 (itself) or of a float16's bits held as uint16 (``fpext half``: F16C's
+        ``vcvtph2ps`` on x86-64; exact, subnormals included)."""
+        if x == _types.uint16:
+            def codegen(context, builder, signature, args):
+                return builder.fpext(builder.bitcast(args[0], _ir.HalfType()), _ir.FloatType())
+        elif x == _types.float32:
+            def codegen(context, builder, signature, args):
+                return args[0]
+        else:
+            return None
+        return _types.float32(x), codegen
+else:  # pragma: no cover - only reached through gated paths
+    import numpy as _np
+
+    def to_float32(x):
+        return _np.float32(x)
+
+
 def available() -> str | None:
     """None when the compiled kernel can run here, else why not."""
     if not HAVE_NUMBA:
@@ -39,4 +64,4 @@ def threads() -> int:
     return int(_numba.config.NUMBA_NUM_THREADS) if HAVE_NUMBA else 1
 
 
-__all__ = ["njit", "HAVE_NUMBA", "available", "threads"]
+__all__ = ["njit", "HAVE_NUMBA", "available", "threads", "to_float32"]

@@ -162,7 +162,9 @@ class CaptureDataset:
         cam = self.views[view].camera
         out = np.empty((len(lasers), cam.height, cam.width), np.float32)
         for j, l in enumerate(lasers):
-            out[j] = read_frame(self.frame_path(view, color, int(l)), (cam.height, cam.width))
+            a = read_frame(self.frame_path(view, color, int(l)), (cam.height, cam.width), out[j])
+            if not np.may_share_memory(a, out):  # decoded elsewhere (not a plain frame): copy it in
+                out[j] = a
         return out
 
     def iter_frames(self, view: int, color: str, batch: int = 256) -> Iterator[tuple[np.ndarray, np.ndarray]]:

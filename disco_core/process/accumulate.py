@@ -132,6 +132,22 @@ class GlobalAccumulator:
                 o, k, v = (np.concatenate(x) for x in zip(*acc.masked[c]))
                 self.corr[c] = self.corr[c] + sp.coo_matrix((v, (o, k)), shape=(N, N)).tocsr()
 
+    def merge(self, other: "GlobalAccumulator") -> None:
+        """Add ``other``'s views (which come after this accumulator's): numerators add, the per-view
+        factors are appended in order, the masked-sample corrections add."""
+        if other.N != self.N:
+            raise ValueError(f"accumulators of {self.N} and {other.N} vertices")
+        np.add(self.num, other.num, out=self.num)
+        for name in ("conf", "lsum", "nrow", "nsum", "n2sum"):
+            getattr(self, name).extend(getattr(other, name))
+        self.corr = [a + b for a, b in zip(self.corr, other.corr)]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the numerator, the per-view factors and the corrections (what a worker sends)."""
+        lists = sum(x.nbytes for name in ("conf", "lsum", "nrow", "nsum", "n2sum") for x in getattr(self, name))
+        return int(self.num.nbytes + lists + sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in self.corr))
+
     def finish(self, censor: str | None = None, detect_sigma: float = 3.0,
                noise_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict]:
         """``(F (N, N, 3) float32, weight (N, N) float32, censored (N, N) bool or None, stats)``.

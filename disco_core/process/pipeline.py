@@ -62,6 +62,10 @@ class ProcessOptions:
     global_term: GlobalOptions = field(default_factory=GlobalOptions)
     #: accepted frames the finished model re-renders to check itself (:mod:`.closure`); 0 turns it off
     closure_frames: int = CLOSURE_FRAMES
+    #: resample on a Dask cluster (:mod:`.distributed`): the scheduler's address, or ``workers`` > 0 local
+    #: worker processes; the model equals a local run's within float rounding
+    scheduler: str | None = None
+    workers: int = 0
 
     @property
     def needs_atlas(self) -> bool:
@@ -143,6 +147,17 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
                     progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Turn a capture folder into a model bundle at ``out``; returns statistics (seconds per stage)."""
     options = options or ProcessOptions()
+    if not (options.scheduler or int(options.workers) > 0):
+        return _process(capture, out, options, progress, None)
+    from .distributed import connect
+
+    with connect(options.scheduler, int(options.workers)) as cluster:
+        stats = _process(capture, out, options, progress, cluster)
+        stats["distributed"] = dict(cluster.stats, scheduler=options.scheduler or "local")
+    return stats
+
+
+def _process(capture, out, options: ProcessOptions, progress, cluster) -> dict:
     out = Path(out)
     t0 = time.perf_counter()
     ds = CaptureDataset(capture)
@@ -158,15 +173,15 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
             res = None  # a checkpoint without the table of accepted spots: the second pass needs it
         if res is None:
             t = time.perf_counter()
-            res = resample_capture(ds, options.resample,
+            res = resample_capture(ds, options.resample, cluster=cluster,
                                    progress=(lambda i, n: progress("resample", i, n)) if progress else None)
             stages["resample"] = time.perf_counter() - t
             _save_checkpoint(work, fp, res)
-        gt = _paper(ds, mesh, options.resample, options.fill, options.mass_correction, res, progress, stages)
+        gt = _paper(ds, mesh, options.resample, options.fill, options.mass_correction, res, progress, stages, cluster)
     else:
         gfp = fingerprint(fp + json.dumps(_jsonable(asdict(options.fill)), sort_keys=True), options.global_term)
         gt = _residual(ds, mesh, options.resample, options.fill, options.global_term, work, gfp, options.resume,
-                       progress, stages)
+                       progress, stages, cluster)
     F = gt.F
 
     atlas, lres = None, LocalResult(None, None, None, None, {})

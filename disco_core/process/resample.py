@@ -259,6 +259,20 @@ class _Stats:
             self.err_max = max(self.err_max, float(e.max()))
             np.add.at(self.hist, np.minimum((e / _HIST_STEP_MM).astype(np.int64), len(self.hist) - 1), 1)
 
+    def merge(self, other: "_Stats") -> None:
+        """Add the counters, histogram, noise estimates, spot tables and timers of ``other`` (later views)."""
+        for k, v in other.c.items():
+            self.c[k] += v
+        self.hist += other.hist
+        self.err_sum += other.err_sum
+        self.err_max = max(self.err_max, other.err_max)
+        self.noise += other.noise
+        self.sigma += other.sigma
+        self.spots += other.spots
+        self.n_spots += other.n_spots
+        for k, v in other.t.items():
+            self.t[k] += v
+
     def as_dict(self) -> dict:
         n = int(self.hist.sum())
         p95 = float(np.searchsorted(np.cumsum(self.hist), 0.95 * n) * _HIST_STEP_MM) if n else 0.0
@@ -293,9 +307,86 @@ def _manifest_saturation(ds: CaptureDataset) -> float | None:
     return None
 
 
+@dataclass
+class _CaptureSetup:
+    """What every view of one capture shares: Eq. 1's optics and powers, drift gains, the clip level."""
+
+    eta: float
+    beam_r: float
+    vpr: float
+    power: np.ndarray  # (3,) laser powers, mW
+    wb: np.ndarray  # (3,) white balance
+    drift_gain: FrameGains | None
+    sat: float | None
+    total: int  # frames of the whole capture
+
+
+def _setup(ds: CaptureDataset, options: ResampleOptions) -> _CaptureSetup:
+    man = ds.manifest
+    eta, beam_r = effective_optics(man)
+    vpr = float(man.value_per_radiance)
+    if not vpr > 0:
+        raise InputError(f"value_per_radiance = {vpr}", str(ds.root / "manifest.json"), "must be positive")
+    power = np.array([float(l.get("power_mw", 0.0)) for l in man.lasers])
+    if not np.all(power > 0):
+        raise InputError(f"laser powers {power.tolist()} mW", str(ds.root / "manifest.json"), "must be positive")
+    sat = options.saturation_value if options.saturation_value is not None else _manifest_saturation(ds)
+    return _CaptureSetup(eta, beam_r, vpr, power, np.asarray(man.white_balance, float), FrameGains.from_dataset(ds),
+                         sat, 3 * sum(int(v.lasers.size) for v in ds.views))
+
+
+class ResampleState:
+    """The running sums of resampling some views of a capture (§6.1): the splat accumulator (or None), the
+    lit vertices, the best row confidences, the counters and the accepted-spot table, and the sink of the
+    samples. States of disjoint, consecutive groups of views :meth:`merge` into the state of all of them —
+    the distributed run (:mod:`.distributed`) and online processing (:mod:`.online`) rely on that."""
+
+    def __init__(self, N: int, workdir: Path | None = None, splat: bool = True, sink=None):
+        self.N = int(N)
+        self.glob = GlobalAccumulator(N, workdir) if splat else None
+        self.lit = np.zeros(N, bool)
+        self.row_conf = np.zeros(N, np.float32)
+        self.st = _Stats()
+        self.sink = sink
+        self.views: list[int] = []  # resampled views, in order
+
+    def merge(self, other: "ResampleState") -> "ResampleState":
+        """Add ``other`` (the views after this state's) in place; returns self. The splat numerators add
+        (float32: the sum's order differs from one run over all views, the only difference), every per-view
+        list is concatenated in view order (the denominators and noise sums come out bit-identical)."""
+        if other.N != self.N or (other.glob is None) != (self.glob is None):
+            raise ProcessingError("cannot merge resampling states of different meshes or modes",
+                                  f"{self.N} and {other.N} vertices")
+        offset = self.st.n_spots
+        if self.glob is not None:
+            self.glob.merge(other.glob)
+        self.lit |= other.lit
+        np.maximum(self.row_conf, other.row_conf, out=self.row_conf)
+        self.st.merge(other.st)
+        if self.sink is not None and other.sink is not None:
+            self.sink.extend(other.sink, spot_offset=offset)
+        elif other.sink is not None:
+            raise ProcessingError("cannot merge resampled samples into a state without a sink", "ResampleState")
+        self.views += other.views
+        return self
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays this state holds (what a worker sends for it)."""
+        n = 0 if self.glob is None else self.glob.nbytes
+        if self.sink is not None:
+            n += self.sink.nbytes
+        n += sum(int(np.asarray(v).nbytes) for t in self.st.spots for v in t.values())
+        return int(n + self.lit.nbytes + self.row_conf.nbytes + self.st.hist.nbytes)
+
+    def __sizeof__(self) -> int:  # Dask's sizeof() falls back to sys.getsizeof: count the arrays
+        return self.nbytes + object.__sizeof__(self)
+
+
 def resample_capture(dataset, options: ResampleOptions | None = None,
                      progress: Callable[[int, int], object] | None = None,
-                     workdir: str | Path | None = None, mesh=None, sink=None, splat: bool = True) -> Resampled:
+                     workdir: str | Path | None = None, mesh=None, sink=None, splat: bool = True,
+                     cluster=None) -> Resampled:
     """Resample a capture into F (§6.1). ``dataset``: a :class:`CaptureDataset` or its folder.
 
     ``progress(done_frames, total_frames)`` is called after every batch; returning ``False``
@@ -304,93 +395,128 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     mesh, :mod:`.transport`). ``sink``: a :class:`~.spot_samples.SpotSamples` that also receives every
     accepted spot's samples (the prior-residual estimator, :mod:`.residual`). ``splat=False`` (with a
     ``sink``): no ``(N, N, 3)`` matrix is accumulated — only the samples and the spot table are wanted — and
-    the result's ``F``, ``weight``, ``observed`` and ``censored`` are None. Returns :class:`Resampled`.
+    the result's ``F``, ``weight``, ``observed`` and ``censored`` are None. ``cluster``: a
+    :class:`~.distributed.Cluster` — the views are resampled on its workers and their sums reduced there
+    (:mod:`.distributed`). Returns :class:`Resampled`.
     """
     options = options or ResampleOptions()
     options.check()
     ds = dataset if isinstance(dataset, CaptureDataset) else CaptureDataset(dataset)
-    man = ds.manifest
     mesh = ds.mesh if mesh is None else mesh
-    N = mesh.n_vertices
-    eta, beam_r = effective_optics(man)
-    vpr = float(man.value_per_radiance)
-    if not vpr > 0:
-        raise InputError(f"value_per_radiance = {vpr}", str(ds.root / "manifest.json"), "must be positive")
-    power = np.array([float(l.get("power_mw", 0.0)) for l in man.lasers])
-    if not np.all(power > 0):
-        raise InputError(f"laser powers {power.tolist()} mW", str(ds.root / "manifest.json"), "must be positive")
-    wb = np.asarray(man.white_balance, float)
-    drift_gain = FrameGains.from_dataset(ds)  # laser drift correction (1 / relative power per frame); None: constant
-    sat = options.saturation_value if options.saturation_value is not None else _manifest_saturation(ds)
-    st = _Stats()
     if not splat and sink is None:
         raise InputError("resampling without splatting keeps nothing", str(ds.root), "pass a sink or splat=True")
-    glob = GlobalAccumulator(N, workdir) if splat else None
-    lit = np.zeros(N, bool)
-    row_conf = np.zeros(N, np.float32)
+    setup = _setup(ds, options)
+    if cluster is not None:
+        from .distributed import resample_on_cluster
+
+        state = resample_on_cluster(cluster, ds, options, mesh, splat, sink is not None, workdir, progress)
+        if sink is not None:
+            sink.extend(state.sink)
+            state.sink = sink
+    else:
+        state = ResampleState(mesh.n_vertices, workdir, splat, sink)
+        done = 0
+        for view in ds.views:
+            done = resample_view(ds, view, mesh, options, state, setup, progress=progress, done=done)
+    return finish_resampling(state, ds, options)
+
+
+def resample_views(dataset, views, options: ResampleOptions, mesh, splat: bool = True, samples: bool = False,
+                   workdir: str | Path | None = None) -> ResampleState:
+    """The :class:`ResampleState` of the views with indices ``views`` (in that order), with a fresh
+    :class:`~.spot_samples.SpotSamples` sink when ``samples``; one task of a distributed run."""
+    from .spot_samples import SpotSamples
+
+    ds = dataset if isinstance(dataset, CaptureDataset) else CaptureDataset(dataset)
+    setup = _setup(ds, options)
+    state = ResampleState(mesh.n_vertices, workdir, splat, SpotSamples() if samples else None)
+    for v in views:
+        resample_view(ds, ds.views[int(v)], mesh, options, state, setup)
+    if state.sink is not None:
+        state.sink.close()
+    return state
+
+
+def resample_view(ds: CaptureDataset, view, mesh, options: ResampleOptions, state: ResampleState,
+                  setup: _CaptureSetup | None = None, frames=None,
+                  progress: Callable[[int, int], object] | None = None, done: int = 0) -> int:
+    """Resample one view into ``state`` (steps 1-4 of the module docstring). ``frames``: an iterator of
+    ``(colour index, lasers (b,), frames (b, H, W) float32)`` in acquisition order instead of the view's
+    files (online processing, the streaming bench); ``progress`` as in :func:`resample_capture`, with
+    ``done`` frames of the capture before this view. Returns the frames done after it."""
+    setup = setup or _setup(ds, options)
+    man = ds.manifest
+    st, lit, sink = state.st, state.lit, state.sink
+    N = mesh.n_vertices
+    eta = setup.eta
+    t0 = time.perf_counter()
+    pre = precompute_view(ds, view, mesh, eta, options, beam_radius_mm=setup.beam_r)
+    if options.sampling == "hat":
+        pre = hat_view(pre, mesh, view.camera, eta, options.min_cos_view)
+    np.maximum(state.row_conf, pre.conf, out=state.row_conf)
+    st.t["precompute_s"] += time.perf_counter() - t0
+    state.views.append(int(view.index))
+    if pre.n_usable == 0:
+        st.c["frames_skipped"] += 3 * int(view.lasers.size)
+        return done + 3 * int(view.lasers.size)
+    acc = ViewAccumulator(N, pre.n_usable, mesh.faces[pre.pred_face[pre.pred_hit]].ravel())
+    stencil = np.ascontiguousarray(pre.stencil.T).ravel()  # corner-major: 4 runs of n pixel indices
+    window = search_window(pre, view.camera, options.check_tolerance(), options.spot_search == "frame")
+    ctx: dict = {}
+    source = frames if frames is not None else view_frames(ds, view.index, man.colors, int(options.batch))
+    stream = prefetch(source, options.prefetch)
+    try:
+        while True:
+            t1 = time.perf_counter()
+            item = next(stream, None)
+            if item is None:
+                break
+            ci, lasers, batch = item
+            t2 = time.perf_counter()
+            st.t["decode_s"] += t2 - t1
+            if ctx.get("ci") != ci:
+                ctx = colour_context(pre, ci, setup.vpr, setup.wb, setup.power, options.noise_floor)
+                ctx.update(stencil=stencil, sat=setup.sat, acc=acc, lit=lit, view=view, eta=eta, window=window)
+            if ctx["floor"] is None:
+                ctx["floor"] = estimate_noise(batch, pre.background)
+                st.noise.append(ctx["floor"])
+            if "sigma" not in ctx:  # the colour's read noise, as a sample's sigma in R_d units
+                sigma = estimate_sigma(batch, pre.background) if options.noise_floor is None \
+                    else float(options.noise_floor)
+                ctx["sigma"] = sigma
+                st.sigma.append(sigma)
+                acc.noise_row[ci] = sigma * ctx["noise_row"]
+            _process_batch(ds, mesh, options, st, lasers, batch,
+                           frame_gain=None if setup.drift_gain is None else setup.drift_gain(view.index, ci, lasers),
+                           sink=None if sink is None else (sink, ctx["sigma"] * ctx["noise_row"]),
+                           **{k: v for k, v in ctx.items() if k not in ("sigma", "noise_row")})
+            st.t["process_s"] += time.perf_counter() - t2
+            done += len(lasers)
+            if progress is not None and progress(done, setup.total) is False:
+                raise ProcessingError("resampling cancelled", f"view {view.index}, colour {man.colors[ci]}")
+    finally:
+        stream.close()
+    t3 = time.perf_counter()
+    if state.glob is not None:
+        state.glob.flush(acc, pre.idx, pre.conf[pre.idx])
+    st.t["process_s"] += time.perf_counter() - t3
+    return done
+
+
+def finish_resampling(state: ResampleState, ds: CaptureDataset, options: ResampleOptions) -> Resampled:
+    """Step 5 of the module docstring: F = num / den with censoring, the masks and statistics."""
+    st, N, lit = state.st, state.N, state.lit
     total = 3 * sum(int(v.lasers.size) for v in ds.views)
-    done = 0
-    for view in ds.views:
-        t0 = time.perf_counter()
-        pre = precompute_view(ds, view, mesh, eta, options, beam_radius_mm=beam_r)
-        if options.sampling == "hat":
-            pre = hat_view(pre, mesh, view.camera, eta, options.min_cos_view)
-        row_conf = np.maximum(row_conf, pre.conf)
-        st.t["precompute_s"] += time.perf_counter() - t0
-        if pre.n_usable == 0:
-            st.c["frames_skipped"] += 3 * int(view.lasers.size)
-            done += 3 * int(view.lasers.size)
-            continue
-        acc = ViewAccumulator(N, pre.n_usable, mesh.faces[pre.pred_face[pre.pred_hit]].ravel())
-        stencil = np.ascontiguousarray(pre.stencil.T).ravel()  # corner-major: 4 runs of n pixel indices
-        window = search_window(pre, view.camera, options.check_tolerance(), options.spot_search == "frame")
-        ctx: dict = {}
-        stream = prefetch(view_frames(ds, view.index, man.colors, int(options.batch)), options.prefetch)
-        try:
-            while True:
-                t1 = time.perf_counter()
-                item = next(stream, None)
-                if item is None:
-                    break
-                ci, lasers, frames = item
-                t2 = time.perf_counter()
-                st.t["decode_s"] += t2 - t1
-                if ctx.get("ci") != ci:
-                    ctx = colour_context(pre, ci, vpr, wb, power, options.noise_floor)
-                    ctx.update(stencil=stencil, sat=sat, acc=acc, lit=lit, view=view, eta=eta, window=window)
-                if ctx["floor"] is None:
-                    ctx["floor"] = estimate_noise(frames, pre.background)
-                    st.noise.append(ctx["floor"])
-                if "sigma" not in ctx:  # the colour's read noise, as a sample's sigma in R_d units
-                    sigma = estimate_sigma(frames, pre.background) if options.noise_floor is None \
-                        else float(options.noise_floor)
-                    ctx["sigma"] = sigma
-                    st.sigma.append(sigma)
-                    acc.noise_row[ci] = sigma * ctx["noise_row"]
-                _process_batch(ds, mesh, options, st, lasers, frames,
-                               frame_gain=None if drift_gain is None else drift_gain(view.index, ci, lasers),
-                               sink=None if sink is None else (sink, ctx["sigma"] * ctx["noise_row"]),
-                               **{k: v for k, v in ctx.items() if k not in ("sigma", "noise_row")})
-                st.t["process_s"] += time.perf_counter() - t2
-                done += len(lasers)
-                if progress is not None and progress(done, total) is False:
-                    raise ProcessingError("resampling cancelled", f"view {view.index}, colour {man.colors[ci]}")
-        finally:
-            stream.close()
-        t3 = time.perf_counter()
-        if glob is not None:
-            glob.flush(acc, pre.idx, pre.conf[pre.idx])
-        st.t["process_s"] += time.perf_counter() - t3
-    if sink is not None:
-        sink.close()
-    if glob is None:
+    if state.sink is not None:
+        state.sink.close()
+    if state.glob is None:
         stats = st.as_dict()
         stats.update(views=len(ds.views), n_vertices=N, frames_total=total, lit_fraction=float(np.mean(lit)))
-        return Resampled(F=None, weight=None, observed=None, lit=lit, row_confidence=row_conf, stats=stats,
+        return Resampled(F=None, weight=None, observed=None, lit=lit, row_confidence=state.row_conf, stats=stats,
                          censored=None, spots=concat_spots(st.spots))
     t4 = time.perf_counter()
-    F, weight, censored, cst = glob.finish(options.censor_statistic if options.censor else None,
-                                           options.detect_sigma)
+    F, weight, censored, cst = state.glob.finish(options.censor_statistic if options.censor else None,
+                                                 options.detect_sigma)
     st.t["finish_s"] = time.perf_counter() - t4
     stats = st.as_dict()
     stats.update(cst)
@@ -399,7 +525,7 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     observed = weight > 0
     if censored is not None:
         stats["censored_fraction"] = float(censored.sum() / max(int(observed.sum()), 1))  # of the observed
-    return Resampled(F=F, weight=weight, observed=observed, lit=lit, row_confidence=row_conf, stats=stats,
+    return Resampled(F=F, weight=weight, observed=observed, lit=lit, row_confidence=state.row_conf, stats=stats,
                      censored=censored, spots=concat_spots(st.spots))
 
 

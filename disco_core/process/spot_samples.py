@@ -80,6 +80,15 @@ class SpotSamples:
         self._open.clear()
         self.blocks.sort(key=lambda b: (b.view, b.color))
 
+    def extend(self, other: "SpotSamples", spot_offset: int = 0) -> None:
+        """Append ``other``'s closed blocks (later views), their spot-table rows shifted by ``spot_offset``."""
+        if other._open:
+            raise ValueError("close() the samples before extending with them")
+        for b in other.blocks:
+            self.blocks.append(SampleBlock(b.view, b.color, b.spots + int(spot_offset), b.rows, b.conf, b.values,
+                                           b.mask, b.sigma_row, b.spot_factor))
+        self.blocks.sort(key=lambda b: (b.view, b.color))
+
     @property
     def n_samples(self) -> int:
         return int(sum(b.values.size for b in self.blocks))

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..dtypes import finite_or_zero
 from ..errors import InputError
-from ..numba_support import HAVE_NUMBA, njit
+from ..numba_support import HAVE_NUMBA, njit, to_float32 as _to_float32
 
 #: rows of F converted at a time on the BLAS path (a float32 block of 256 x N x 3 is 9 MB for N = 3000)
 ROW_BLOCK = 256
@@ -45,27 +45,9 @@ KERNEL_DTYPES = (np.dtype(np.float32), np.dtype(np.float16))
 _KERNEL_LOCK = threading.Lock()
 
 if HAVE_NUMBA:
-    from llvmlite import ir
-    from numba import prange, types
-    from numba.extending import intrinsic
-
-    @intrinsic
-    def _to_float32(typingctx, x):
-        """float32 of a float32 (itself) or of a float16's bits held as uint16 (``fpext half``)."""
-        if x == types.uint16:
-            def codegen(context, builder, signature, args):
-                return builder.fpext(builder.bitcast(args[0], ir.HalfType()), ir.FloatType())
-        elif x == types.float32:
-            def codegen(context, builder, signature, args):
-                return args[0]
-        else:
-            return None
-        return types.float32(x), codegen
+    from numba import prange
 else:  # pragma: no cover - without numba the kernel is never called
     prange = range
-
-    def _to_float32(x):
-        return np.float32(x)
 
 
 @njit(parallel=True, fastmath=True, cache=True)

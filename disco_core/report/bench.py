@@ -5,6 +5,9 @@
   scene's choice (float, zip) and the measured table are in ``disco_core/data/demo_scene.toml``.
 - ``resampling``: §5's goal — resampling throughput in frames/s and its ratio to merely decoding the
   same EXR frames (target: at most 1.5x).
+- ``streaming``: resampling 10^5 frames of the paper's 768x496 (``--quick``: 10^4) against decoding them,
+  with the resident memory (:mod:`.stream_bench`);
+- ``scaling``: resampling the demo capture locally and on 1 and 2 Dask workers (:mod:`.scaling_bench`);
 - ``holefill``: the paper's explicit iteration against the sparse direct solve: seconds and error
   of the filled entries against ground truth, and the figures of
   :mod:`disco_core.report.figures_holefill` (``--quick``: fewer iterations, < 60 s).
@@ -234,6 +237,14 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
         parts.append(table(bench_exr(), "EXR frame storage (demo scene, first view, 160x128 frames)"))
     if what in ("resampling", "all"):
         parts.append(table(bench_resampling(out), "Resampling throughput vs decoding (demo capture)"))
+    if what in ("streaming", "all"):
+        from .stream_bench import FRAMES, TITLE as STREAM_TITLE, bench_streaming
+
+        parts.append(table(bench_streaming(out, FRAMES // 10 if quick else FRAMES), STREAM_TITLE))
+    if what in ("scaling", "all"):
+        from .scaling_bench import TITLE as SCALING_TITLE, bench_scaling
+
+        parts.append(table(bench_scaling(_demo_capture(out)), SCALING_TITLE))
     if what in ("holefill", "all"):
         parts.append(table(bench_holefill(out, quick, figures),
                            "Hole filling: paper's explicit iteration vs direct solve"))
