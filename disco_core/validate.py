@@ -24,6 +24,10 @@ def validate_path(path: Path) -> str:
         ds = CaptureDataset(path)
         ds.verify()
         n = sum(len(v.lasers) for v in ds.views) * len(ds.manifest.colors)
+        acq = ds.manifest.raw.get("acquisition")
+        if isinstance(acq, dict) and acq.get("frames") == "discarded":
+            return (f"capture {path}: {len(ds.views)} views, {n} laser frames processed online and discarded; "
+                    f"lit images present with matching checksums")
         return f"capture {path}: {len(ds.views)} views, {n} frames, all present with matching checksums"
     if (path / "model.json").is_file():
         import numpy as np

@@ -195,9 +195,15 @@ class CaptureDataset:
         return out
 
     def verify(self) -> None:
-        """Check every journaled frame exists with its CRC (``disco validate``)."""
+        """Check every journaled frame exists with its CRC (``disco validate``). A capture whose laser frames
+        were discarded after online processing (``acquisition.frames = "discarded"``) has only its lit images
+        checked."""
+        acq = self.manifest.raw.get("acquisition")
+        discarded = isinstance(acq, dict) and acq.get("frames") == "discarded"
         for e in self.journal():
             if "file" in e:
+                if discarded and str(e["file"]).startswith("frames/"):
+                    continue
                 p = safe_join(self.root, e["file"])
                 if not p.is_file():
                     raise FrameError("journaled frame is missing", str(p))

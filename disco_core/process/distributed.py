@@ -50,6 +50,10 @@ class Cluster:
     def address(self) -> str:
         return str(self.client.scheduler.address)
 
+    def resample_state(self, ds, options, mesh, splat: bool, samples: bool, workdir=None, progress=None):
+        """The engine hook of :func:`.resample.resample_capture`: :func:`resample_on_cluster`."""
+        return resample_on_cluster(self, ds, options, mesh, splat, samples, workdir, progress)
+
     def close(self) -> None:
         self.client.close()
         if self.local is not None:

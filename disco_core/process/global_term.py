@@ -163,7 +163,7 @@ def fingerprint(base: str, options: GlobalOptions) -> str:
 # ------------------------------------------------------------------------------------------ estimators
 
 def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, options: GlobalOptions, work, fp,
-              resume: bool, progress, stages: dict, cluster=None) -> GlobalTerm:
+              resume: bool, progress, stages: dict, engine=None) -> GlobalTerm:
     got = _load(work, fp) if (resume and work is not None) else None
     eta, beam_r = effective_optics(ds.manifest)
     if got is None:
@@ -173,7 +173,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         tmesh = tr.mesh
         store = SpotSamples()
         t = time.perf_counter()
-        res = resample_capture(ds, resample, mesh=tmesh, sink=store, cluster=cluster,
+        res = resample_capture(ds, resample, mesh=tmesh, sink=store, engine=engine,
                                progress=(lambda i, n: progress("resample", i, n)) if progress else None)
         stages["resample"] = time.perf_counter() - t
         spots = res.spots
@@ -201,7 +201,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         if options.exit_factor:
             t = time.perf_counter()
             ef = _exit_factor(ds, mesh, resample, tr, store, spots, beams, pf.prior, rr.q, P, beam_r, progress,
-                              cluster)
+                              engine)
             stages["exit_factor"] = time.perf_counter() - t
         del store
         meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "residual_trust": trust,
@@ -266,7 +266,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
 
 
 def _exit_factor(ds, mesh: Mesh, resample: ResampleOptions, tr, store, spots, beams, prior: Prior, q, P, beam_r,
-                 progress, cluster=None):
+                 progress, engine=None):
     """:func:`.exit_factor.estimate_exit_factor` on the user's mesh: the transport mesh's samples when it is
     that mesh, else the accepted spots' samples read again at the user mesh's vertices (no splatting)."""
     from .exit_factor import estimate_exit_factor
@@ -275,7 +275,7 @@ def _exit_factor(ds, mesh: Mesh, resample: ResampleOptions, tr, store, spots, be
         return estimate_exit_factor(mesh, store, spots, beams, prior, q, None,
                                     progress=(lambda i, n: progress("exit_factor", i, n)) if progress else None)
     store_u = SpotSamples()
-    res_u = resample_capture(ds, resample, mesh=mesh, sink=store_u, splat=False, cluster=cluster,
+    res_u = resample_capture(ds, resample, mesh=mesh, sink=store_u, splat=False, engine=engine,
                              progress=(lambda i, n: progress("resample_user", i, n)) if progress else None)
     sp_u = res_u.spots
     views = {v.index: v for v in ds.views}
@@ -305,10 +305,10 @@ def _residual_diagnostics(prior: Prior, mesh: Mesh, tmesh: Mesh, P, same: bool, 
 
 
 def _paper(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, mass_correction: bool, res: Resampled | None,
-           progress, stages: dict, cluster=None) -> GlobalTerm:
+           progress, stages: dict, engine=None) -> GlobalTerm:
     if res is None:
         t = time.perf_counter()
-        res = resample_capture(ds, resample, cluster=cluster, progress=(lambda i, n: progress("resample", i, n)) if progress else None)
+        res = resample_capture(ds, resample, engine=engine, progress=(lambda i, n: progress("resample", i, n)) if progress else None)
         stages["resample"] = time.perf_counter() - t
     cols = diagnostic_columns(res.lit, res.observed)
     diagnostics = {"columns_before": np.asarray(res.F[:, cols, :], np.float32),

@@ -144,11 +144,13 @@ def _load_local(work: Path, lfp: str):
 
 
 def process_capture(capture: str | Path, out: str | Path, options: ProcessOptions | None = None,
-                    progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Turn a capture folder into a model bundle at ``out``; returns statistics (seconds per stage)."""
+                    progress: Callable[[str, int, int], None] | None = None, engine=None) -> dict:
+    """Turn a capture folder into a model bundle at ``out``; returns statistics (seconds per stage).
+    ``engine``: where the resampling was or is done instead of here (:func:`.resample.resample_capture`;
+    :class:`~.online.OnlineResampler`); ``options.scheduler`` / ``options.workers``: a Dask cluster."""
     options = options or ProcessOptions()
-    if not (options.scheduler or int(options.workers) > 0):
-        return _process(capture, out, options, progress, None)
+    if engine is not None or not (options.scheduler or int(options.workers) > 0):
+        return _process(capture, out, options, progress, engine)
     from .distributed import connect
 
     with connect(options.scheduler, int(options.workers)) as cluster:
@@ -157,7 +159,7 @@ def process_capture(capture: str | Path, out: str | Path, options: ProcessOption
     return stats
 
 
-def _process(capture, out, options: ProcessOptions, progress, cluster) -> dict:
+def _process(capture, out, options: ProcessOptions, progress, engine) -> dict:
     out = Path(out)
     t0 = time.perf_counter()
     ds = CaptureDataset(capture)
@@ -173,15 +175,15 @@ def _process(capture, out, options: ProcessOptions, progress, cluster) -> dict:
             res = None  # a checkpoint without the table of accepted spots: the second pass needs it
         if res is None:
             t = time.perf_counter()
-            res = resample_capture(ds, options.resample, cluster=cluster,
+            res = resample_capture(ds, options.resample, engine=engine,
                                    progress=(lambda i, n: progress("resample", i, n)) if progress else None)
             stages["resample"] = time.perf_counter() - t
             _save_checkpoint(work, fp, res)
-        gt = _paper(ds, mesh, options.resample, options.fill, options.mass_correction, res, progress, stages, cluster)
+        gt = _paper(ds, mesh, options.resample, options.fill, options.mass_correction, res, progress, stages, engine)
     else:
         gfp = fingerprint(fp + json.dumps(_jsonable(asdict(options.fill)), sort_keys=True), options.global_term)
         gt = _residual(ds, mesh, options.resample, options.fill, options.global_term, work, gfp, options.resume,
-                       progress, stages, cluster)
+                       progress, stages, engine)
     F = gt.F
 
     atlas, lres = None, LocalResult(None, None, None, None, {})

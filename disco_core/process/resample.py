@@ -386,7 +386,7 @@ class ResampleState:
 def resample_capture(dataset, options: ResampleOptions | None = None,
                      progress: Callable[[int, int], object] | None = None,
                      workdir: str | Path | None = None, mesh=None, sink=None, splat: bool = True,
-                     cluster=None) -> Resampled:
+                     engine=None) -> Resampled:
     """Resample a capture into F (§6.1). ``dataset``: a :class:`CaptureDataset` or its folder.
 
     ``progress(done_frames, total_frames)`` is called after every batch; returning ``False``
@@ -395,9 +395,11 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     mesh, :mod:`.transport`). ``sink``: a :class:`~.spot_samples.SpotSamples` that also receives every
     accepted spot's samples (the prior-residual estimator, :mod:`.residual`). ``splat=False`` (with a
     ``sink``): no ``(N, N, 3)`` matrix is accumulated — only the samples and the spot table are wanted — and
-    the result's ``F``, ``weight``, ``observed`` and ``censored`` are None. ``cluster``: a
-    :class:`~.distributed.Cluster` — the views are resampled on its workers and their sums reduced there
-    (:mod:`.distributed`). Returns :class:`Resampled`.
+    the result's ``F``, ``weight``, ``observed`` and ``censored`` are None. ``engine``: where the views are
+    resampled instead of here, in order — a :class:`~.distributed.Cluster` (on its workers, the sums reduced
+    there) or an :class:`~.online.OnlineResampler` (already, while the capture was acquired); anything with
+    ``resample_state(ds, options, mesh, splat, samples, workdir, progress)`` returning the
+    :class:`ResampleState` of all views, or None to resample here. Returns :class:`Resampled`.
     """
     options = options or ResampleOptions()
     options.check()
@@ -406,10 +408,9 @@ def resample_capture(dataset, options: ResampleOptions | None = None,
     if not splat and sink is None:
         raise InputError("resampling without splatting keeps nothing", str(ds.root), "pass a sink or splat=True")
     setup = _setup(ds, options)
-    if cluster is not None:
-        from .distributed import resample_on_cluster
-
-        state = resample_on_cluster(cluster, ds, options, mesh, splat, sink is not None, workdir, progress)
+    state = None if engine is None else engine.resample_state(ds, options, mesh, splat, sink is not None, workdir,
+                                                              progress)
+    if state is not None:
         if sink is not None:
             sink.extend(state.sink)
             state.sink = sink

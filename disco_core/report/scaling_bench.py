@@ -33,9 +33,9 @@ def bench_scaling(capture: Path, workers=(1, 2)) -> list[dict]:
     pos = ref.F > 0
     for n in workers:
         with connect(workers=int(n)) as cl:
-            resample_capture(ds, cluster=cl)  # warm the workers (imports, Embree scenes)
+            resample_capture(ds, engine=cl)  # warm the workers (imports, Embree scenes)
             t = time.perf_counter()
-            res = resample_capture(ds, cluster=cl)
+            res = resample_capture(ds, engine=cl)
             sec = time.perf_counter() - t
             st = cl.stats
         pw = list(st["per_worker"].values())

@@ -110,7 +110,9 @@ class AcquireOptions:
     frame times ``t_s`` from the ``wall`` clock (since the first session) or the ``plan``'s nominal
     schedule (the virtual rig: its laser drift is evaluated at the same times); ``progress(Progress)``;
     ``prompt(message)`` for the operator (camera moves, spotlights); ``message(text)`` for fault reports;
-    ``hook(point, item, out)`` — test instrumentation, called at ``"capture"`` and ``"commit"``."""
+    ``hook(point, item, out)`` — test instrumentation, called at ``"capture"`` and ``"commit"``;
+    ``on_commit(item)`` — after each capture is committed (its journal line on disk): online processing
+    (:class:`disco_core.process.online.OnlineResampler`)."""
 
     resume: bool = False
     policy: AcquirePolicy = field(default_factory=AcquirePolicy)
@@ -122,6 +124,7 @@ class AcquireOptions:
     prompt: Callable[[str], object] | None = None
     message: Callable[[str], object] | None = None
     hook: Callable[[str, Item, Path], object] | None = None
+    on_commit: Callable[[Item], object] | None = None
 
 
 class _Runner:
@@ -340,6 +343,8 @@ class _Runner:
                     self._recover()
                 cap = self._capture(item)
                 self._commit(item, cap)
+                if self.opt.on_commit is not None:
+                    self.opt.on_commit(item)
                 return
             except DeviceError as e:
                 attempts += 1

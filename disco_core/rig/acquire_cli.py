@@ -108,17 +108,36 @@ def _cmd_acquire(a) -> int:
                               time_scale=scale, clock="plan" if virtual else "wall", verify_all=a.verify_all,
                               progress=bar, prompt=None if virtual else _prompt(not a.no_prompt, bar),
                               message=bar.message)
+        online = None
+        if a.process:
+            from ..process.online import OnlineResampler
+
+            online = OnlineResampler(a.out, a.process)
+            opts.on_commit = online.committed
+        acquired = False
         try:
             stats = acquire(plan, open_rig(cfg), camera, a.out, opts)
+            acquired = True
         except KeyboardInterrupt:
             bar.close()
             print(f"disco acquire: interrupted; lasers off; the journal is consistent. Resume with:\n"
                   f"  disco acquire {a.plan} {'--simulate' if a.simulate else '--rig ' + str(a.rig)} --out {a.out} "
-                  f"--resume", file=sys.stderr)
+                  f"--resume" + (f" --process {a.process}" if a.process else ""), file=sys.stderr)
             return 130
+        finally:
+            if online is not None and not acquired:
+                online.stop()  # finished views stay checkpointed for --resume --process
         bar.close()
         if sims is not None:
             stats["faults_injected"] = sims.faults_injected()
+        if online is not None:
+            from ..process.online import discard_frames
+
+            pst = online.process()
+            stats["process"] = {"bundle": str(a.process), **pst.get("online", {}),
+                                "stages_s": {k: round(v, 2) for k, v in pst["stages"].items()}}
+            if not a.keep_frames:
+                stats["process"]["frames_discarded"] = discard_frames(a.out)
         print(json.dumps(stats, indent=2, default=str))
         return 0
     finally:
@@ -148,6 +167,11 @@ def add_parsers(sub) -> None:
     s.add_argument("--verify-all", action="store_true", help="on resume, check the CRC of every committed file")
     s.add_argument("--no-prompt", action="store_true", help="never wait for the operator (camera moves, spotlights)")
     s.add_argument("--time-scale", type=float, help="multiply the plan's waits (pacing, warm-up) by this")
+    s.add_argument("--process", metavar="BUNDLE",
+                   help="resample every frame as it is committed and write the model BUNDLE when the scan ends "
+                        "(resumable with --resume; the defaults of `disco process`)")
+    s.add_argument("--keep-frames", action="store_true",
+                   help="with --process: keep the raw laser frames (default: deleted once the model is written)")
     s.add_argument("--simulate", action="store_true",
                    help="dry run: start the device simulators and the virtual camera (the plan's scene)")
     s.add_argument("--sim-time-scale", type=float, default=0.01, help="--simulate: simulated device time scale")

@@ -50,7 +50,7 @@ def test_cluster_resampling_equals_local(capture, cluster):
     ds = CaptureDataset(capture)
     s_local, s_dist = SpotSamples(), SpotSamples()
     a = resample_capture(ds, sink=s_local)
-    b = resample_capture(ds, sink=s_dist, cluster=cluster)
+    b = resample_capture(ds, sink=s_dist, engine=cluster)
     st = cluster.stats
     assert st["workers"] == 2 and st["tasks"] == 4 and st["bytes_sent_by_workers"] > 0
     # per-view lists, samples and spots are concatenated in view order: bit-identical
