@@ -115,3 +115,97 @@ def safe_join(root: str | Path, rel: str, where: str = "") -> Path:
         raise InputError(f"path {rel!r} escapes its folder {root}", where or str(root),
                          "keep every file inside the dataset or bundle folder")
     return p
+
+
+#: the marker a staged folder gets once everything in it is written (:func:`commit_folder`)
+COMPLETE_MARKER = ".complete"
+
+
+def staging_folder(path: str | Path) -> Path:
+    """A new, empty sibling folder ``.NAME.writing-<token>`` to write a folder's new contents into before
+    :func:`commit_folder` puts it at ``path``. What earlier writes left (a crash) is cleaned up first: a
+    complete staged folder where ``path`` is missing is moved into place (:func:`recover_folder`), other
+    staged folders and old folders a swap left behind are removed."""
+    import secrets
+    import shutil
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    recover_folder(path)
+    for d in list(path.parent.glob(f".{path.name}.writing-*")) + list(path.parent.glob(f".{path.name}.old-*")):
+        if d.is_dir():
+            shutil.rmtree(d, ignore_errors=True)
+    staged = path.with_name(f".{path.name}.writing-{secrets.token_hex(4)}")
+    staged.mkdir()
+    return staged
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``); False where that is not
+    available (other systems, old kernels, file systems without it)."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange) == 0
+
+
+def commit_folder(staged: Path, path: str | Path) -> None:
+    """Put the finished folder ``staged`` (:func:`staging_folder`) at ``path``, replacing what was there.
+
+    The staged folder is marked complete first. Then: a rename where ``path`` is new; an atomic exchange
+    where the system has one (Linux); elsewhere two renames. A crash between those two leaves no folder at
+    ``path`` but a complete staged one, which :func:`recover_folder` moves into place."""
+    import secrets
+    import shutil
+
+    path = Path(path)
+    (staged / COMPLETE_MARKER).write_bytes(b"")
+    fsync_dir(staged)
+    if not path.exists():
+        os.rename(staged, path)
+    elif _exchange(staged, path):
+        shutil.rmtree(staged, ignore_errors=True)  # now the old contents
+    else:
+        old = path.with_name(f".{path.name}.old-{secrets.token_hex(4)}")
+        os.rename(path, old)
+        os.rename(staged, path)
+        shutil.rmtree(old, ignore_errors=True)
+    (path / COMPLETE_MARKER).unlink(missing_ok=True)
+    fsync_dir(path.parent)
+
+
+def recover_folder(path: str | Path) -> bool:
+    """Where ``path`` is missing after a crash inside :func:`commit_folder`, move the complete staged folder
+    into place; True when it did."""
+    path = Path(path)
+    if path.exists():
+        return False
+    done = [d for d in path.parent.glob(f".{path.name}.writing-*") if (d / COMPLETE_MARKER).is_file()]
+    if not done:
+        return False
+    os.rename(max(done, key=lambda d: (d / COMPLETE_MARKER).stat().st_mtime), path)
+    (path / COMPLETE_MARKER).unlink(missing_ok=True)
+    return True
+
+
+def fsync_dir(path: str | Path) -> None:
+    """fsync a folder's entry table (POSIX; a no-op where folders cannot be opened)."""
+    try:
+        fd = os.open(str(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

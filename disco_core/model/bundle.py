@@ -23,8 +23,10 @@ global term alone, exactly as schema 1, which still loads)::
       kernel_flags.npy  (S, S) uint8 why each kernel is what it is (:mod:`.kernels` FLAG_*)
       correction.npy    (S, S, 3) float32 the §7.1 multiplicative correction C (measured = m / C)
 
-``F`` is written last-but-one and ``model.json`` last, both atomically: a bundle with a
-``model.json`` is complete.
+A bundle is written whole into a staged sibling folder (``.NAME.disco.writing-<token>``, ``model.json``
+last) and then put in place in one step (:func:`disco_core.fsutil.commit_folder`: an atomic exchange on
+Linux), so a crash at any point leaves the old bundle or the new one, never a mix of the two — e.g. the old
+``model.json`` describing a new, differently scaled ``F.npy``.
 """
 from __future__ import annotations
 
@@ -37,7 +39,8 @@ import numpy as np
 from .. import __version__
 from ..dtypes import F16_PEAK
 from ..errors import SchemaError
-from ..fsutil import atomic_save_npy, atomic_save_npy_blocks, atomic_write_json, load_npy, read_json, safe_join
+from ..fsutil import (atomic_save_npy, atomic_save_npy_blocks, atomic_write_json, commit_folder, load_npy, read_json,
+                      recover_folder, safe_join, staging_folder)
 from ..geometry.mesh import Mesh, load_mesh
 
 FORMAT = "disco-model"
@@ -102,10 +105,12 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     """
     from .compact import CompactF, compress_F, save_compact
 
-    path = Path(path)
+    final = Path(path)
     if f_dtype not in F_STORAGE:
-        raise SchemaError(f"unknown F storage {f_dtype!r}", str(path), f"use one of {list(F_STORAGE)}")
-    path.mkdir(parents=True, exist_ok=True)
+        raise SchemaError(f"unknown F storage {f_dtype!r}", str(final), f"use one of {list(F_STORAGE)}")
+    if final.exists() and not final.is_dir():
+        raise SchemaError("a file is in the way of the bundle folder", str(final), "remove it or choose another name")
+    path = staging_folder(final)  # everything is written here, then put at `final` in one step
     (path / "diagnostics").mkdir(exist_ok=True)
     model.mesh.trimesh.export(path / "mesh.ply")
     F = model.F  # (N, N, 3), any float dtype, maybe a memory map: converted a block of rows at a time
@@ -116,7 +121,7 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     if compact:
         C = F if isinstance(F, CompactF) else compress_F(F, model.F_scale, model.mesh.vertices)
     elif isinstance(F, CompactF):
-        raise SchemaError("the model's F is compact", str(path), "write it with f_dtype='compact'")
+        raise SchemaError("the model's F is compact", str(final), "write it with f_dtype='compact'")
     if f_dtype == "float16":
         peak = max([float(np.max(np.asarray(F[r], np.float64), initial=0.0)) for r in rows] or [0.0]) * model.F_scale
         scale = peak / F16_PEAK if peak > 0 else 1.0
@@ -155,28 +160,16 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
         "created": meta.get("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")),
     })
     atomic_write_json(path / "model.json", meta)
-    _remove_stale(path, compact, fsec.get("files", {}).get("perm", "").split("/")[0])
-    return path
-
-
-def _remove_stale(path: Path, compact: bool, keep: str) -> None:
-    """After ``model.json`` names the new F: remove what earlier writes left (the other storage's files,
-    compact folders other than ``keep``)."""
-    import shutil
-
-    stale = [path / "F.npy", path / "observed.npy"] if compact else [path / "observed.bits.npy"]
-    for p in stale:
-        if p.is_file():
-            p.unlink()
-    for d in path.glob(f"{COMPACT_DIR}-*"):
-        if d.is_dir() and d.name != keep:
-            shutil.rmtree(d)
+    commit_folder(path, final)
+    return final
 
 
 def load_bundle(path: str | Path, mmap: bool = True) -> Model:
     """Load and validate a bundle; ``F`` is memory-mapped read-only unless ``mmap=False``."""
     path = Path(path)
     where = str(path / "model.json")
+    if not (path / "model.json").is_file():
+        recover_folder(path)  # a crash between the two renames of a write without an atomic exchange
     meta = read_json(path / "model.json")
     if meta.get("format") != FORMAT:
         raise SchemaError(f"format is {meta.get('format')!r}, expected {FORMAT!r}", where)
