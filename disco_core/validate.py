@@ -34,10 +34,7 @@ def validate_path(path: Path) -> str:
 
         from .model.bundle import load_bundle
 
-        m = load_bundle(path)
-        F = np.asarray(m.F[:: max(1, m.mesh.n_vertices // 64)])
-        if not np.all(np.isfinite(F)):
-            raise InputError("F holds NaN or Inf", str(path))
+        m = load_bundle(path)  # checks model.json's fields, every entry of F (finite, >= 0) and the textures
         return (f"model {path}: {m.mesh.n_vertices} vertices, F {m.meta['F']['dtype']}, "
                 f"observed {float(np.mean(m.observed)):.1%}, lit {float(np.mean(m.lit)):.1%}")
     raise InputError("not a scene (.toml), capture folder (manifest.json) or model bundle (model.json)", str(path))

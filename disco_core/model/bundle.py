@@ -164,8 +164,12 @@ def write_bundle(path: str | Path, model: Model, f_dtype: str = "float32") -> Pa
     return final
 
 
-def load_bundle(path: str | Path, mmap: bool = True) -> Model:
-    """Load and validate a bundle; ``F`` is memory-mapped read-only unless ``mmap=False``."""
+def load_bundle(path: str | Path, mmap: bool = True, check_values: bool = True) -> Model:
+    """Load and validate a bundle; ``F`` is memory-mapped read-only unless ``mmap=False``.
+
+    ``model.json``'s fields are type- and range-checked (``eta`` in [1, 3], ``F.scale`` finite and > 0,
+    the stored dtype the one it names); with ``check_values`` every entry of a dense F is checked finite and
+    >= 0 (one pass in blocks of rows: ~0.1-0.3 s per GB) and the textures finite."""
     path = Path(path)
     where = str(path / "model.json")
     if not (path / "model.json").is_file():
@@ -176,43 +180,95 @@ def load_bundle(path: str | Path, mmap: bool = True) -> Model:
     if meta.get("schema_version") not in READABLE_VERSIONS:
         raise SchemaError(f"unknown schema_version {meta.get('schema_version')!r} (this disco reads "
                           f"{SCHEMA_VERSION})", where, "upgrade disco or re-run `disco process`")
-    try:
-        files, fmeta = meta["files"], meta["F"]
-    except KeyError as exc:
-        raise SchemaError(f"missing field {exc}", where) from exc
+    files = _section(meta, "files", where)
+    fmeta = _section(meta, "F", where)
+    eta = _number(meta, "eta", where, 1.0, 3.0)
+    scale = _number(fmeta, "scale", f"{where} [F]", 0.0, float(np.finfo(np.float64).max), default=1.0, open_low=True)
+    for key in ("mesh", "lit", "confidence"):
+        _text(files, key, f"{where} [files]")
     mesh = load_mesh(safe_join(path, files["mesh"], where), unit="mm")
     n = mesh.n_vertices
     if isinstance(fmeta, dict) and fmeta.get("dtype") == "compact":
         from .compact import load_compact
 
         F = load_compact(path, fmeta, n, where)
-        try:
-            bits = load_npy(safe_join(path, files["observed_bits"], where))
-        except KeyError as exc:
-            raise SchemaError(f"missing field {exc}", where) from exc
+        bits = load_npy(safe_join(path, _text(files, "observed_bits", f"{where} [files]"), where))
         if bits.dtype != np.uint8 or bits.shape != ((n * n + 7) // 8,):
             raise SchemaError(f"{files['observed_bits']} has {bits.shape} {bits.dtype}, expected "
                               f"({(n * n + 7) // 8},) uint8", where)
         observed = np.unpackbits(bits, count=n * n).astype(bool).reshape(n, n)
     else:
-        F = load_npy(safe_join(path, fmeta["file"], where), mmap=mmap)
+        F = load_npy(safe_join(path, _text(fmeta, "file", f"{where} [F]"), where), mmap=mmap)
         if F.shape != (n, n, 3):
             raise SchemaError(f"F has shape {F.shape}, expected ({n}, {n}, 3) for a mesh of {n} vertices", where)
         if F.dtype not in (np.float32, np.float16):
             raise SchemaError(f"F has dtype {F.dtype}, expected float32 or float16", where)
-        observed = load_npy(safe_join(path, files["observed"], where))
+        if fmeta.get("dtype", "float32") != F.dtype.name:  # the scale means something else for the other dtype
+            raise SchemaError(f"F.npy holds {F.dtype.name} but model.json says F.dtype = {fmeta.get('dtype')!r}",
+                              where, "the bundle is from two different writes: re-run `disco process`")
+        if check_values:
+            _check_F_values(F, str(path / fmeta["file"]))
+        observed = load_npy(safe_join(path, _text(files, "observed", f"{where} [files]"), where))
     lit = load_npy(safe_join(path, files["lit"], where))
     conf = load_npy(safe_join(path, files["confidence"], where))
     if observed.shape != (n, n) or lit.shape != (n,) or conf.shape != (n,):
         raise SchemaError("mask shapes do not match the mesh", where)
+    if observed.dtype != bool or lit.dtype != bool:
+        raise SchemaError(f"observed / lit are {observed.dtype} / {lit.dtype}, expected bool", where)
+    if conf.dtype.kind != "f" or not np.all(np.isfinite(conf)) or np.any(conf < 0):
+        raise SchemaError("confidence.npy must hold finite numbers >= 0", where, "re-run `disco process`")
     diags = {}
     for rel in files.get("diagnostics", []):
         p = safe_join(path, rel, where)
         if p.is_file():
             diags[p.stem] = load_npy(p)
-    model = Model(mesh, F, observed, lit, conf, float(meta["eta"]), float(fmeta.get("scale", 1.0)), meta, diags)
+    model = Model(mesh, F, observed, lit, conf, eta, scale, meta, diags)
     _read_local(path, meta.get("local"), model, where)
     return model
+
+
+#: the largest local kernel a bundle may name (texels per side; the paper's is 7)
+MAX_KERNEL_SIZE = 31
+
+
+def _section(d: dict, key: str, where: str) -> dict:
+    v = d.get(key)
+    if not isinstance(v, dict):
+        raise SchemaError(f"{key!r} is {'missing' if v is None else type(v).__name__}, expected a table", where,
+                          "re-run `disco process`")
+    return v
+
+
+def _text(d: dict, key: str, where: str) -> str:
+    v = d.get(key)
+    if not isinstance(v, str) or not v or "\0" in v:
+        raise SchemaError(f"{key!r} is {v!r}, expected a relative file name", where, "re-run `disco process`")
+    return v
+
+
+def _number(d: dict, key: str, where: str, lo: float, hi: float, default=None, open_low: bool = False) -> float:
+    """``d[key]`` as a float in [lo, hi] (``(lo, hi]`` with ``open_low``); booleans are refused."""
+    v = d.get(key, default)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and \
+        (v > lo if open_low else v >= lo) and v <= hi
+    if not ok:
+        rng = f"{'(' if open_low else '['}{lo:g}, {hi:g}]"
+        raise SchemaError(f"{key} = {v!r}, expected a finite number in {rng}", where, "re-run `disco process`")
+    return float(v)
+
+
+def _check_F_values(F: np.ndarray, where: str) -> None:
+    """Every entry finite and >= 0, a block of rows at a time (F may be a memory map larger than memory)."""
+    N = int(F.shape[0])
+    step = max(1, (64 << 20) // max(1, F[0].nbytes))
+    for r0 in range(0, N, step):
+        blk = np.asarray(F[r0:r0 + step])
+        if not np.isfinite(blk).all():
+            r = r0 + int(np.flatnonzero(~np.isfinite(blk).all(axis=(1, 2)))[0])
+            raise SchemaError(f"F holds NaN or Inf (row {r})", where, "re-run `disco process`")
+        if blk.min(initial=0) < 0:
+            r = r0 + int(np.flatnonzero((blk < 0).any(axis=(1, 2)))[0])
+            raise SchemaError(f"F holds negative entries (row {r})", where, "re-run `disco process`")
 
 
 def _write_local(path: Path, model: Model) -> dict | None:
@@ -266,7 +322,9 @@ def _read_local(path: Path, local: dict | None, model: Model, where: str) -> Non
         if v.shape != (S, S) + tail or v.dtype != dtype:
             raise SchemaError(f"{name} has shape {v.shape} / {v.dtype}, expected {(S, S) + tail} / "
                               f"{np.dtype(dtype)}", where, "re-run `disco process`")
+        if not np.all(np.isfinite(v)):
+            raise SchemaError(f"{files[name]} holds NaN or Inf", where, "re-run `disco process`")
         setattr(model, name, v)
-    if ksize < 0 or (ksize and ksize % 2 == 0):
-        raise SchemaError(f"kernel_size {ksize} must be 0 or odd", where)
+    if isinstance(local.get("kernel_size", 0), bool) or not (0 <= ksize <= MAX_KERNEL_SIZE) or (ksize and ksize % 2 == 0):
+        raise SchemaError(f"kernel_size {local.get('kernel_size')!r} must be 0 or odd, at most {MAX_KERNEL_SIZE}", where)
     model.kernel_size = ksize

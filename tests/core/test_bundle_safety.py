@@ -1,5 +1,6 @@
 """A bundle is replaced whole or not at all: a crash while writing leaves the old bundle (or, between the two
-renames of a system without an atomic exchange, the complete new one), never the old model.json with a new F."""
+renames of a system without an atomic exchange, the complete new one), never the old model.json with a new F;
+and a bundle whose fields or values are out of range is refused by name when it is loaded."""
 from __future__ import annotations
 
 import os
@@ -75,3 +76,45 @@ def test_a_file_in_the_way_is_named(model, tmp_path):
     (tmp_path / "m.disco").write_text("x")
     with pytest.raises(Exception, match="in the way"):
         write_bundle(tmp_path / "m.disco", model)
+
+
+def _edit(p, fn):
+    import json
+
+    meta = json.loads((p / "model.json").read_text())
+    fn(meta)
+    (p / "model.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda m: m["F"].update(scale=float("nan")), "scale"),
+    (lambda m: m["F"].update(scale=0), "scale"),
+    (lambda m: m["F"].update(scale=True), "scale"),
+    (lambda m: m.update(eta="x"), "eta"),
+    (lambda m: m.update(eta=True), "eta"),
+    (lambda m: m.update(eta=0.5), "eta"),
+    (lambda m: m["files"].pop("lit"), "'lit'"),
+    (lambda m: m.update(files=[1]), "'files'"),
+    (lambda m: m["F"].update(dtype="float16"), "says F.dtype"),
+    (lambda m: m["F"].update(file="a\0b"), "'file'"),
+])
+def test_bad_model_json_fields_are_refused(model, tmp_path, edit, match):
+    from disco_core.errors import SchemaError
+
+    p = write_bundle(tmp_path / "m.disco", model)
+    _edit(p, edit)
+    with pytest.raises(SchemaError, match=match):
+        load_bundle(p)
+
+
+@pytest.mark.parametrize("value, match", [(np.nan, "NaN or Inf"), (np.inf, "NaN or Inf"), (-1.0, "negative entries")])
+def test_bad_F_entries_are_refused_with_their_row(model, tmp_path, value, match):
+    from disco_core.errors import SchemaError
+
+    p = write_bundle(tmp_path / "m.disco", model)
+    F = np.load(p / "F.npy")
+    F[7, 3, 1] = value
+    np.save(p / "F.npy", F)
+    with pytest.raises(SchemaError, match=f"{match} \\(row 7\\)"):
+        load_bundle(p)
+    assert load_bundle(p, check_values=False).F.shape == F.shape  # the caller may skip the pass
