@@ -38,6 +38,10 @@ the number of frames):
    channel whose mean is below ``detect_sigma`` times the mean noise sigma of its samples is set to 0
    (still observed; ``Resampled.censored`` marks entries censored in all channels), see below.
 
+Steps 1-4 of one view are :func:`resample_view`, into a :class:`ResampleState`; states of consecutive
+groups of views merge, so the views can also be resampled on Dask workers (:mod:`.distributed`) or while
+they are acquired (:mod:`.online`) — :func:`resample_capture`'s ``engine``.
+
 Departures from the paper, and why (numbers: ``tests/core/test_resample.py`` and the report):
 
 - **hat-function sampling** (``sampling="hat"``, default; ``"bilinear"`` is §6.1's "look-up of the
