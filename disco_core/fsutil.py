@@ -92,12 +92,22 @@ def load_npy(path: str | Path, mmap: bool = False) -> np.ndarray:
         raise InputError(f"cannot read array: {exc}", str(path)) from exc
 
 
-def read_json(path: str | Path) -> dict:
+def read_json(path: str | Path, strict: bool = False) -> dict:
+    """A JSON object from ``path``. ``strict`` (files a person may edit: capture manifests): duplicate keys,
+    ``NaN`` / ``Infinity`` literals and runaway nesting are refused (:func:`disco_core.schema.loads`)."""
     path = Path(path)
     if not path.is_file():
         raise InputError("file not found", str(path))
     try:
-        obj = json.loads(path.read_text())
+        raw = path.read_text()
+        if strict:
+            from .schema import loads
+
+            obj = loads(raw, str(path))
+        else:
+            obj = json.loads(raw)
+    except RecursionError as exc:
+        raise InputError("JSON nested too deeply", str(path)) from exc
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not valid JSON: {exc}", str(path)) from exc
     if not isinstance(obj, dict):

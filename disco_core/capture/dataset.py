@@ -24,6 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
+from .. import schema
 from ..constants import CHANNELS
 from ..errors import FrameError, SchemaError
 from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json, safe_join
@@ -92,46 +93,87 @@ def _require(d: dict, keys, where: str):
         raise SchemaError(f"missing fields {missing}", where, "re-create the dataset with `disco simulate` or `disco acquire`")
 
 
+#: the keys of a view, its camera and its projector (refused otherwise, with a "did you mean")
+_VIEW_KEYS = ("index", "camera_index", "turntable_deg", "camera", "projector", "lasers", "lit_image")
+_CAMERA_KEYS = ("K", "R", "t", "width", "height")
+_PROJECTOR_KEYS = ("position", "R")
+#: the physical ranges of the manifest's numbers
+ETA_RANGE = (1.0, 3.0)
+BEAM_RADIUS_MAX_MM = 50.0
+LASER_POWER_MAX_MW = 1e4
+
+
+def _camera(d: dict, where: str) -> Camera:
+    schema.known_keys(d, _CAMERA_KEYS, where)
+    w = schema.number(d, "width", where, 1, schema.MAX_IMAGE_SIDE, integer=True)
+    h = schema.number(d, "height", where, 1, schema.MAX_IMAGE_SIDE, integer=True)
+    K = schema.array(d, "K", where, (3, 3))
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0]) and K[1, 0] == 0 and K[2, 0] == 0):
+        raise SchemaError(f"K = {K.tolist()} is not an intrinsic matrix", where,
+                          "give [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)")
+    return Camera(K, schema.rotation(d, "R", where), schema.array(d, "t", where, (3,)), w, h)
+
+
+def _view(d, i: int, n_grid: int, root: Path, where: str) -> View:
+    w = f"{where} view {i}"
+    if not isinstance(d, dict):
+        raise SchemaError(f"view {i} is {type(d).__name__}, expected a table", where)
+    schema.known_keys(d, _VIEW_KEYS, w)
+    index = schema.number(d, "index", w, 0, 1e9, integer=True)
+    if index != i:
+        raise SchemaError(f"view {i} has index {index}", where, "views are listed in index order 0, 1, ...")
+    cam = _camera(schema.table(d, "camera", w), f"{w} camera")
+    pj = schema.table(d, "projector", w)
+    schema.known_keys(pj, _PROJECTOR_KEYS, f"{w} projector")
+    projector = Projector(schema.array(pj, "position", f"{w} projector", (3,)), schema.rotation(pj, "R", f"{w} projector"))
+    lasers = schema.items(d, "lasers", w)
+    if any(isinstance(x, bool) or not isinstance(x, int) for x in lasers):
+        raise SchemaError("'lasers' must be laser-grid indices (integers)", w)
+    lasers = np.asarray(lasers, np.int64)
+    if lasers.size and (lasers.min() < 0 or lasers.max() >= n_grid):
+        raise SchemaError(f"view {i} names laser positions outside the grid of {n_grid}", where)
+    if lasers.size and np.any(np.diff(lasers) <= 0):
+        raise SchemaError(f"view {i}'s laser positions are not sorted and distinct", where)
+    lit = schema.text(d, "lit_image", w)
+    safe_join(root, lit, w)
+    return View(index, schema.number(d, "camera_index", w, 0, 1e6, integer=True),
+                schema.number(d, "turntable_deg", w, -3600.0, 3600.0), cam, projector, lasers, lit)
+
+
 def read_manifest(root: str | Path) -> Manifest:
-    """Parse and validate ``root/manifest.json`` (version, fields, paths inside ``root``)."""
+    """Parse and validate ``root/manifest.json``: version, fields, types, physical ranges (:mod:`..schema`),
+    poses (orthonormal rotations, intrinsic matrices), paths inside ``root``."""
     root = Path(root)
     mpath = root / "manifest.json"
-    raw = read_json(mpath)
+    raw = read_json(mpath, strict=True)
     where = str(mpath)
     if raw.get("format") != FORMAT:
         raise SchemaError(f"format is {raw.get('format')!r}, expected {FORMAT!r}", where)
     ver = raw.get("schema_version")
-    if ver != SCHEMA_VERSION:
+    if ver != SCHEMA_VERSION or isinstance(ver, bool):
         raise SchemaError(f"unknown schema_version {ver!r} (this disco reads {SCHEMA_VERSION})", where,
                           "upgrade disco or re-export the dataset")
     _require(raw, ["units", "mesh", "laser_grid", "lasers", "views", "eta", "value_per_radiance",
                    "white_balance", "frame_storage"], where)
     if raw["units"] != "mm":
         raise SchemaError(f"units {raw['units']!r}; datasets are stored in 'mm'", where)
-    safe_join(root, raw["mesh"], where)
-    grid = load_npy(safe_join(root, raw["laser_grid"], where))
-    if grid.ndim != 2 or grid.shape[1] != 2 or not np.all(np.isfinite(grid)):
-        raise SchemaError(f"laser grid has shape {grid.shape}, expected finite (L, 2)", where)
-    lasers = raw["lasers"]
-    if [l.get("name") for l in lasers] != list(CHANNELS):
+    safe_join(root, schema.text(raw, "mesh", where), where)
+    grid = load_npy(safe_join(root, schema.text(raw, "laser_grid", where), where))
+    if grid.ndim != 2 or grid.shape[1] != 2 or grid.dtype.kind != "f" or not np.all(np.isfinite(grid)):
+        raise SchemaError(f"laser grid has shape {grid.shape} {grid.dtype}, expected finite (L, 2) floats", where)
+    lasers = schema.items(raw, "lasers", where)
+    if [l.get("name") if isinstance(l, dict) else None for l in lasers] != list(CHANNELS):
         raise SchemaError(f"lasers must be {list(CHANNELS)} in that order", where)
-    views = []
-    for i, vd in enumerate(raw["views"]):
-        try:
-            v = View.from_dict(vd)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise SchemaError(f"view {i} is malformed: {exc}", where) from exc
-        safe_join(root, v.lit_image, f"{where} view {i}")
-        if v.index != i:
-            raise SchemaError(f"view {i} has index {v.index}", where)
-        if v.lasers.size and (v.lasers.min() < 0 or v.lasers.max() >= len(grid)):
-            raise SchemaError(f"view {i} names laser positions outside the grid of {len(grid)}", where)
-        views.append(v)
-    wb = np.asarray(raw["white_balance"], float)
-    if wb.shape != (3,) or not np.all(wb > 0):
+    for l in lasers:
+        schema.number(l, "power_mw", f"{where} laser {l['name']}", 0.0, LASER_POWER_MAX_MW, open_lo=True)
+    views = [_view(vd, i, len(grid), root, where) for i, vd in enumerate(schema.items(raw, "views", where, 1))]
+    eta = schema.number(raw, "eta", where, *ETA_RANGE)
+    vpr = schema.number(raw, "value_per_radiance", where, 0.0, 1e30, open_lo=True)
+    wb = schema.array(raw, "white_balance", where, (3,))
+    if not np.all(wb > 0):
         raise SchemaError("white_balance must be three positive numbers", where)
-    return Manifest(root, raw, views, grid.astype(np.float64), lasers, float(raw["eta"]),
-                    float(raw["value_per_radiance"]), wb, float(raw.get("beam_radius_mm", 0.0)))
+    beam = schema.number(raw, "beam_radius_mm", where, 0.0, BEAM_RADIUS_MAX_MM, default=0.0)
+    return Manifest(root, raw, views, grid.astype(np.float64), lasers, eta, vpr, wb, beam)
 
 
 class CaptureDataset:

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, schema
 from ..dtypes import F16_PEAK
 from ..errors import SchemaError
 from ..fsutil import (atomic_save_npy, atomic_save_npy_blocks, atomic_write_json, commit_folder, load_npy, read_json,
@@ -180,25 +180,26 @@ def load_bundle(path: str | Path, mmap: bool = True, check_values: bool = True) 
     if meta.get("schema_version") not in READABLE_VERSIONS:
         raise SchemaError(f"unknown schema_version {meta.get('schema_version')!r} (this disco reads "
                           f"{SCHEMA_VERSION})", where, "upgrade disco or re-run `disco process`")
-    files = _section(meta, "files", where)
-    fmeta = _section(meta, "F", where)
-    eta = _number(meta, "eta", where, 1.0, 3.0)
-    scale = _number(fmeta, "scale", f"{where} [F]", 0.0, float(np.finfo(np.float64).max), default=1.0, open_low=True)
+    files = schema.table(meta, "files", where)
+    fmeta = schema.table(meta, "F", where)
+    eta = schema.number(meta, "eta", where, 1.0, 3.0)
+    scale = schema.number(fmeta, "scale", f"{where} [F]", 0.0, float(np.finfo(np.float64).max), default=1.0,
+                          open_lo=True)
     for key in ("mesh", "lit", "confidence"):
-        _text(files, key, f"{where} [files]")
+        schema.text(files, key, f"{where} [files]")
     mesh = load_mesh(safe_join(path, files["mesh"], where), unit="mm")
     n = mesh.n_vertices
     if isinstance(fmeta, dict) and fmeta.get("dtype") == "compact":
         from .compact import load_compact
 
         F = load_compact(path, fmeta, n, where)
-        bits = load_npy(safe_join(path, _text(files, "observed_bits", f"{where} [files]"), where))
+        bits = load_npy(safe_join(path, schema.text(files, "observed_bits", f"{where} [files]"), where))
         if bits.dtype != np.uint8 or bits.shape != ((n * n + 7) // 8,):
             raise SchemaError(f"{files['observed_bits']} has {bits.shape} {bits.dtype}, expected "
                               f"({(n * n + 7) // 8},) uint8", where)
         observed = np.unpackbits(bits, count=n * n).astype(bool).reshape(n, n)
     else:
-        F = load_npy(safe_join(path, _text(fmeta, "file", f"{where} [F]"), where), mmap=mmap)
+        F = load_npy(safe_join(path, schema.text(fmeta, "file", f"{where} [F]"), where), mmap=mmap)
         if F.shape != (n, n, 3):
             raise SchemaError(f"F has shape {F.shape}, expected ({n}, {n}, 3) for a mesh of {n} vertices", where)
         if F.dtype not in (np.float32, np.float16):
@@ -208,7 +209,7 @@ def load_bundle(path: str | Path, mmap: bool = True, check_values: bool = True) 
                               where, "the bundle is from two different writes: re-run `disco process`")
         if check_values:
             _check_F_values(F, str(path / fmeta["file"]))
-        observed = load_npy(safe_join(path, _text(files, "observed", f"{where} [files]"), where))
+        observed = load_npy(safe_join(path, schema.text(files, "observed", f"{where} [files]"), where))
     lit = load_npy(safe_join(path, files["lit"], where))
     conf = load_npy(safe_join(path, files["confidence"], where))
     if observed.shape != (n, n) or lit.shape != (n,) or conf.shape != (n,):
@@ -229,32 +230,6 @@ def load_bundle(path: str | Path, mmap: bool = True, check_values: bool = True) 
 
 #: the largest local kernel a bundle may name (texels per side; the paper's is 7)
 MAX_KERNEL_SIZE = 31
-
-
-def _section(d: dict, key: str, where: str) -> dict:
-    v = d.get(key)
-    if not isinstance(v, dict):
-        raise SchemaError(f"{key!r} is {'missing' if v is None else type(v).__name__}, expected a table", where,
-                          "re-run `disco process`")
-    return v
-
-
-def _text(d: dict, key: str, where: str) -> str:
-    v = d.get(key)
-    if not isinstance(v, str) or not v or "\0" in v:
-        raise SchemaError(f"{key!r} is {v!r}, expected a relative file name", where, "re-run `disco process`")
-    return v
-
-
-def _number(d: dict, key: str, where: str, lo: float, hi: float, default=None, open_low: bool = False) -> float:
-    """``d[key]`` as a float in [lo, hi] (``(lo, hi]`` with ``open_low``); booleans are refused."""
-    v = d.get(key, default)
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and \
-        (v > lo if open_low else v >= lo) and v <= hi
-    if not ok:
-        rng = f"{'(' if open_low else '['}{lo:g}, {hi:g}]"
-        raise SchemaError(f"{key} = {v!r}, expected a finite number in {rng}", where, "re-run `disco process`")
-    return float(v)
 
 
 def _check_F_values(F: np.ndarray, where: str) -> None:

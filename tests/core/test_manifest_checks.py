@@ -1,0 +1,101 @@
+"""A capture manifest with a wrong type, a non-finite or out-of-range number, a bad pose, an unknown key,
+a duplicate key or runaway nesting is refused with a message naming the file and the item — never a
+traceback, never a silently different capture."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from disco_core.capture.dataset import CaptureDataset
+from disco_core.cli import main
+from disco_core.errors import DiscoError
+from test_capture_format import _tiny_dataset
+
+
+@pytest.fixture
+def capture(tmp_path, sphere_mesh):
+    return _tiny_dataset(tmp_path / "cap", sphere_mesh)
+
+
+def _edit(root, fn):
+    p = root / "manifest.json"
+    m = json.loads(p.read_text())
+    fn(m)
+    p.write_text(json.dumps(m))
+
+
+def _cam(m):
+    return m["views"][0]["camera"]
+
+
+MUTATIONS = [
+    (lambda m: m.update(eta="x"), "eta"),
+    (lambda m: m.update(eta=True), "eta"),
+    (lambda m: m.update(eta=0), "eta"),
+    (lambda m: m.update(eta=-1), "eta"),
+    (lambda m: m.update(eta=1e308), "eta"),
+    (lambda m: m.update(value_per_radiance=True), "value_per_radiance"),
+    (lambda m: m.update(value_per_radiance=0), "value_per_radiance"),
+    (lambda m: m.update(views={"a": 1}), "'views'"),
+    (lambda m: m.update(views=[]), "'views'"),
+    (lambda m: m.update(views=[5]), "view 0"),
+    (lambda m: m.update(white_balance=[1, 1]), "white_balance"),
+    (lambda m: m.update(white_balance=[1, True, 1]), "white_balance"),
+    (lambda m: m.update(beam_radius_mm=-1), "beam_radius_mm"),
+    (lambda m: m["lasers"][0].update(power_mw=True), "power_mw"),
+    (lambda m: m["lasers"][1].update(power_mw=-3), "power_mw"),
+    (lambda m: _cam(m).update(width=1e9), "width"),
+    (lambda m: _cam(m).update(width=-4), "width"),
+    (lambda m: _cam(m).update(width=32.5), "width"),
+    (lambda m: _cam(m).update(height="24"), "height"),
+    (lambda m: _cam(m).update(K=[[0, 0, 16], [0, 0, 12], [0, 0, 1]]), "intrinsic"),
+    (lambda m: _cam(m).update(K=[1, 2, 3]), "'K'"),
+    (lambda m: _cam(m).update(R=[[1, 0, 0], [0, 1, 0], [0, 0, 2]]), "not a rotation"),
+    (lambda m: _cam(m).update(R=[[1, 0, 0], [0, 1, 0], [0, 0, -1]]), "not a rotation"),
+    (lambda m: _cam(m).update(t=[0, 0]), "'t'"),
+    (lambda m: _cam(m).update(zoom=2), "unknown key 'zoom'"),
+    (lambda m: m["views"][0].update(lasers=[1, 0]), "sorted"),
+    (lambda m: m["views"][0].update(lasers=[0, True]), "integers"),
+    (lambda m: m["views"][0].update(lit_imagee="x"), "did you mean 'lit_image'"),
+    (lambda m: m["views"][0]["projector"].update(R=[[0, 0, 0]] * 3), "not a rotation"),
+    (lambda m: m["views"][0].update(index=3), "index"),
+    (lambda m: m.update(mesh="a\0b"), "'mesh'"),
+]
+
+
+@pytest.mark.parametrize("edit, match", MUTATIONS)
+def test_bad_manifest_fields_are_refused_by_name(capture, edit, match):
+    _edit(capture, edit)
+    with pytest.raises(DiscoError, match=match) as e:
+        CaptureDataset(capture)
+    assert "manifest.json" in str(e.value)
+
+
+def test_nan_pose_is_refused(capture):
+    text = (capture / "manifest.json").read_text()
+    m = json.loads(text)
+    m["views"][0]["camera"]["t"][0] = float("nan")  # json.dumps writes the NaN literal
+    (capture / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DiscoError, match="NaN is not a JSON number"):
+        CaptureDataset(capture)
+
+
+def test_duplicate_keys_and_deep_nesting_are_refused(capture, capsys):
+    p = capture / "manifest.json"
+    text = p.read_text()
+    p.write_text(text.replace('"eta": 1.3', '"eta": 1.3, "eta": 1.5'))
+    with pytest.raises(DiscoError, match="duplicate key 'eta'"):
+        CaptureDataset(capture)
+    p.write_text('{"a": ' * 100_000 + "1" + "}" * 100_000)
+    with pytest.raises(DiscoError, match="nested too deeply"):
+        CaptureDataset(capture)
+    assert main(["validate", str(capture)]) == 2  # one clean line through the CLI
+    err = capsys.readouterr().err
+    assert "nested too deeply" in err and "Traceback" not in err
+
+
+def test_the_untouched_manifest_still_loads(capture):
+    ds = CaptureDataset(capture)
+    assert len(ds.views) == 1 and np.allclose(ds.manifest.white_balance, 1)
