@@ -220,7 +220,8 @@ def load_scene(path: str | Path) -> Scene:
         raise SchemaError(f"rig.frame_compression {comp!r}", where, "use none, rle, zips, zip or piz")
     ev = top.table("evaluate")
     light_tables = ev.tables("lights")
-    lights = [parse_light_table(l.d, where, path.parent, prefix=l.prefix) for l in light_tables]
+    lights = [parse_light_table(l.d, where, path.parent, prefix=l.prefix, other_keys=("camera",))
+              for l in light_tables]
     names = [l.name for l in lights]
     if len(set(names)) != len(names):
         raise SchemaError(f"evaluate.lights names repeat: {names}", where)

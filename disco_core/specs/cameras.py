@@ -26,8 +26,8 @@ class CameraSpec:
 def camera_spec(r: TableReader, template: CameraSpec | None = None, posed: bool = True) -> CameraSpec:
     """A camera table; ``posed`` cameras need a ``position`` (the ``[rig.camera]`` template has none);
     keys missing from the table come from ``template``."""
-    w = int(r.num("width", template.width if template else ..., lo=8, hi=16384))
-    h = int(r.num("height", template.height if template else ..., lo=8, hi=16384))
+    w = int(r.num("width", template.width if template else ..., lo=8, hi=16384, integer=True))
+    h = int(r.num("height", template.height if template else ..., lo=8, hi=16384, integer=True))
     fov = r.num("fov_x_deg", template.fov_x_deg if template else ..., lo=1, hi=170)
     pos = r.vec("position") if posed else np.zeros(3)
     tgt = r.vec("target") if "target" in r.d else np.zeros(3)
@@ -48,7 +48,9 @@ def parse_camera_table(d: dict, where: str, prefix: str = "camera.") -> CameraSp
     for k in ("position", "target"):
         if k not in d:
             raise SchemaError(f"missing key {prefix + k!r}", where, "a camera needs a position and a target (mm)")
-    return camera_spec(r)
+    cam = camera_spec(r)
+    r.refuse_unread("a camera")
+    return cam
 
 
 __all__ = ["CameraSpec", "camera_spec", "parse_camera_table"]

@@ -123,6 +123,8 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
     tgt = r.vec("target") if typ == "spot" else None
     if tgt is not None and np.linalg.norm(tgt - pos) < 1e-9:
         raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the spot at a point away from it")
+    if typ != "spot":
+        return LightSpec(name, typ, color, position=pos)
     return LightSpec(name, typ, color, position=pos, target=tgt,
                      cone_deg=r.num("cone_deg", 30.0, lo=0.1, hi=89.9), blend=r.num("blend", 0.1, lo=0, hi=1))
 
@@ -212,14 +214,20 @@ def _projector(r: TableReader, name: str, pos: np.ndarray, color: np.ndarray, ba
                      pattern=pattern, pattern_params=params)
 
 
-def parse_light_table(d: dict, where: str, base_dir: str | Path | None = None, prefix: str = "") -> LightSpec:
+def parse_light_table(d: dict, where: str, base_dir: str | Path | None = None, prefix: str = "",
+                      other_keys: tuple = ()) -> LightSpec:
     """One light from a TOML table (a scene's ``[[evaluate.lights]]``, a light file's ``[[lights]]``).
     ``base_dir``: the folder a projector's relative ``texture`` path is resolved against (the TOML
     file's folder; default: the working directory). Raises ``SchemaError`` naming ``where`` and the key
-    (``prefix`` + key, e.g. ``evaluate.lights[0].``)."""
+    (``prefix`` + key, e.g. ``evaluate.lights[0].``), also for a key this light type does not read
+    (``other_keys``: keys the caller reads itself, e.g. a scene light's ``camera``)."""
     if not isinstance(d, dict):
         raise SchemaError("a light must be a table", where)
-    return _light(TableReader(d, where, prefix), None if base_dir is None else Path(base_dir))
+    r = TableReader(d, where, prefix)
+    light = _light(r, None if base_dir is None else Path(base_dir))
+    r.used.update(other_keys)
+    r.refuse_unread(f"a {light.type} light")
+    return light
 
 
 def load_lights(path: str | Path) -> list[LightSpec]:

@@ -14,24 +14,40 @@ class TableReader:
 
     def __init__(self, d: dict, where: str, prefix: str = ""):
         self.d, self.where, self.prefix = d, where, prefix
+        self.used: set = set()  # keys read so far (:meth:`refuse_unread`)
 
     def _key(self, k):
         return f"{self.prefix}{k}"
 
+    def refuse_unread(self, what: str) -> None:
+        """Refuse keys of the table that nothing read (a typo like ``intensityy``, or a key this ``what``
+        does not use), suggesting the nearest key that was read."""
+        import difflib
+
+        for k in self.d:
+            if k not in self.used:
+                near = difflib.get_close_matches(str(k), sorted(self.used), n=1)
+                raise SchemaError(f"unknown key {self._key(k)!r} for {what}", self.where,
+                                  f"did you mean {self._key(near[0])!r}?" if near else
+                                  f"{what} reads {', '.join(sorted(self.used)) or 'no keys'}")
+
     def get(self, k, default=...):
+        self.used.add(k)
         if k not in self.d:
             if default is ...:
                 raise SchemaError(f"missing key {self._key(k)!r}", self.where)
             return default
         return self.d[k]
 
-    def num(self, k, default=..., lo=None, hi=None) -> float:
+    def num(self, k, default=..., lo=None, hi=None, integer: bool = False) -> float:
         v = self.get(k, default)
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise SchemaError(f"{self._key(k)} must be a number, got {v!r}", self.where)
         v = float(v)
         if (lo is not None and v < lo) or (hi is not None and v > hi) or not np.isfinite(v):
             raise SchemaError(f"{self._key(k)} = {v} outside [{lo}, {hi}]", self.where)
+        if integer and not v.is_integer():
+            raise SchemaError(f"{self._key(k)} = {v} must be a whole number", self.where)
         return v
 
     def vec(self, k, n=3, default=...) -> np.ndarray:
