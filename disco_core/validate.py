@@ -22,13 +22,21 @@ def validate_path(path: Path) -> str:
         from .capture.dataset import CaptureDataset
 
         ds = CaptureDataset(path)
+        mesh = ds.mesh  # loads and checks the mesh
         ds.verify()
-        n = sum(len(v.lasers) for v in ds.views) * len(ds.manifest.colors)
+        n = ds.check_coverage()
+        for v in ds.views:
+            ds.lit_image(v.index)  # decodes: size, finiteness
         acq = ds.manifest.raw.get("acquisition")
         if isinstance(acq, dict) and acq.get("frames") == "discarded":
-            return (f"capture {path}: {len(ds.views)} views, {n} laser frames processed online and discarded; "
-                    f"lit images present with matching checksums")
-        return f"capture {path}: {len(ds.views)} views, {n} frames, all present with matching checksums"
+            return (f"capture {path}: {len(ds.views)} views, mesh {mesh.n_vertices} vertices, {n} laser frames "
+                    f"processed online and discarded; lit images present with matching checksums")
+        for v in ds.views:  # every frame decodes at its size with finite pixels
+            for c in ds.manifest.colors:
+                for s in range(0, v.lasers.size, 64):
+                    ds.read_frames(v.index, c, v.lasers[s:s + 64])
+        return (f"capture {path}: {len(ds.views)} views, mesh {mesh.n_vertices} vertices, {n} frames, all journaled, "
+                f"present with matching checksums and decodable")
     if (path / "model.json").is_file():
         import numpy as np
 

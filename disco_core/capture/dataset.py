@@ -199,12 +199,24 @@ class CaptureDataset:
     def frame_path(self, view: int, color: str, laser: int) -> Path:
         return self.root / frame_relpath(view, color, laser)
 
+    def _check_view_folder(self, view: int) -> None:
+        """The view's frame folder must lie inside the capture (a symlink out of it is refused)."""
+        ok = self.__dict__.setdefault("_folders_ok", set())
+        if view not in ok:
+            safe_join(self.root, f"frames/v{view:03d}", str(self.root / "manifest.json"))
+            ok.add(view)
+
     def read_frames(self, view: int, color: str, lasers) -> np.ndarray:
-        """``(len(lasers), H, W) float32`` frames of one view and colour."""
+        """``(len(lasers), H, W) float32`` frames of one view and colour (symbolic links refused: every
+        frame is a file of the capture)."""
         cam = self.views[view].camera
+        self._check_view_folder(view)
         out = np.empty((len(lasers), cam.height, cam.width), np.float32)
         for j, l in enumerate(lasers):
-            a = read_frame(self.frame_path(view, color, int(l)), (cam.height, cam.width), out[j])
+            p = self.frame_path(view, color, int(l))
+            if p.is_symlink():
+                raise FrameError("frame is a symbolic link", str(p), "copy the frame into the capture folder")
+            a = read_frame(p, (cam.height, cam.width), out[j])
             if not np.may_share_memory(a, out):  # decoded elsewhere (not a plain frame): copy it in
                 out[j] = a
         return out
@@ -226,15 +238,44 @@ class CaptureDataset:
         if not p.is_file():
             raise SchemaError("journal.jsonl is missing", str(self.root))
         out = []
-        lines = p.read_text().splitlines()
+        try:
+            lines = p.read_text(encoding="utf-8").splitlines()
+        except UnicodeDecodeError as exc:
+            raise SchemaError(f"journal is not UTF-8 text ({exc})", str(p), "restore it from a backup") from exc
         for i, line in enumerate(lines):
             try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
+                e = json.loads(line)
+            except (json.JSONDecodeError, RecursionError):
                 if i == len(lines) - 1:
                     break
                 raise SchemaError(f"journal line {i + 1} is not JSON", str(p))
+            if not isinstance(e, dict):
+                raise SchemaError(f"journal line {i + 1} is {line[:40]!r}, not a JSON object", str(p))
+            if "file" in e and (not isinstance(e["file"], str) or not isinstance(e.get("crc32"), int)
+                                or isinstance(e.get("crc32"), bool)):
+                raise SchemaError(f"journal line {i + 1} has no file name and integer crc32", str(p))
+            if "event" not in e and "file" in e and not (isinstance(e.get("view"), int) and isinstance(e.get("laser"), int)
+                                                        and isinstance(e.get("color"), str)):
+                raise SchemaError(f"journal line {i + 1}: a frame's view, colour and laser are missing or mistyped",
+                                  str(p))
+            out.append(e)
         return out
+
+    def check_coverage(self) -> int:
+        """Every frame the manifest's views list is journaled (a deleted view or frame is named); returns
+        the number of laser frames."""
+        got = {(int(e["view"]), str(e["color"]), int(e["laser"])) for e in self.journal()
+               if "event" not in e and {"view", "color", "laser"} <= set(e)}
+        n = 0
+        for v in self.views:
+            for c in self.manifest.colors:
+                for l in v.lasers:
+                    n += 1
+                    if (v.index, c, int(l)) not in got:
+                        raise FrameError(f"view {v.index} colour {c} laser {int(l)} is in the manifest but not in the "
+                                         f"journal", str(self.root / "journal.jsonl"),
+                                         "resume the acquisition (`disco acquire ... --resume`) or re-simulate")
+        return n
 
     def verify(self) -> None:
         """Check every journaled frame exists with its CRC (``disco validate``). A capture whose laser frames

@@ -99,3 +99,42 @@ def test_duplicate_keys_and_deep_nesting_are_refused(capture, capsys):
 def test_the_untouched_manifest_still_loads(capture):
     ds = CaptureDataset(capture)
     assert len(ds.views) == 1 and np.allclose(ds.manifest.white_balance, 1)
+
+
+def test_validate_finds_unjournaled_frames_and_bad_journal_lines(capture, capsys):
+    assert main(["validate", str(capture)]) == 0
+    assert "all journaled" in capsys.readouterr().out
+    j = capture / "journal.jsonl"
+    lines = j.read_text().splitlines()
+    j.write_text("\n".join(l for l in lines if '"laser": 1' not in l or '"color": "g"' not in l) + "\n")
+    assert main(["validate", str(capture)]) == 2
+    assert "colour g laser 1 is in the manifest but not in the journal" in capsys.readouterr().err
+    for bad in ("5", "null", '{"file": "frames/v000/r_00000.exr"}'):
+        j.write_text("\n".join([bad] + lines) + "\n")
+        assert main(["validate", str(capture)]) == 2
+        err = capsys.readouterr().err
+        assert "journal line 1" in err and "Traceback" not in err
+    j.write_bytes(b"\xff\xfe" + "\n".join(lines).encode())
+    assert main(["validate", str(capture)]) == 2
+    assert "UTF-8" in capsys.readouterr().err
+
+
+def test_frames_linked_out_of_the_capture_are_refused(capture, tmp_path):
+    from disco_core.errors import FrameError
+
+    ds = CaptureDataset(capture)
+    f = ds.frame_path(0, "r", 0)
+    outside = tmp_path / "elsewhere.exr"
+    outside.write_bytes(f.read_bytes())
+    f.unlink()
+    f.symlink_to(outside)
+    with pytest.raises(FrameError, match="symbolic link"):
+        ds.read_frames(0, "r", [0])
+    f.unlink()
+    f.write_bytes(outside.read_bytes())
+    folder = capture / "frames" / "v000"
+    moved = tmp_path / "v000"
+    folder.rename(moved)
+    folder.symlink_to(moved, target_is_directory=True)
+    with pytest.raises(DiscoError, match="escapes"):
+        CaptureDataset(capture).read_frames(0, "r", [0])
