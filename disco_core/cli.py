@@ -27,15 +27,30 @@ from .constants import CLOSURE_FRAMES
 from .errors import DiscoError, InputError
 
 
-class _Progress:
-    """tqdm progress bars keyed by stage name; silent when stderr is not a terminal and quiet is set."""
+#: seconds between progress lines when stderr is not a terminal (a log file, CI, a pipeline)
+LOG_PROGRESS_S = 10.0
 
-    def __init__(self, quiet: bool = False):
+
+class _Progress:
+    """Progress keyed by stage name: tqdm bars on a terminal; elsewhere (a log, CI, a pipeline) one plain
+    line per stage at most every :data:`LOG_PROGRESS_S` seconds and at its end; nothing when quiet."""
+
+    def __init__(self, quiet: bool = False, tty: bool | None = None):
         self.quiet = quiet
+        self.tty = sys.stderr.isatty() if tty is None else tty
         self.bars = {}
+        self.last: dict[str, float] = {}
 
     def __call__(self, stage: str, i: int, n: int) -> None:
         if self.quiet:
+            return
+        if not self.tty:
+            import time
+
+            now = time.monotonic()
+            if i >= n or now - self.last.get(stage, -LOG_PROGRESS_S) >= LOG_PROGRESS_S:
+                self.last[stage] = now
+                print(f"{stage}: {i}/{n} ({100.0 * i / max(n, 1):.0f} %)", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
 

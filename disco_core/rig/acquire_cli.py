@@ -36,13 +36,27 @@ def _cmd_plan(a) -> int:
 
 
 class _Bar:
-    """tqdm progress with frames/s and ETA; fault messages printed above the bar."""
+    """tqdm progress with frames/s and ETA on a terminal (plain lines every few seconds elsewhere); fault
+    messages printed above the bar."""
 
-    def __init__(self, quiet: bool):
+    def __init__(self, quiet: bool, tty: bool | None = None):
         self.quiet, self.bar = quiet, None
+        self.tty = sys.stderr.isatty() if tty is None else tty
+        self.last = -1e9
 
     def __call__(self, p) -> None:
         if self.quiet:
+            return
+        if not self.tty:  # a log: a plain line every LOG_PROGRESS_S seconds and at the end
+            import time
+
+            from ..cli import LOG_PROGRESS_S
+
+            now = time.monotonic()
+            if p.done >= p.total or now - self.last >= LOG_PROGRESS_S:
+                self.last = now
+                print(f"acquire: {p.done}/{p.total} captures, {p.fps:.1f} frames/s, ETA {_fmt_s(p.eta_s)}, "
+                      f"faults {p.faults}", file=sys.stderr, flush=True)
             return
         from tqdm import tqdm
 
