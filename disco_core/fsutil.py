@@ -88,8 +88,12 @@ def load_npy(path: str | Path, mmap: bool = False) -> np.ndarray:
         raise InputError("array file not found", str(path))
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except ValueError as exc:
-        raise InputError(f"cannot read array: {exc}", str(path)) from exc
+    except (ValueError, EOFError, OSError, SyntaxError, TypeError) as exc:  # a bad header raises any of them
+        raise InputError(f"cannot read array (empty, truncated or not a .npy file): {exc}", str(path),
+                         "re-create the file (re-run the command that wrote it)") from exc
+    except Exception as exc:  # tokenize.TokenError and other parser errors of a corrupt header
+        raise InputError(f"cannot read array header: {type(exc).__name__}: {exc}", str(path),
+                         "re-create the file (re-run the command that wrote it)") from exc
 
 
 def read_json(path: str | Path, strict: bool = False) -> dict:
@@ -120,6 +124,9 @@ def safe_join(root: str | Path, rel: str, where: str = "") -> Path:
     root = Path(root).resolve()
     if not isinstance(rel, str) or not rel or os.path.isabs(rel):
         raise InputError(f"path {rel!r} must be relative to its folder", where or str(root))
+    if "\0" in rel or any(len(part) > 255 for part in rel.replace("\\", "/").split("/")):
+        raise InputError(f"path {rel[:60]!r}... holds a NUL byte or a name longer than 255 characters",
+                         where or str(root), "use ordinary file names")
     p = (root / rel).resolve()
     if p != root and root not in p.parents:
         raise InputError(f"path {rel!r} escapes its folder {root}", where or str(root),

@@ -174,6 +174,12 @@ class Atlas:
         if kw["uv"].ndim != 2 or kw["uv"].shape[1] != 2 or kw["uv_faces"].ndim != 2 \
                 or kw["uv_faces"].shape[1] != 3 or kw["vmap"].shape != (len(kw["uv"]),):
             raise SchemaError("atlas uv / uv_faces / vmap have inconsistent shapes", where)
+        uvf = kw["uv_faces"]
+        if uvf.size and (uvf.min() < 0 or uvf.max() >= len(kw["uv"])):
+            raise SchemaError(f"atlas uv_faces index outside the {len(kw['uv'])} uv vertices", where,
+                              "re-run `disco process`")
+        if kw["vmap"].size and kw["vmap"].min() < 0:
+            raise SchemaError("atlas vmap holds negative vertex indices", where, "re-run `disco process`")
         link = kw["link"]
         if link.min() < -1 or link.max() >= S * S or not kw["chart_texel"].ravel()[link[link >= 0]].all():
             raise SchemaError("atlas links point outside the chart texels", where, "re-run `disco process`")

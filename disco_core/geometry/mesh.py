@@ -198,6 +198,12 @@ def load_mesh(path: str | Path, unit: str = "mm", scale: float | None = None, up
         raise MeshError(f"cannot read mesh: {exc}", str(path)) from exc
     if not hasattr(tm, "faces") or len(tm.faces) == 0:
         raise MeshError("file holds no triangles", str(path))
+    faces, nv = np.asarray(tm.faces), len(tm.vertices)
+    if faces.min() < 0 or faces.max() >= nv:  # before trimesh indexes with them
+        raise MeshError(f"a face names vertex {int(faces.max()) if faces.max() >= nv else int(faces.min())} of "
+                        f"{nv}", str(path), "repair the mesh file")
+    if not np.all(np.isfinite(np.asarray(tm.vertices, np.float64))):
+        raise MeshError("vertex coordinates hold NaN or Inf", str(path), "repair the mesh file")
     tm.merge_vertices()
     v = np.asarray(tm.vertices, dtype=np.float64) @ _UP_TO_Z[up].T
     v = v * UNIT_TO_MM[unit] * (1.0 if scale is None else float(scale))

@@ -102,6 +102,10 @@ class LightSpec:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
 
+#: the largest intensity a light may have (mW/sr; beyond, relit radiances leave float32's range)
+MAX_INTENSITY = 1e12
+
+
 def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
     name = str(r.get("name"))
     typ = str(r.get("type"))
@@ -116,8 +120,9 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
         return _beam(r, name)
     pos = r.vec("position")
     color = r.vec("intensity", default=[1.0, 1.0, 1.0])
-    if np.any(color < 0):
-        raise SchemaError(f"{r.prefix}intensity {color.tolist()} is negative", r.where, "use intensities >= 0 (mW/sr)")
+    if np.any(color < 0) or np.any(color > MAX_INTENSITY):
+        raise SchemaError(f"{r.prefix}intensity {color.tolist()} outside [0, {MAX_INTENSITY:g}]", r.where,
+                          "use intensities >= 0 (mW/sr) of a real lamp")
     if typ == "projector":
         return _projector(r, name, pos, color, base_dir)
     tgt = r.vec("target") if typ == "spot" else None

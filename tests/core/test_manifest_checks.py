@@ -138,3 +138,31 @@ def test_frames_linked_out_of_the_capture_are_refused(capture, tmp_path):
     folder.symlink_to(moved, target_is_directory=True)
     with pytest.raises(DiscoError, match="escapes"):
         CaptureDataset(capture).read_frames(0, "r", [0])
+
+
+def test_corrupt_arrays_meshes_and_names_are_refused(tmp_path, capsys):
+    from disco_core.fsutil import load_npy, safe_join
+    from disco_core.geometry.mesh import load_mesh
+
+    for name, data in (("empty.npy", b""), ("head.npy", b"\x93NUMPY\x01\x00\x10\x00{'descr': '<f4', 'fo"),
+                       ("junk.npy", b"not an array at all")):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(DiscoError, match="cannot read array"):
+            load_npy(tmp_path / name)
+    (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                                      "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+                                      "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    with pytest.raises(DiscoError, match="face names vertex 7 of 3"):
+        load_mesh(tmp_path / "bad.ply")
+    for rel in ("a\0b.exr", "x" * 300 + ".exr"):
+        with pytest.raises(DiscoError, match="NUL byte or a name longer"):
+            safe_join(tmp_path, rel)
+
+
+def test_absurd_light_intensity_is_refused(tmp_path):
+    from disco_core.specs.lights import load_lights
+
+    p = tmp_path / "l.toml"
+    p.write_text('[[lights]]\nname = "k"\ntype = "point"\nposition = [100.0, 0.0, 50.0]\nintensity = [1e308, 1, 1]\n')
+    with pytest.raises(DiscoError, match="intensity"):
+        load_lights(p)
