@@ -11,9 +11,41 @@ printed as they happen; Ctrl-C stops safely (lasers off) and says how to resume.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
+
+
+#: the prefix of the simulators' temporary folders (ptys, sockets) of `disco acquire --simulate`
+SIM_PREFIX = "disco-sim-"
+
+
+def remove_stale_sim_folders(root: str | Path | None = None) -> int:
+    """Remove the simulator folders of earlier runs that were killed (their ``owner.pid`` names no live
+    process; a folder without one is older than this rule and removed after an hour). Returns the count."""
+    import shutil
+    import time
+
+    n = 0
+    for d in Path(root or tempfile.gettempdir()).glob(f"{SIM_PREFIX}*"):
+        if not d.is_dir():
+            continue
+        try:
+            pid = int((d / "owner.pid").read_text())
+            alive = True
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                alive = False
+            except PermissionError:  # another user's live process
+                alive = True
+        except (OSError, ValueError):
+            alive = time.time() - d.stat().st_mtime < 3600
+        if not alive:
+            shutil.rmtree(d, ignore_errors=True)
+            n += 1
+    return n
 
 
 def _fmt_s(s: float) -> str:
@@ -98,7 +130,9 @@ def _cmd_acquire(a) -> int:
     if a.simulate:
         from .simulators import FaultPlan, SimulatedRig
 
-        tmp = tempfile.TemporaryDirectory(prefix="disco-sim-")
+        remove_stale_sim_folders()
+        tmp = tempfile.TemporaryDirectory(prefix=SIM_PREFIX)
+        (Path(tmp.name) / "owner.pid").write_text(str(os.getpid()))
         fp = (lambda s: FaultPlan(p=a.fault_p, seed=s)) if a.fault_p else (lambda s: None)
         sims = SimulatedRig(Path(tmp.name), "pty", turntable_plan=fp(a.seed), projector_plan=fp(a.seed + 1),
                             seed=a.seed, time_scale=a.sim_time_scale).start()

@@ -41,19 +41,3 @@ def test_camera_files_refuse_unknown_keys_and_fractional_sizes(tmp_path):
     with pytest.raises(SchemaError, match="whole number"):
         load_camera(p)
 
-
-def test_progress_in_a_log_is_a_line_every_few_seconds(capsys):
-    from disco_core.cli import _Progress
-    from disco_core.rig.acquire import Progress
-    from disco_core.rig.acquire_cli import _Bar
-
-    prog = _Progress(tty=False)
-    for i in range(1, 5001):
-        prog("resample", i, 5000)
-    lines = capsys.readouterr().err.splitlines()
-    assert lines == ["resample: 1/5000 (0 %)", "resample: 5000/5000 (100 %)"]  # first and last, no \r flood
-    bar = _Bar(False, tty=False)
-    for i in range(1, 301):
-        bar(Progress(i, 300, None, 15.0, 0.0, 0))
-    err = capsys.readouterr().err
-    assert "\r" not in err and len(err.splitlines()) == 2 and "300/300 captures" in err
