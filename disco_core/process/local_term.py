@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -367,14 +368,45 @@ def _fit_view(acc: KernelAccumulator, vs: _ViewSpots, tv: TexelView, spots: dict
                        "face": int(spots["face"][g[b]]), "bary": spots["bary"][g[b]].astype(np.float64)}
 
 
+def _save_partial(checkpoint, state: dict) -> None:
+    """The pass's sums after a view, pickled atomically with the checkpoint's fingerprint."""
+    if checkpoint is None:
+        return
+    import pickle
+
+    from ..fsutil import atomic_write_bytes
+
+    path, fp = checkpoint
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, pickle.dumps({"fingerprint": fp, **state}, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _load_partial(checkpoint) -> dict | None:
+    """The saved sums of an interrupted pass with the same fingerprint (our own work folder), else None."""
+    if checkpoint is None or not Path(checkpoint[0]).is_file():
+        return None
+    import pickle
+
+    try:
+        with open(checkpoint[0], "rb") as f:
+            state = pickle.load(f)
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError):
+        return None
+    return state if isinstance(state, dict) and state.get("fingerprint") == checkpoint[1] else None
+
+
 def estimate_local(dataset, atlas, spots: dict, F: np.ndarray, options: LocalOptions | None = None,
-                   detail: bool = True, progress: Callable[[int, int], object] | None = None) -> LocalResult:
+                   detail: bool = True, progress: Callable[[int, int], object] | None = None,
+                   checkpoint: tuple[Path, str] | None = None) -> LocalResult:
     """The second pass (module docstring): kernels and C (``options.kernel_size > 0``) and T_rho (``detail``).
 
     ``dataset``: the :class:`CaptureDataset` (or its folder); ``atlas``: a :class:`~disco_core.geometry.atlas.Atlas`
     of the dataset's mesh; ``spots``: ``Resampled.spots`` (the accepted spots); ``F (N, N, 3)`` the final
     (hole-filled) global term in mm^-2 (for T_rho's t_int). ``progress(done, total)`` after every batch
-    (returning ``False`` cancels). Returns a :class:`LocalResult` (textures ``None`` where not asked for).
+    (returning ``False`` cancels). ``checkpoint``: ``(file, fingerprint)`` — the pass's sums are saved there
+    after every view (atomically), and a pass interrupted with the same fingerprint continues after its
+    last finished view with the same result. Returns a :class:`LocalResult` (textures ``None`` where not
+    asked for).
     """
     from ..capture.dataset import CaptureDataset
     from ..geometry.atlas import texel_graph
@@ -415,7 +447,13 @@ def estimate_local(dataset, atlas, spots: dict, F: np.ndarray, options: LocalOpt
     tm = dict(texel_view_s=0.0, read_s=0.0, local_samples_s=0.0, detail_s=0.0, fit_s=0.0)
     total = int(sum(np.count_nonzero(spots["view"] == v.index) for v in ds.views))
     done = 0
+    finished: list[int] = []  # views whose sums are in the accumulators
+    saved = _load_partial(checkpoint)
+    if saved is not None:
+        kacc, dacc, seen, dsel, done, finished = (saved[k] for k in ("kacc", "dacc", "seen", "dsel", "done", "views"))
     for view in ds.views:
+        if view.index in finished:
+            continue
         rows = np.flatnonzero(spots["view"] == view.index)
         if rows.size == 0:
             continue
@@ -475,8 +513,12 @@ def estimate_local(dataset, atlas, spots: dict, F: np.ndarray, options: LocalOpt
             t = time.perf_counter()
             _fit_view(kacc, vs, tv, spots, atlas, node_of, mesh, view.camera, options)
             tm["fit_s"] += time.perf_counter() - t
+        finished.append(int(view.index))
+        _save_partial(checkpoint, dict(kacc=kacc, dacc=dacc, seen=seen, dsel=dsel, done=done, views=finished))
     t = time.perf_counter()
     stats: dict = {"frames": int(done), "texels": int(T), "seen_fraction": float(seen.mean()) if T else 0.0}
+    if saved is not None:
+        stats["views_resumed"] = len(saved["views"])
     if detail:
         stats["far_exponents"] = [float(a) for a in alpha_far]
     params = flags = corr = T_rho = None

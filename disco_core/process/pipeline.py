@@ -11,8 +11,9 @@ frames (:mod:`.closure`; ``statistics.closure`` in ``model.json``, ``closure_fra
 ``local.kernel_size = 0`` and ``detail = False`` give the global-only bundle of the backbone (no atlas).
 
 Checkpointing: the resampled matrix (and the table of accepted spots) is written to ``<bundle>.work/``
-when resampling ends, the atlas and the second pass's textures when that pass ends; a rerun with
-``resume=True`` whose capture manifest and options are unchanged skips what is done.
+when resampling ends, the second pass's sums after each of its views, the atlas and the pass's textures
+when the pass ends; a rerun with ``resume=True`` whose capture manifest and options are unchanged skips
+what is done.
 """
 from __future__ import annotations
 
@@ -200,7 +201,9 @@ def _process(capture, out, options: ProcessOptions, progress, engine) -> dict:
             stages["atlas"] = time.perf_counter() - t
             t = time.perf_counter()
             lres = estimate_local(ds, atlas, gt.spots, F, options.local, options.detail,
-                                  progress=(lambda i, n: progress("local", i, n)) if progress else None)
+                                  progress=(lambda i, n: progress("local", i, n)) if progress else None,
+                                  checkpoint=(work / "local_partial.pkl", lfp + _atlas_digest(atlas))
+                                  if options.resume else None)
             stages["local_pass"] = time.perf_counter() - t
             _save_local(work, lfp, atlas, lres)
         else:
@@ -250,6 +253,17 @@ def _process(capture, out, options: ProcessOptions, progress, engine) -> dict:
     stages["total"] = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
     return {"stages": stages, **stats}
+
+
+def _atlas_digest(atlas) -> str:
+    """A digest of the atlas's arrays: the second pass's partial sums are per texel of this atlas."""
+    h = hashlib.sha256()
+    for k, v in sorted(atlas.to_arrays().items()):
+        if k.startswith("info_"):  # build statistics (timings), not the atlas
+            continue
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(np.asarray(v)).tobytes())
+    return h.hexdigest()
 
 
 def _atlas_stats(atlas) -> dict:
