@@ -438,6 +438,9 @@ def evaluate(model_path, scene: Scene, out_dir, columns: int = 256,
     metrics: dict = {}
     for i, l in enumerate(lights):
         mask = masks[i]
+        if not np.any(np.asarray(img_t[i])[np.asarray(mask, bool)] > 0):  # 0/0 is no score, least of all a perfect one
+            raise InputError(f"the truth under light {l.name!r} is black on every compared pixel", str(scene.path),
+                             "give the evaluation light an intensity and aim it at the part the camera sees")
         for k, v in image_metrics(img_m[i], img_t[i], mask).items():
             metrics[f"relight.{l.name}.{k}"] = v
         if noise[i] is not None:

@@ -149,3 +149,17 @@ def test_evaluate_needs_held_out_camera_and_lights(scene_and_F, tmp_path):
         evaluate(tmp_path / "none.disco", replace(scene, eval_camera=None), tmp_path / "e")
     with pytest.raises(SchemaError, match="evaluate.lights"):
         evaluate(tmp_path / "none.disco", replace(scene, eval_lights=[]), tmp_path / "e")
+
+
+def test_a_black_truth_is_no_score(scene_and_F, tmp_path):
+    """A light that leaves the truth black would score rel. RMSE 0 (0/0): refused by name instead."""
+    from dataclasses import replace
+
+    from disco_core.errors import InputError
+
+    scene, F = scene_and_F
+    N = scene.mesh.n_vertices
+    p = bundle(tmp_path / "m.disco", scene, F, np.ones((N, N), bool))
+    dark = [replace(scene.eval_lights[0], color=np.zeros(3))]
+    with pytest.raises(InputError, match=f"truth under light {dark[0].name!r} is black"):
+        evaluate(p, replace(scene, eval_lights=dark), tmp_path / "e")
