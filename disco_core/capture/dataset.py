@@ -185,6 +185,9 @@ class CaptureDataset:
             raise SchemaError("capture folder not found", str(self.root))
         self.manifest = read_manifest(self.root)
         self._mesh: Mesh | None = None
+        #: check every frame read against its journaled CRC-32 (processing reads each frame once or twice)
+        self.verify_crc = True
+        self._crcs: dict | None = None
 
     @property
     def views(self) -> list[View]:
@@ -206,17 +209,38 @@ class CaptureDataset:
             safe_join(self.root, f"frames/v{view:03d}", str(self.root / "manifest.json"))
             ok.add(view)
 
+    def frame_crcs(self, view: int, color: str) -> np.ndarray:
+        """``(L,) int64`` the journaled CRC-32 of each laser position's frame of (view, colour); -1 where
+        the journal has none (yet: a capture being acquired)."""
+        if self._crcs is None:
+            L = len(self.manifest.laser_grid)
+            crcs: dict = {}
+            try:
+                entries = self.journal()
+            except SchemaError:
+                entries = []  # no journal: nothing to check against (validate reports it)
+            for e in entries:
+                if "event" not in e and "file" in e:
+                    a = crcs.setdefault((e["view"], e["color"]), np.full(L, -1, np.int64))
+                    if 0 <= e["laser"] < L:
+                        a[e["laser"]] = e["crc32"]
+            self._crcs = crcs
+        return self._crcs.get((int(view), str(color)), np.full(len(self.manifest.laser_grid), -1, np.int64))
+
     def read_frames(self, view: int, color: str, lasers) -> np.ndarray:
-        """``(len(lasers), H, W) float32`` frames of one view and colour (symbolic links refused: every
-        frame is a file of the capture)."""
+        """``(len(lasers), H, W) float32`` frames of one view and colour; each checked against its journaled
+        CRC-32 (``verify_crc``) and refused when it is a symbolic link (every frame is a file of the
+        capture)."""
         cam = self.views[view].camera
         self._check_view_folder(view)
+        crcs = self.frame_crcs(view, color) if self.verify_crc else None
         out = np.empty((len(lasers), cam.height, cam.width), np.float32)
         for j, l in enumerate(lasers):
             p = self.frame_path(view, color, int(l))
             if p.is_symlink():
                 raise FrameError("frame is a symbolic link", str(p), "copy the frame into the capture folder")
-            a = read_frame(p, (cam.height, cam.width), out[j])
+            c = None if crcs is None or crcs[int(l)] < 0 else int(crcs[int(l)])
+            a = read_frame(p, (cam.height, cam.width), out[j], c)
             if not np.may_share_memory(a, out):  # decoded elsewhere (not a plain frame): copy it in
                 out[j] = a
         return out

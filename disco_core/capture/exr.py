@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -123,11 +124,12 @@ def _plain_header(buf: bytes) -> tuple[dict, int] | None:
     return attrs, pos + 1
 
 
-def read_plain_frame(path: str | Path, out: np.ndarray | None = None) -> np.ndarray | None:
+def read_plain_frame(path: str | Path, out: np.ndarray | None = None, crc: int | None = None) -> np.ndarray | None:
     """``(H, W) float32`` (with Inf or NaN pixels checked) of an uncompressed, single-channel, increasing-Y scanline EXR whose scanlines are
     stored in order; None for any other file (the caller falls back to OpenEXR). Raises ``FrameError`` for
     a plain file whose offsets or line headers do not add up (truncated or corrupt). ``out``: a C-contiguous
-    ``(H, W) float32`` array to decode into (returned); a frame of another size is returned as a new array."""
+    ``(H, W) float32`` array to decode into (returned); a frame of another size is returned as a new array.
+    ``crc``: the file's expected CRC-32 (the capture journal's), checked on the bytes read."""
     path = Path(path)
     with path.open("rb") as f:
         head = f.read(4096)
@@ -151,6 +153,8 @@ def read_plain_frame(path: str | Path, out: np.ndarray | None = None) -> np.ndar
     dt = _PIXEL_DTYPES[int(ptype)]
     line = 8 + W * dt.itemsize  # int32 y, int32 byte count, the pixels
     data = np.fromfile(path, np.uint8)
+    if crc is not None and zlib.crc32(data) != crc:
+        raise FrameError("frame checksum differs from the journal (corrupt)", str(path), "re-capture the frame")
     if data.size < pos + 8 * H:
         raise FrameError("EXR line offset table is truncated", str(path), "re-capture the frame")
     offsets = data[pos:pos + 8 * H].view("<u8")
@@ -185,14 +189,18 @@ def write_frame(path, image: np.ndarray, storage: str = "half", compression: str
     write_exr(path, {"Y": image}, storage, compression)
 
 
-def read_frame(path, expect_shape: tuple[int, int] | None = None, out: np.ndarray | None = None) -> np.ndarray:
+def read_frame(path, expect_shape: tuple[int, int] | None = None, out: np.ndarray | None = None,
+               crc: int | None = None) -> np.ndarray:
     """One monochrome frame ``(H, W) float32`` from channel ``Y`` (:func:`read_plain_frame` where it can;
-    ``out``: decode into this ``(H, W) float32`` array where the plain reader can)."""
+    ``out``: decode into this ``(H, W) float32`` array where the plain reader can; ``crc``: the file's
+    expected CRC-32, checked)."""
     try:
-        a = read_plain_frame(path, out)
+        a = read_plain_frame(path, out, crc)
     except OSError:
         a = None  # missing or unreadable: read_exr says which
     if a is None:
+        if crc is not None and Path(path).is_file() and zlib.crc32(Path(path).read_bytes()) != crc:
+            raise FrameError("frame checksum differs from the journal (corrupt)", str(path), "re-capture the frame")
         return read_exr(path, expect_shape, ("Y",))["Y"]
     if expect_shape is not None and tuple(a.shape) != tuple(expect_shape):
         raise FrameError(f"image size {a.shape[1]}x{a.shape[0]}, expected {expect_shape[1]}x{expect_shape[0]}",

@@ -240,7 +240,8 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
     if what in ("streaming", "all"):
         from .stream_bench import FRAMES, TITLE as STREAM_TITLE, bench_streaming
 
-        parts.append(table(bench_streaming(out, FRAMES // 10 if quick else FRAMES), STREAM_TITLE))
+        n = FRAMES // 10 if quick else FRAMES
+        parts.append(table(bench_streaming(out, n) + bench_streaming(out, n, verify_crc=False), STREAM_TITLE))
     if what in ("scaling", "all"):
         from .scaling_bench import TITLE as SCALING_TITLE, bench_scaling
 

@@ -73,14 +73,17 @@ def cycled_frames(ds: CaptureDataset, view: int, batch: int, total: int,
                     return
 
 
-def bench_streaming(out: Path, frames: int = FRAMES, batch: int = 256) -> list[dict]:
+def bench_streaming(out: Path, frames: int = FRAMES, batch: int = 256, verify_crc: bool = True) -> list[dict]:
     """One row: frames, decode and resample seconds and frames/s, their ratio (the resampling includes the
     view's precompute, also shown alone), and the largest resident set in the first and in the last tenth of
     the frames (equal: memory is flat in the number of frames). Decoding is timed first, over the same
-    frames after one pass that pages the files in."""
+    frames after one pass that pages the files in. ``verify_crc``: every frame read is checked against its
+    journaled CRC-32, as processing does by default (``CaptureDataset.verify_crc``); both sides of the ratio
+    do it."""
     from ..process.resample import ResampleOptions, ResampleState, _setup, finish_resampling, resample_view
 
     ds = CaptureDataset(stream_capture(out))
+    ds.verify_crc = bool(verify_crc)
     view = ds.views[0]
     H, W = view.camera.height, view.camera.width
     options = ResampleOptions(batch=batch)
@@ -105,7 +108,7 @@ def bench_streaming(out: Path, frames: int = FRAMES, batch: int = 256) -> list[d
     resample = time.perf_counter() - t
     res = finish_resampling(state, ds, options)
     pre = state.st.t["precompute_s"]
-    return [{"frames": n, "size": f"{W}x{H}", "decode s": decode, "decode fps": n / decode,
+    return [{"frames": n, "size": f"{W}x{H}", "CRC checked": "yes" if verify_crc else "no", "decode s": decode, "decode fps": n / decode,
              "resample s": resample, "resample fps": n / resample, "ratio": resample / decode,
              "streaming fps (no precompute)": n / max(resample - pre, 1e-9), "precompute s": pre,
              "frames accepted": int(res.stats["frames_accepted"]), "RSS MB first 1/10": rss["first"],

@@ -65,6 +65,9 @@ def test_bad_frames_rejected(tmp_path, sphere_mesh):
     ds = CaptureDataset(root)
     p = ds.frame_path(0, "r", 1)
     p.write_bytes(p.read_bytes()[:40])  # truncated
+    with pytest.raises(FrameError, match="checksum differs from the journal"):  # the journal's CRC first
+        ds.read_frames(0, "r", [1])
+    ds.verify_crc = False  # the decoder's own checks
     with pytest.raises(FrameError, match="cannot decode"):
         ds.read_frames(0, "r", [1])
     p.unlink()
