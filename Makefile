@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 BPY_VERSION := 5.0.1
 BLENDER_NUMPY := 1.26.4
 
-.PHONY: test test-numpy2 demo bench bench-accuracy bench-calibration validate validate-tuning extension clean venv soak
+.PHONY: test test-numpy2 fuzz demo bench bench-accuracy bench-calibration validate validate-tuning extension clean venv soak
 
 venv: $(STAMP)
 
@@ -35,6 +35,12 @@ test: $(VENV_BPY)/.installed
 # the core suite on numpy 2.x as well (the CLI and library run on either)
 test-numpy2: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider tests/core
+
+# 10^4 fuzzed input files (2,500 per file type: capture manifest, model.json, light and camera files) and
+# kill -9 of `disco process` at 20 random points (docs/reliability.md; ~20 min)
+fuzz: $(STAMP)
+	DISCO_FUZZ_EXAMPLES=2500 $(PY) -m pytest -q -p no:cacheprovider tests/core/test_fuzz_inputs.py
+	$(PY) -m disco_core.report.kill_test --kills 20 --out fuzz_out/kill
 
 # the Blender extension: dist/disco-<version>-<platform>.zip for linux-x64, windows-x64, macos-arm64
 # (wheels cached in wheels/; see tools/build_extension.py)

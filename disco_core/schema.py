@@ -95,8 +95,9 @@ def _has_bool(v, depth: int = 0) -> bool:
     return isinstance(v, list) and depth < 4 and any(_has_bool(x, depth + 1) for x in v)
 
 
-def array(d: dict, key: str, where: str, shape: tuple) -> np.ndarray:
-    """``d[key]`` as a finite float64 array of ``shape``."""
+def array(d: dict, key: str, where: str, shape: tuple, limit: float = 1e12) -> np.ndarray:
+    """``d[key]`` as a finite float64 array of ``shape``, every entry of magnitude at most ``limit`` (beyond,
+    products and norms of poses leave float64's range)."""
     v = _get(d, key, where)
     if _has_bool(v):
         raise SchemaError(f"{key!r} holds booleans, expected numbers", where)
@@ -108,6 +109,8 @@ def array(d: dict, key: str, where: str, shape: tuple) -> np.ndarray:
         raise SchemaError(f"{key!r} has shape {a.shape}, expected {tuple(shape)}", where)
     if not np.all(np.isfinite(a)):
         raise SchemaError(f"{key!r} holds NaN or Inf", where)
+    if np.any(np.abs(a) > limit):
+        raise SchemaError(f"{key!r} holds numbers of magnitude above {limit:g}", where)
     return a
 
 

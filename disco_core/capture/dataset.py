@@ -127,8 +127,8 @@ def _view(d, i: int, n_grid: int, root: Path, where: str) -> View:
     schema.known_keys(pj, _PROJECTOR_KEYS, f"{w} projector")
     projector = Projector(schema.array(pj, "position", f"{w} projector", (3,)), schema.rotation(pj, "R", f"{w} projector"))
     lasers = schema.items(d, "lasers", w)
-    if any(isinstance(x, bool) or not isinstance(x, int) for x in lasers):
-        raise SchemaError("'lasers' must be laser-grid indices (integers)", w)
+    if any(isinstance(x, bool) or not isinstance(x, int) or not 0 <= x < n_grid for x in lasers):
+        raise SchemaError(f"'lasers' must be laser-grid indices (integers in [0, {n_grid}))", w)
     lasers = np.asarray(lasers, np.int64)
     if lasers.size and (lasers.min() < 0 or lasers.max() >= n_grid):
         raise SchemaError(f"view {i} names laser positions outside the grid of {n_grid}", where)
@@ -173,6 +173,13 @@ def read_manifest(root: str | Path) -> Manifest:
     if not np.all(wb > 0):
         raise SchemaError("white_balance must be three positive numbers", where)
     beam = schema.number(raw, "beam_radius_mm", where, 0.0, BEAM_RADIUS_MAX_MM, default=0.0)
+    fs = schema.table(raw, "frame_storage", where)
+    if fs.get("dtype") not in ("half", "float") or fs.get("compression") not in ("none", "rle", "zips", "zip", "piz"):
+        raise SchemaError(f"frame_storage {fs!r}", where, "dtype 'half' or 'float', compression none/rle/zips/zip/piz")
+    for key in ("effects", "acquisition", "reference", "camera_model", "provenance"):
+        if key in raw and not isinstance(raw[key], list if key == "effects" else dict):
+            raise SchemaError(f"{key!r} is {type(raw[key]).__name__}, expected a {'list' if key == 'effects' else 'table'}",
+                              where)
     return Manifest(root, raw, views, grid.astype(np.float64), lasers, eta, vpr, wb, beam)
 
 

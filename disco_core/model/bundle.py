@@ -219,7 +219,10 @@ def load_bundle(path: str | Path, mmap: bool = True, check_values: bool = True) 
     if conf.dtype.kind != "f" or not np.all(np.isfinite(conf)) or np.any(conf < 0):
         raise SchemaError("confidence.npy must hold finite numbers >= 0", where, "re-run `disco process`")
     diags = {}
-    for rel in files.get("diagnostics", []):
+    dlist = files.get("diagnostics", [])
+    if not isinstance(dlist, list) or not all(isinstance(x, str) for x in dlist):
+        raise SchemaError(f"files.diagnostics is {dlist!r}, expected a list of file names", where)
+    for rel in dlist:
         p = safe_join(path, rel, where)
         if p.is_file():
             diags[p.stem] = load_npy(p)

@@ -230,6 +230,10 @@ def parse_light_table(d: dict, where: str, base_dir: str | Path | None = None, p
         raise SchemaError("a light must be a table", where)
     r = TableReader(d, where, prefix)
     light = _light(r, None if base_dir is None else Path(base_dir))
+    c = np.asarray(light.color, np.float64)
+    if c.shape != (3,) or np.any(c < 0) or np.any(c > MAX_INTENSITY):
+        raise SchemaError(f"{prefix}{light.name!r}'s {light.type} light colour {c.tolist()} outside "
+                          f"[0, {MAX_INTENSITY:g}]", where, "give three values >= 0 per channel")
     r.used.update(other_keys)
     r.refuse_unread(f"a {light.type} light")
     return light

@@ -9,6 +9,11 @@ import numpy as np
 from ..errors import SchemaError
 
 
+#: the largest magnitude of a vector's component (positions in mm, colours): beyond, norms and products
+#: leave float64's range
+VEC_LIMIT = 1e12
+
+
 class TableReader:
     """Typed access to a TOML table ``d`` read from ``where``; keys are reported as ``prefix + key``."""
 
@@ -50,14 +55,17 @@ class TableReader:
             raise SchemaError(f"{self._key(k)} = {v} must be a whole number", self.where)
         return v
 
-    def vec(self, k, n=3, default=...) -> np.ndarray:
+    def vec(self, k, n=3, default=..., limit: float = VEC_LIMIT) -> np.ndarray:
+        """``n`` finite numbers, each of magnitude at most ``limit`` (booleans refused)."""
         v = self.get(k, default)
         try:
-            a = np.asarray(v, dtype=np.float64)
+            a = None if isinstance(v, bool) or (isinstance(v, list) and any(isinstance(x, bool) for x in v)) \
+                else np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError):
             a = None
-        if a is None or a.shape != (n,) or not np.all(np.isfinite(a)):
-            raise SchemaError(f"{self._key(k)} must be a list of {n} numbers, got {v!r}", self.where)
+        if a is None or a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
+            raise SchemaError(f"{self._key(k)} must be a list of {n} numbers of magnitude at most {limit:g}, "
+                              f"got {v!r}", self.where)
         return a
 
     def table(self, k, default=...) -> "TableReader":

@@ -1,0 +1,251 @@
+"""Property-based fuzzing of the files a person may hand the product: a valid capture manifest, model.json,
+light file and camera file, mutated at a random place (a value replaced by junk of any JSON/TOML type, a key
+removed, an unknown key added). Every case ends in one of two outcomes: a clean ``DiscoError``, or a load
+whose result holds only finite, in-range values. A traceback (any other exception), a hang (the deadline)
+or an out-of-range value that got through fails the case.
+
+``make test`` runs ``FUZZ_EXAMPLES`` cases per file type (default 100); ``make fuzz`` runs 2,500 each
+(10^4 in all) with ``DISCO_FUZZ_EXAMPLES``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from disco_core.errors import DiscoError  # noqa: E402
+
+FUZZ_EXAMPLES = int(os.environ.get("DISCO_FUZZ_EXAMPLES", "100"))
+FUZZ = settings(max_examples=FUZZ_EXAMPLES, deadline=10_000, derandomize=FUZZ_EXAMPLES <= 100,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+JUNK = st.one_of(
+    st.none(), st.booleans(), st.integers(min_value=-2**70, max_value=2**70),
+    st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0, -1, 1e-300, 1e308, 64.5, 1e9, 16385]),
+    st.text(max_size=8), st.sampled_from(["", "x" * 300, "a\0b", "../../etc", "/abs"]),
+    st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=4),
+    st.lists(st.lists(st.integers(-3, 3), max_size=3), max_size=3),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+)
+
+
+def _paths(doc, prefix=()):
+    """Every (path, value) in a JSON-like document, containers included."""
+    yield prefix, doc
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc[:3]):
+            yield from _paths(v, prefix + (i,))
+
+
+def mutate(data, doc):
+    """A copy of ``doc`` changed at one drawn place."""
+    doc = json.loads(json.dumps(doc))
+    places = [p for p, _ in _paths(doc) if p]
+    path = data.draw(st.sampled_from(places))
+    parent = doc
+    for k in path[:-1]:
+        parent = parent[k]
+    how = data.draw(st.sampled_from(["replace", "replace", "replace", "delete", "add"]))
+    if how == "replace":
+        parent[path[-1]] = data.draw(JUNK)
+    elif how == "delete":
+        del parent[path[-1]]
+    elif isinstance(parent, dict):
+        parent[data.draw(st.text(min_size=1, max_size=6))] = data.draw(JUNK)
+    else:
+        parent.append(data.draw(JUNK))
+    return doc
+
+
+def _finite(*xs) -> bool:
+    return all(np.all(np.isfinite(np.asarray(x, np.float64))) for x in xs)
+
+
+def _outcome(load, check):
+    try:
+        obj = load()
+    except DiscoError:
+        return "error"
+    check(obj)  # a load that succeeded holds only finite, in-range values
+    return "ok"
+
+
+# ------------------------------------------------------------------------------ capture manifests
+
+@pytest.fixture(scope="module")
+def capture_template(tmp_path_factory, sphere_mesh_module):
+    from test_capture_format import _tiny_dataset
+
+    root = _tiny_dataset(tmp_path_factory.mktemp("fuzzcap") / "cap", sphere_mesh_module)
+    return root, json.loads((root / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh_module():
+    import trimesh
+
+    from disco_core.geometry.mesh import make_mesh
+
+    m = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    return make_mesh(np.asarray(m.vertices), np.asarray(m.faces), name="sphere")
+
+
+def _check_manifest(ds):
+    m = ds.manifest
+    assert 1.0 <= m.eta <= 3.0 and math.isfinite(m.value_per_radiance) and m.value_per_radiance > 0
+    assert _finite(m.white_balance) and np.all(m.white_balance > 0) and 0 <= m.beam_radius_mm <= 50
+    assert len(m.views) >= 1
+    for v in m.views:
+        c = v.camera
+        assert 1 <= c.width <= 16384 and 1 <= c.height <= 16384 and c.K[0, 0] > 0 and c.K[1, 1] > 0
+        assert _finite(c.K, c.R, c.t, v.projector.position, v.projector.R)
+        assert np.abs(c.R.T @ c.R - np.eye(3)).max() < 1e-5 and np.abs(v.projector.R.T @ v.projector.R - np.eye(3)).max() < 1e-5
+        assert v.lasers.size == 0 or (v.lasers.min() >= 0 and v.lasers.max() < len(m.laser_grid))
+    for l in m.lasers:
+        assert isinstance(l["power_mw"], (int, float)) and not isinstance(l["power_mw"], bool) and l["power_mw"] > 0
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_manifests(capture_template, tmp_path_factory, data):
+    from disco_core.capture.dataset import CaptureDataset
+
+    root, doc = capture_template
+    case = tmp_path_factory.mktemp("case", numbered=True) / "cap"
+    shutil.copytree(root, case)
+    (case / "manifest.json").write_text(json.dumps(mutate(data, doc)))
+    _outcome(lambda: CaptureDataset(case), _check_manifest)
+    shutil.rmtree(case.parent, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------ model bundles
+
+@pytest.fixture(scope="module")
+def bundle_template(tmp_path_factory, sphere_mesh_module):
+    from disco_core.model.bundle import Model, write_bundle
+
+    N = sphere_mesh_module.n_vertices
+    F = (np.random.default_rng(1).random((N, N, 3)) * 1e-3).astype(np.float32)
+    p = write_bundle(tmp_path_factory.mktemp("fuzzb") / "m.disco",
+                     Model(sphere_mesh_module, F, np.ones((N, N), bool), np.ones(N, bool), np.ones(N, np.float32),
+                           1.3, meta={"name": "fuzz"}))
+    return p, json.loads((p / "model.json").read_text())
+
+
+def _check_model(m):
+    assert 1.0 <= m.eta <= 3.0 and math.isfinite(m.F_scale) and m.F_scale > 0
+    assert _finite(m.F) and float(np.min(m.F)) >= 0 and m.observed.dtype == bool
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_model_json(bundle_template, tmp_path_factory, data):
+    from disco_core.model.bundle import load_bundle
+
+    p, doc = bundle_template
+    case = tmp_path_factory.mktemp("mcase", numbered=True) / "m.disco"
+    shutil.copytree(p, case)
+    (case / "model.json").write_text(json.dumps(mutate(data, doc)))
+    _outcome(lambda: load_bundle(case), _check_model)
+    shutil.rmtree(case.parent, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------ light and camera files
+
+LIGHTS = {"lights": [
+    {"name": "key", "type": "spot", "position": [150.0, 20.0, 90.0], "target": [0.0, 0.0, 20.0],
+     "intensity": [1.0, 0.9, 0.8], "cone_deg": 25.0, "blend": 0.2},
+    {"name": "sun", "type": "directional", "direction": [0.0, 0.3, -1.0], "irradiance": [0.5, 0.5, 0.5]},
+    {"name": "bulb", "type": "point", "position": [-80.0, 40.0, 60.0], "intensity": [2.0, 2.0, 2.0]},
+]}
+CAMERA = {"camera": {"position": [150.0, 0.0, 40.0], "target": [0.0, 0.0, 20.0], "width": 64, "height": 48,
+                     "fov_x_deg": 30.0}}
+
+
+def _toml(doc) -> str | None:
+    """TOML of a JSON-like document, or None where TOML cannot hold it (null, mixed arrays)."""
+    def val(v):
+        if v is None:
+            raise ValueError
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            if isinstance(v, float) and math.isnan(v):
+                return "nan"
+            if isinstance(v, float) and math.isinf(v):
+                return "inf" if v > 0 else "-inf"
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{json.dumps(str(k))} = {val(x)}" for k, x in v.items()) + "}"
+        raise ValueError
+
+    lines = []
+    try:
+        for k, v in doc.items():
+            if k == "lights" and isinstance(v, list) and all(isinstance(t, dict) for t in v):
+                for t in v:
+                    lines.append("[[lights]]")
+                    lines += [f"{json.dumps(str(a))} = {val(b)}" for a, b in t.items()]
+            elif isinstance(v, dict):
+                lines.append(f"[{json.dumps(str(k))}]")
+                lines += [f"{json.dumps(str(a))} = {val(b)}" for a, b in v.items()]
+            else:
+                lines.insert(0, f"{json.dumps(str(k))} = {val(v)}")
+    except ValueError:
+        return None
+    return "\n".join(lines) + "\n"
+
+
+def _check_lights(lights):
+    from disco_core.specs.lights import LIGHT_TYPES, MAX_INTENSITY
+
+    assert lights and len({l.name for l in lights}) == len(lights)
+    for l in lights:
+        assert l.type in LIGHT_TYPES and _finite(l.color) and np.all((l.color >= 0) & (l.color <= MAX_INTENSITY))
+        for a in (l.position, l.target, l.direction):
+            assert a is None or _finite(a)
+        assert 0.1 <= l.cone_deg <= 89.9 and 0 <= l.blend <= 1
+
+
+def _check_camera(cam):
+    assert 8 <= cam.width <= 16384 and 8 <= cam.height <= 16384 and _finite(cam.K, cam.R, cam.t)
+    assert cam.K[0, 0] > 0 and np.abs(cam.R.T @ cam.R - np.eye(3)).max() < 1e-6
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_light_files(tmp_path_factory, data):
+    from disco_core.specs.lights import load_lights
+
+    text = _toml(mutate(data, LIGHTS))
+    hypothesis.assume(text is not None)
+    p = tmp_path_factory.mktemp("lcase", numbered=True) / "lights.toml"
+    p.write_text(text)
+    _outcome(lambda: load_lights(p), _check_lights)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_camera_files(tmp_path_factory, data):
+    from disco_core.render.image import load_camera
+
+    text = _toml(mutate(data, CAMERA))
+    hypothesis.assume(text is not None)
+    p = tmp_path_factory.mktemp("ccase", numbered=True) / "camera.toml"
+    p.write_text(text)
+    _outcome(lambda: load_camera(p), _check_camera)
