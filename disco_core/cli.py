@@ -5,7 +5,7 @@
     disco render cow.disco --light spot.toml --camera view.toml --out relit.exr
     disco evaluate cow.disco --scene scene.toml --out eval/
     disco demo --out DIR
-    disco validate PATH
+    disco validate PATH [--deep]
     disco plan scene.toml --out plan.toml
     disco acquire plan.toml --rig rig.toml --out capture/ [--resume]   (or --simulate)
     disco bench {resampling,streaming,scaling,holefill,exr,relight,compact,scan} [--quick] [--figures DIR]
@@ -191,7 +191,7 @@ def _cmd_demo(a) -> int:
 def _cmd_validate(a) -> int:
     from .validate import validate_path
 
-    print(validate_path(Path(a.path)))
+    print(validate_path(Path(a.path), deep=a.deep))
     return 0
 
 
@@ -343,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("validate", help="validate a scene, capture folder or model bundle")
     s.add_argument("path")
+    s.add_argument("--deep", action="store_true",
+                   help="a capture: also decode every frame (size, finite pixels); the default checks the manifest, "
+                        "mesh, journal coverage and every file's checksum")
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")

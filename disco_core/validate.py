@@ -6,8 +6,10 @@ from pathlib import Path
 from .errors import InputError
 
 
-def validate_path(path: Path) -> str:
-    """Validate and return a one-paragraph summary; raises a ``DiscoError`` on the first problem."""
+def validate_path(path: Path, deep: bool = False) -> str:
+    """Validate and return a one-paragraph summary; raises a ``DiscoError`` on the first problem. A capture:
+    the manifest, the mesh, the journal's coverage of every frame, every file's checksum and the lit images;
+    ``deep`` also decodes every frame. A bundle: model.json and every entry of F (cheap, always)."""
     path = Path(path)
     if path.is_file() and path.suffix == ".toml":
         from .simulate.realism_config import scene_realism
@@ -31,12 +33,13 @@ def validate_path(path: Path) -> str:
         if isinstance(acq, dict) and acq.get("frames") == "discarded":
             return (f"capture {path}: {len(ds.views)} views, mesh {mesh.n_vertices} vertices, {n} laser frames "
                     f"processed online and discarded; lit images present with matching checksums")
-        for v in ds.views:  # every frame decodes at its size with finite pixels
-            for c in ds.manifest.colors:
-                for s in range(0, v.lasers.size, 64):
-                    ds.read_frames(v.index, c, v.lasers[s:s + 64])
+        if deep:
+            for v in ds.views:  # every frame decodes at its size with finite pixels
+                for c in ds.manifest.colors:
+                    for s in range(0, v.lasers.size, 64):
+                        ds.read_frames(v.index, c, v.lasers[s:s + 64])
         return (f"capture {path}: {len(ds.views)} views, mesh {mesh.n_vertices} vertices, {n} frames, all journaled, "
-                f"present with matching checksums and decodable")
+                f"present with matching checksums" + (" and decodable" if deep else " (--deep decodes them)"))
     if (path / "model.json").is_file():
         import numpy as np
 

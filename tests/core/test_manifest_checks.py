@@ -166,3 +166,28 @@ def test_absurd_light_intensity_is_refused(tmp_path):
     p.write_text('[[lights]]\nname = "k"\ntype = "point"\nposition = [100.0, 0.0, 50.0]\nintensity = [1e308, 1, 1]\n')
     with pytest.raises(DiscoError, match="intensity"):
         load_lights(p)
+
+
+def test_deep_validation_decodes_every_frame(capture, capsys):
+    from disco_core.capture.exr import write_frame
+    from disco_core.capture.dataset import frame_crc
+
+    ds = CaptureDataset(capture)
+    p = ds.frame_path(0, "b", 1)
+    write_frame(p, np.full((24, 32), np.float32(7.0)), "half", "rle")
+    j = capture / "journal.jsonl"  # a journaled, checksummed frame of the wrong size passes the checksums...
+    lines = [json.loads(l) for l in j.read_text().splitlines()]
+    for e in lines:
+        if e.get("file") == "frames/v000/b_00001.exr":
+            e["crc32"] = frame_crc(p)
+    j.write_text("\n".join(json.dumps(e) for e in lines) + "\n")
+    assert main(["validate", str(capture)]) == 0
+    write_frame(p, np.full((5, 5), np.float32(7.0)), "half", "rle")
+    for e in lines:
+        if e.get("file") == "frames/v000/b_00001.exr":
+            e["crc32"] = frame_crc(p)
+    j.write_text("\n".join(json.dumps(e) for e in lines) + "\n")
+    capsys.readouterr()
+    assert main(["validate", str(capture)]) == 0  # ...and only --deep decodes it
+    assert main(["validate", "--deep", str(capture)]) == 2
+    assert "image size" in capsys.readouterr().err
