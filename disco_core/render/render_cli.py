@@ -58,7 +58,7 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
     e.g. ``"local,global"``), ``seconds_relight`` (light map, local and global terms), ``exposure``
     (of the preview), ``F_dtype``, ``exr`` and ``png`` (paths as strings).
     Raises ``InputError``/``SchemaError`` naming the file for a missing or bad bundle, light file,
-    camera file or output path, a light inside the object, or a camera that sees none of it.
+    camera file or output path, a light or the camera inside the object, or a camera that sees none of it.
     """
     t0 = time.perf_counter()
     terms = _check_terms(terms)
@@ -72,6 +72,11 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
     camera_path = Path(camera_path)
     camera = load_camera(camera_path)
     model = load_bundle(bundle, mmap=True)
+    from ..specs.check import inside_mesh
+
+    if inside_mesh(model.mesh, np.asarray(camera.center, np.float64)[None])[0]:
+        raise InputError(f"the camera at {np.round(camera.center, 2).tolist()} mm is inside the object", str(camera_path),
+                         "move its position outside the mesh")
     lights = []
     for p, ls in per_file:
         try:

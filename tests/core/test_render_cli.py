@@ -131,6 +131,11 @@ def test_bad_files_exit_2_naming_the_file(setup, capsys):
                                  "width = 16\nheight = 16\nfov_x_deg = 30\n")
     assert run(d, paths["float32"], camera="away.toml") == 2
     assert "sees none of the object" in capsys.readouterr().err
+    (d / "incam.toml").write_text("[camera]\nposition = [1.0, 0.0, 0.0]\ntarget = [5.0, 0.0, 0.0]\n"
+                                  "width = 16\nheight = 16\nfov_x_deg = 30\n")
+    assert run(d, paths["float32"], camera="incam.toml") == 2  # inside the ball: it would render the interior
+    err = capsys.readouterr().err
+    assert str(d / "incam.toml") in err and "camera at" in err and "inside the object" in err
     assert run(d, d / "missing.disco") == 2
     assert "missing.disco" in capsys.readouterr().err
     assert not (d / "relit.exr").exists()
