@@ -11,6 +11,17 @@ import numpy as np
 from .errors import InputError
 
 
+try:  # the same CRC-32 as zlib's, ~3x faster (ISA-L); every frame read is checked with it
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib where its wheel is missing
+    from zlib import crc32 as _crc32
+
+
+def crc32(data) -> int:
+    """zlib's CRC-32 of a bytes-like object (ISA-L's implementation where installed)."""
+    return int(_crc32(data))
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path = Path(path)

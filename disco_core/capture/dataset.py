@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -27,7 +26,7 @@ import numpy as np
 from .. import schema
 from ..constants import CHANNELS
 from ..errors import FrameError, SchemaError
-from ..fsutil import atomic_save_npy, atomic_write_json, load_npy, read_json, safe_join
+from ..fsutil import atomic_save_npy, atomic_write_json, crc32, load_npy, read_json, safe_join
 from ..geometry.frames import Camera, Projector
 from ..geometry.mesh import Mesh, load_mesh
 from .exr import read_frame, read_rgb, write_frame, write_rgb
@@ -65,7 +64,7 @@ def frame_relpath(view: int, color: str, laser: int) -> str:
 
 
 def frame_crc(path: str | Path) -> int:
-    return zlib.crc32(Path(path).read_bytes())
+    return crc32(Path(path).read_bytes())
 
 
 @dataclass

@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import os
 import tempfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 
 from ..errors import FrameError
+from ..fsutil import crc32
 from ..halffloat import half_to_float32
 
 COMPRESSIONS = {
@@ -153,7 +153,7 @@ def read_plain_frame(path: str | Path, out: np.ndarray | None = None, crc: int |
     dt = _PIXEL_DTYPES[int(ptype)]
     line = 8 + W * dt.itemsize  # int32 y, int32 byte count, the pixels
     data = np.fromfile(path, np.uint8)
-    if crc is not None and zlib.crc32(data) != crc:
+    if crc is not None and crc32(data) != crc:
         raise FrameError("frame checksum differs from the journal (corrupt)", str(path), "re-capture the frame")
     if data.size < pos + 8 * H:
         raise FrameError("EXR line offset table is truncated", str(path), "re-capture the frame")
@@ -199,7 +199,7 @@ def read_frame(path, expect_shape: tuple[int, int] | None = None, out: np.ndarra
     except OSError:
         a = None  # missing or unreadable: read_exr says which
     if a is None:
-        if crc is not None and Path(path).is_file() and zlib.crc32(Path(path).read_bytes()) != crc:
+        if crc is not None and Path(path).is_file() and crc32(Path(path).read_bytes()) != crc:
             raise FrameError("frame checksum differs from the journal (corrupt)", str(path), "re-capture the frame")
         return read_exr(path, expect_shape, ("Y",))["Y"]
     if expect_shape is not None and tuple(a.shape) != tuple(expect_shape):
