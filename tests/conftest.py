@@ -52,3 +52,18 @@ def shared_mesh_path():
         return p
 
     return get
+
+
+def simulate_pebble(d: Path) -> Path:
+    """The test pebble (``tests/data/pebble_scene.toml``, an icosphere of radius 12 mm) simulated into
+    ``d/capture``; returns the capture folder."""
+    import shutil
+
+    import trimesh
+
+    from disco_core.cli import main
+
+    trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(d / "pebble.ply")
+    shutil.copy(Path(__file__).resolve().parent / "data" / "pebble_scene.toml", d / "scene.toml")
+    assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
+    return d / "capture"

@@ -194,6 +194,7 @@ class CaptureDataset:
         #: check every frame read against its journaled CRC-32 (processing reads each frame once or twice)
         self.verify_crc = True
         self._crcs: dict | None = None
+        self._folders_ok: set[int] = set()  # views whose frame folder was checked to lie inside the capture
 
     @property
     def views(self) -> list[View]:
@@ -210,10 +211,9 @@ class CaptureDataset:
 
     def _check_view_folder(self, view: int) -> None:
         """The view's frame folder must lie inside the capture (a symlink out of it is refused)."""
-        ok = self.__dict__.setdefault("_folders_ok", set())
-        if view not in ok:
+        if view not in self._folders_ok:
             safe_join(self.root, f"frames/v{view:03d}", str(self.root / "manifest.json"))
-            ok.add(view)
+            self._folders_ok.add(view)
 
     def frame_crcs(self, view: int, color: str) -> np.ndarray:
         """``(L,) int64`` the journaled CRC-32 of each laser position's frame of (view, colour); -1 where
@@ -221,10 +221,8 @@ class CaptureDataset:
         if self._crcs is None:
             L = len(self.manifest.laser_grid)
             crcs: dict = {}
-            try:
-                entries = self.journal()
-            except SchemaError:
-                entries = []  # no journal: nothing to check against (validate reports it)
+            # no journal: nothing to check against (`disco validate` reports it); a corrupt one raises
+            entries = self.journal() if (self.root / "journal.jsonl").is_file() else []
             for e in entries:
                 if "event" not in e and "file" in e:
                     a = crcs.setdefault((e["view"], e["color"]), np.full(L, -1, np.int64))

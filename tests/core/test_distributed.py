@@ -1,17 +1,14 @@
 """Resampling on a Dask LocalCluster (loopback, two worker processes) gives the local run's model."""
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
-
 import numpy as np
 import pytest
-import trimesh
 
 pytest.importorskip("distributed")
 
-from disco_core.capture.dataset import CaptureDataset
-from disco_core.cli import main
+from conftest import simulate_pebble  # noqa: E402
+from disco_core.capture.dataset import CaptureDataset  # noqa: E402
+from disco_core.cli import main  # noqa: E402
 from disco_core.errors import DiscoError
 from disco_core.model.bundle import load_bundle
 from disco_core.process.distributed import connect, partition_views
@@ -20,16 +17,10 @@ from disco_core.process.pipeline import ProcessOptions, process_capture
 from disco_core.process.resample import resample_capture
 from disco_core.process.spot_samples import SpotSamples
 
-DATA = Path(__file__).resolve().parents[1] / "data"
-
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
-    d = tmp_path_factory.mktemp("dist")
-    trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(d / "pebble.ply")
-    shutil.copy(DATA / "pebble_scene.toml", d / "scene.toml")
-    assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
-    return d / "capture"
+    return simulate_pebble(tmp_path_factory.mktemp("dist"))
 
 
 @pytest.fixture(scope="module")

@@ -116,17 +116,22 @@ def _check_manifest(ds):
         assert isinstance(l["power_mw"], (int, float)) and not isinstance(l["power_mw"], bool) and l["power_mw"] > 0
 
 
+def _fuzz_folder(tmp_path_factory, template, doc, name: str, data, load, check) -> None:
+    """Copy the folder ``template``, write the mutated ``doc`` as its ``name``, load it and check."""
+    case = tmp_path_factory.mktemp("case", numbered=True) / template.name
+    shutil.copytree(template, case)
+    (case / name).write_text(json.dumps(mutate(data, doc)))
+    _outcome(lambda: load(case), check)
+    shutil.rmtree(case.parent, ignore_errors=True)
+
+
 @FUZZ
 @given(data=st.data())
 def test_fuzzed_manifests(capture_template, tmp_path_factory, data):
     from disco_core.capture.dataset import CaptureDataset
 
     root, doc = capture_template
-    case = tmp_path_factory.mktemp("case", numbered=True) / "cap"
-    shutil.copytree(root, case)
-    (case / "manifest.json").write_text(json.dumps(mutate(data, doc)))
-    _outcome(lambda: CaptureDataset(case), _check_manifest)
-    shutil.rmtree(case.parent, ignore_errors=True)
+    _fuzz_folder(tmp_path_factory, root, doc, "manifest.json", data, CaptureDataset, _check_manifest)
 
 
 # ------------------------------------------------------------------------------ model bundles
@@ -154,11 +159,7 @@ def test_fuzzed_model_json(bundle_template, tmp_path_factory, data):
     from disco_core.model.bundle import load_bundle
 
     p, doc = bundle_template
-    case = tmp_path_factory.mktemp("mcase", numbered=True) / "m.disco"
-    shutil.copytree(p, case)
-    (case / "model.json").write_text(json.dumps(mutate(data, doc)))
-    _outcome(lambda: load_bundle(case), _check_model)
-    shutil.rmtree(case.parent, ignore_errors=True)
+    _fuzz_folder(tmp_path_factory, p, doc, "model.json", data, load_bundle, _check_model)
 
 
 # ------------------------------------------------------------------------------ light and camera files

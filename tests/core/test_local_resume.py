@@ -2,34 +2,23 @@
 uninterrupted run gives."""
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
-
 import numpy as np
 import pytest
-import trimesh
 
-from disco_core.cli import main
-from disco_core.errors import ProcessingError
+from conftest import simulate_pebble
 from disco_core.model.bundle import load_bundle
 from disco_core.process.pipeline import ProcessOptions, process_capture
-
-DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
-    d = tmp_path_factory.mktemp("localresume")
-    trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(d / "pebble.ply")
-    shutil.copy(DATA / "pebble_scene.toml", d / "scene.toml")
-    assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
-    return d / "capture"
+    return simulate_pebble(tmp_path_factory.mktemp("localresume"))
 
 
 def test_a_pass_killed_after_a_view_resumes_to_the_same_model(capture, tmp_path):
     opts = ProcessOptions(closure_frames=0)
     process_capture(capture, tmp_path / "whole.disco", opts)
-    seen = {"views": 0, "last": None}
+    seen = {"last": None}
 
     def kill_in_second_view(stage, i, n):
         if stage != "local":
