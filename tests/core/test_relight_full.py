@@ -173,7 +173,7 @@ def test_disco_render_terms_on_a_v2_bundle(slab, tmp_path, capsys):
     (tmp_path / "edge.toml").write_text(
         'name = "edge"\ntype = "projector"\nposition = [0.0, 0.0, 100.0]\ntarget = [0.0, 0.0, 0.0]\n'
         'up = [0.0, 1.0, 0.0]\nfov_deg = 40.0\nintensity = [20000.0, 20000.0, 20000.0]\npattern = "edge"\n'
-        '[pattern_params]\nangle_deg = 0.0\noffset = 0.0\n')
+        'angle_deg = 0.0\noffset = 0.0\n')
     (tmp_path / "view.toml").write_text('[camera]\nposition = [0.0, -30.0, 90.0]\ntarget = [0.0, 0.0, 0.0]\n'
                                         'width = 24\nheight = 20\nfov_x_deg = 16.0\n')
     imgs = {}
