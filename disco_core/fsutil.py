@@ -237,3 +237,48 @@ def fsync_dir(path: str | Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+# ---------------------------------------------------------------------------------------- checkpoint states
+
+#: what a checkpoint state may be made of: numpy's and scipy.sparse's reconstruction, and classes (never
+#: functions) of disco_core; anything else in the file is refused (:func:`load_state`)
+_STATE_CALLABLES = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+                    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+                    ("numpy", "ndarray"), ("numpy", "dtype"), ("builtins", "set"), ("builtins", "frozenset"),
+                    ("builtins", "slice"), ("collections", "OrderedDict"), ("copyreg", "_reconstructor"),
+                    ("builtins", "object"), ("numpy._core.numeric", "_frombuffer"),
+                    ("numpy.core.numeric", "_frombuffer")}
+
+
+def save_state(path: str | Path, obj) -> None:
+    """Pickle a checkpoint state (arrays, counters, this package's accumulators) atomically."""
+    import pickle
+
+    atomic_write_bytes(path, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def load_state(path: str | Path):
+    """A state written by :func:`save_state`, read by an unpickler that resolves only numpy arrays and
+    dtypes, scipy.sparse matrices and disco_core classes: a file that names anything else (a crafted
+    checkpoint that would run code) is refused with ``InputError``. Missing or damaged files raise
+    ``InputError`` too; callers that can recompute treat it as "no checkpoint"."""
+    import importlib
+    import pickle
+
+    class _Restricted(pickle.Unpickler):
+        def find_class(self, module: str, name: str):
+            if (module, name) in _STATE_CALLABLES:
+                return super().find_class(module, name)
+            if module.startswith(("disco_core.", "scipy.sparse.")) or module.startswith("numpy.dtypes"):
+                obj = getattr(importlib.import_module(module), name, None)
+                if isinstance(obj, type):
+                    return obj
+            raise pickle.UnpicklingError(f"{module}.{name} is not allowed in a checkpoint")
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            return _Restricted(f).load()
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError, TypeError, ImportError) as exc:
+        raise InputError(f"cannot read checkpoint: {exc}", str(path), "delete it to start that stage again") from exc

@@ -369,28 +369,27 @@ def _fit_view(acc: KernelAccumulator, vs: _ViewSpots, tv: TexelView, spots: dict
 
 
 def _save_partial(checkpoint, state: dict) -> None:
-    """The pass's sums after a view, pickled atomically with the checkpoint's fingerprint."""
+    """The pass's sums after a view, with the checkpoint's fingerprint (:func:`~disco_core.fsutil.save_state`)."""
     if checkpoint is None:
         return
-    import pickle
-
-    from ..fsutil import atomic_write_bytes
+    from ..fsutil import save_state
 
     path, fp = checkpoint
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, pickle.dumps({"fingerprint": fp, **state}, protocol=pickle.HIGHEST_PROTOCOL))
+    save_state(path, {"fingerprint": fp, **state})
 
 
 def _load_partial(checkpoint) -> dict | None:
-    """The saved sums of an interrupted pass with the same fingerprint (our own work folder), else None."""
+    """The saved sums of an interrupted pass with the same fingerprint, else None (also for a file the
+    restricted reader refuses: the pass then starts again)."""
     if checkpoint is None or not Path(checkpoint[0]).is_file():
         return None
-    import pickle
+    from ..errors import DiscoError
+    from ..fsutil import load_state
 
     try:
-        with open(checkpoint[0], "rb") as f:
-            state = pickle.load(f)
-    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError):
+        state = load_state(checkpoint[0])
+    except DiscoError:
         return None
     return state if isinstance(state, dict) and state.get("fingerprint") == checkpoint[1] else None
 

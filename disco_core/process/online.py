@@ -7,9 +7,9 @@ acquisition runner after the frame's journal line is on disk). A background thre
 the capture's view order with the same code and the same batches as an offline run
 (:func:`.resample.resample_view`, batches of ``ResampleOptions.batch`` frames per colour): a batch is read
 from its committed files — the stored values, as offline — once its last frame is committed. After each
-view the running :class:`~.resample.ResampleState` is checkpointed (``<bundle>.work/online/``, a pickle
-written atomically, with a fingerprint of the capture's views, the mesh and the options), so an
-interrupted scan resumed with ``--resume --process`` continues from the last finished view, reading the
+view the running :class:`~.resample.ResampleState` is checkpointed in ``<bundle>.work/online/``: written
+atomically, read back by a restricted unpickler (:func:`~disco_core.fsutil.load_state`), keyed on a
+fingerprint of the capture's views, the mesh and the options. So an interrupted scan resumed with ``--resume --process`` continues from the last finished view, reading the
 frames committed before the crash from their files. Because the views are added one after another into one
 state, exactly as offline, **the resampled sums equal an offline run's bit for bit**, interrupted or not
 (``tests/core/test_online.py``).
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import pickle
 import queue
 import threading
 import time
@@ -39,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from ..capture.dataset import CaptureDataset
-from ..errors import ProcessingError
-from ..fsutil import atomic_write_bytes, atomic_write_json, read_json
+from ..errors import DiscoError, ProcessingError
+from ..fsutil import atomic_write_json, load_state, read_json, save_state
 
 #: seconds the resampling thread waits for a commit before it checks for a stop request
 _POLL_S = 0.2
@@ -120,9 +119,8 @@ class OnlineResampler:
             m = read_json(meta)
             if m.get("fingerprint") != self.fp:
                 return None
-            with open(self.work / "state.pkl", "rb") as f:  # our own work folder, written by _save
-                state = pickle.load(f)
-        except (OSError, ValueError, pickle.UnpicklingError, EOFError):
+            state = load_state(self.work / "state.pkl")  # refuses anything but arrays and our classes
+        except DiscoError:
             return None
         if state.views != [v.index for v in self.ds.views[:len(state.views)]]:
             return None
@@ -130,7 +128,7 @@ class OnlineResampler:
 
     def _save(self) -> None:
         self.work.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(self.work / "state.pkl", pickle.dumps(self.state, protocol=pickle.HIGHEST_PROTOCOL))
+        save_state(self.work / "state.pkl", self.state)
         atomic_write_json(self.work / "state.json", {"fingerprint": self.fp, "views": list(self.state.views),
                                                      "t_wall": round(time.time(), 3)})
 

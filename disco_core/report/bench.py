@@ -106,7 +106,7 @@ def _demo_capture(out: Path) -> Path:
 
 def bench_resampling(out: Path) -> list[dict]:
     from ..capture.dataset import CaptureDataset
-    from ..process.resample import bench_resampling as _bench
+    from ..process.resample_bench import bench_resampling as _bench
 
     r = _bench(CaptureDataset(_demo_capture(out)))
     st = r.pop("stats", {})

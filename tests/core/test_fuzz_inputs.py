@@ -228,16 +228,21 @@ def _check_camera(cam):
     assert cam.K[0, 0] > 0 and np.abs(cam.R.T @ cam.R - np.eye(3)).max() < 1e-6
 
 
+def _fuzz_toml(tmp_path_factory, data, template: dict, name: str, load, check) -> None:
+    """Write the mutated ``template`` as TOML (cases TOML cannot hold are skipped), load it and check."""
+    text = _toml(mutate(data, template))
+    hypothesis.assume(text is not None)
+    p = tmp_path_factory.mktemp("tcase", numbered=True) / name
+    p.write_text(text)
+    _outcome(lambda: load(p), check)
+
+
 @FUZZ
 @given(data=st.data())
 def test_fuzzed_light_files(tmp_path_factory, data):
     from disco_core.specs.lights import load_lights
 
-    text = _toml(mutate(data, LIGHTS))
-    hypothesis.assume(text is not None)
-    p = tmp_path_factory.mktemp("lcase", numbered=True) / "lights.toml"
-    p.write_text(text)
-    _outcome(lambda: load_lights(p), _check_lights)
+    _fuzz_toml(tmp_path_factory, data, LIGHTS, "lights.toml", load_lights, _check_lights)
 
 
 @FUZZ
@@ -245,8 +250,4 @@ def test_fuzzed_light_files(tmp_path_factory, data):
 def test_fuzzed_camera_files(tmp_path_factory, data):
     from disco_core.render.image import load_camera
 
-    text = _toml(mutate(data, CAMERA))
-    hypothesis.assume(text is not None)
-    p = tmp_path_factory.mktemp("ccase", numbered=True) / "camera.toml"
-    p.write_text(text)
-    _outcome(lambda: load_camera(p), _check_camera)
+    _fuzz_toml(tmp_path_factory, data, CAMERA, "camera.toml", load_camera, _check_camera)

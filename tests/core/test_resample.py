@@ -21,7 +21,8 @@ from disco_core.geometry.mesh import interpolated_normals, make_mesh
 from disco_core.geometry.raycast import barycentric, first_hits
 from disco_core.optics.dipole import Material
 from disco_core.optics.fresnel import fresnel_transmittance
-from disco_core.process.resample import ResampleOptions, bench_resampling, resample_capture
+from disco_core.process.resample import ResampleOptions, resample_capture
+from disco_core.process.resample_bench import bench_resampling
 from disco_core.simulate.material_field import MaterialField, Patch, Veins
 
 ETA, VPR = 1.3, 50.0

@@ -34,3 +34,31 @@ def test_simulator_folders_of_killed_runs_are_removed(tmp_path):
     (tmp_path / f"{SIM_PREFIX}live" / "owner.pid").write_text(str(__import__("os").getpid()))
     assert remove_stale_sim_folders(tmp_path) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{SIM_PREFIX}live"]
+
+
+class _RunsCode:
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("echo this must never run",))
+
+
+def test_checkpoint_states_round_trip_and_refuse_code(tmp_path):
+    import pickle
+
+    import numpy as np
+    import pytest
+
+    from disco_core.errors import InputError
+    from disco_core.fsutil import load_state, save_state
+    from disco_core.process.resample import ResampleState
+    from disco_core.process.spot_samples import SpotSamples
+
+    st = ResampleState(20, None, True, SpotSamples())
+    st.lit[3] = True
+    save_state(tmp_path / "s.pkl", {"fingerprint": "x", "state": st})
+    back = load_state(tmp_path / "s.pkl")["state"]
+    assert isinstance(back, ResampleState) and back.lit[3] and np.array_equal(back.glob.num, st.glob.num)
+    (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"fingerprint": "x", "state": _RunsCode()}))
+    with pytest.raises(InputError, match="not allowed in a checkpoint"):
+        load_state(tmp_path / "evil.pkl")
