@@ -315,6 +315,13 @@ COMPARE_MIN_ALPHA = 0.999
 ENV_DIRECTIONS = 1024
 #: point x direction pairs per Embree call of the environment integration (bounded temporaries, ~250 MB)
 ENV_RAY_BLOCK = 2_000_000
+#: an image sky (an HDRI) is integrated over this many Fibonacci cells, each a directional light at the cell's
+#: brightness-weighted mean direction: on the demo cow under a sky with a 2.5-degree sun, 1.1 % rel. RMSE
+#: against every pixel as a light with 1024 cells, 0.4 % with 2048 (tests/core/test_environment_image.py)
+ENV_IMAGE_DIRECTIONS = 2048
+#: order of the spherical harmonics of the precomputed environment transfer (render.env_transfer):
+#: (order + 1)^2 coefficients per chart texel; ``disco bench environment`` measures its error
+ENV_SH_ORDER = 8
 #: the ground truth integrates an environment over each point's own hemisphere: this many rings (Gauss-Legendre
 #: in cos theta, cosine-weighted) x angles (each ring turned by the golden ratio); on the demo cow its
 #: irradiance differs from that of 4x the directions by 0.35 % RMS (uniform sky), 0.55 % (a lobe, kappa = 8):

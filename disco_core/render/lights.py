@@ -14,7 +14,10 @@ integrates it for the model (the ground truth has its own integration,
   ``w_k`` on a Fibonacci sphere, each a directional light of solid angle ``4 pi / K`` and radiance
   :func:`~disco_core.specs.emission.environment_radiance`: ``E = sum_k L(w_k) <N . w_k>_+ V_k 4 pi / K``
   and the entering light ``sum_k L(w_k) <N . w_k>_+ F_t(<N . w_k>) V_k 4 pi / K``, with ``V_k``
-  the self-shadowing (a ray from the point along ``w_k`` that hits the object). Vectorised over
+  the self-shadowing (a ray from the point along ``w_k`` that hits the object). An image sky gives each
+  direction its cell's integrated radiance, from the cell's mean direction
+  (:func:`~disco_core.specs.emission.environment_cells`: energy exact, a small sun where it is), over at
+  least :data:`~disco_core.constants.ENV_IMAGE_DIRECTIONS` cells. Vectorised over
   points x directions, one Embree call per block of :data:`~disco_core.constants.ENV_RAY_BLOCK`
   pairs. An environment has no single incidence cosine: use :func:`entering_light` (not
   ``E * F_t(cos)``) wherever the Fresnel factor matters.
@@ -40,14 +43,15 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..constants import BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM, RAY_OFFSET_MM
+from ..constants import (BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_IMAGE_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM,
+                         RAY_OFFSET_MM)
 from ..dtypes import as_float_array
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
 from ..geometry.raycast import any_hit, first_hits, unoccluded_along, unoccluded_towards
 from ..optics.fresnel import fresnel_transmittance
 from ..specs.check import check_lights
-from ..specs.emission import beam_axis, beam_profile, environment_radiance, spot_falloff
+from ..specs.emission import beam_axis, beam_profile, environment_cells, spot_falloff
 from ..specs.lights import LightSpec
 from ..specs.projector import projector_transmission
 
@@ -221,29 +225,37 @@ def _single(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec) -> tuple[np.
 def _environments(mesh: Mesh, p: np.ndarray, n: np.ndarray, lights: list[LightSpec], eta: float | None,
                   fresnel: bool, n_dirs: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """``(E (m, n, 3), entering (m, n, 3) or None without eta, mean cosine (m, n))`` of ``m``
-    environment lights (module docstring); the shadow rays are cast once for all of them. The mean
-    cosine is irradiance-weighted, ``sum L c^2 V / sum L c V`` (channel mean of L; 0 where unlit)."""
+    environment lights (module docstring). Lobe skies share one set of shadow rays; an image sky has its
+    own directions (its cells' mean directions, :func:`~disco_core.specs.emission.environment_cells`).
+    The mean cosine is irradiance-weighted, ``sum L c^2 V / sum L c V`` (channel mean of L; 0 where unlit)."""
     if int(n_dirs) < 1:
         raise InputError(f"env_directions = {n_dirs}", fix=f"use at least 1 direction (default {ENV_DIRECTIONS})")
-    dirs = fibonacci_directions(int(n_dirs))
-    L = np.stack([environment_radiance(l, dirs) for l in lights]) * (4.0 * np.pi / len(dirs))  # (m, K, 3)
-    lum = L.mean(axis=2)  # (m, K)
+    fib = fibonacci_directions(int(n_dirs))
     E = np.zeros((len(lights), len(p), 3))
     Ein = None if eta is None else np.zeros_like(E)
     num, den = np.zeros((len(lights), len(p))), np.zeros((len(lights), len(p)))
-    step = max(1, int(ENV_RAY_BLOCK) // len(dirs))
-    for a0 in range(0, len(p), step):  # blocks of points; all directions of a block in one Embree call
-        sl = slice(a0, a0 + step)
-        c = np.clip(n[sl] @ dirs.T, 0.0, 1.0)  # (b, K)
-        i, k = np.nonzero(c > 0)
-        if len(i):
-            o = p[sl][i] + n[sl][i] * (RAY_OFFSET_MM * 10) + dirs[k] * RAY_OFFSET_MM
-            blocked = any_hit(mesh, o, dirs[k])
-            c[i[blocked], k[blocked]] = 0.0
-        E[:, sl] = np.einsum("bk,mkc->mbc", c, L)
-        num[:, sl], den[:, sl] = lum @ (c * c).T, lum @ c.T
-        if Ein is not None:
-            Ein[:, sl] = np.einsum("bk,mkc->mbc", c * transmittance(c, eta, fresnel), L)
+    lobes = [i for i, l in enumerate(lights) if l.image is None]
+    fib_image = fibonacci_directions(max(int(n_dirs), ENV_IMAGE_DIRECTIONS))
+    groups = ([(lobes, fib)] if lobes else []) + [([i], fib_image) for i, l in enumerate(lights) if l.image is not None]
+    for idx, base in groups:
+        cells = [environment_cells(lights[i], base) for i in idx]
+        dirs = fib if base is fib else cells[0][1]
+        L = np.stack([c[0] for c in cells])  # (m, K, 3) mW/mm^2 per direction
+        lum = L.mean(axis=2)
+        step = max(1, int(ENV_RAY_BLOCK) // len(dirs))
+        for a0 in range(0, len(p), step):  # blocks of points; all directions of a block in one Embree call
+            sl = slice(a0, a0 + step)
+            c = np.clip(n[sl] @ dirs.T, 0.0, 1.0)  # (b, K)
+            c[:, ~np.any(L > 0, axis=(0, 2))] = 0.0  # black cells need no rays
+            i, k = np.nonzero(c > 0)
+            if len(i):
+                o = p[sl][i] + n[sl][i] * (RAY_OFFSET_MM * 10) + dirs[k] * RAY_OFFSET_MM
+                blocked = any_hit(mesh, o, dirs[k])
+                c[i[blocked], k[blocked]] = 0.0
+            E[idx, sl] = np.einsum("bk,mkc->mbc", c, L)
+            num[idx, sl], den[idx, sl] = lum @ (c * c).T, lum @ c.T
+            if Ein is not None:
+                Ein[idx, sl] = np.einsum("bk,mkc->mbc", c * transmittance(c, eta, fresnel), L)
     mean_cos = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
     return E, Ein, np.clip(mean_cos, 0.0, 1.0)
 

@@ -208,7 +208,7 @@ def has_local_term(model: Model) -> bool:
 
 
 def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split: str = "window",
-                 operator=None, global_flux: str = "lightmap") -> Relit:
+                 operator=None, global_flux: str = "lightmap", env_transfer=None) -> Relit:
     """Relight ``model`` under ``lights`` with the hierarchical model (see the module docstring).
 
     ``terms``: ``("local", "global")`` (default), ``("global",)`` (the global term alone, full F, light-map
@@ -219,6 +219,8 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     ``operator``: a prebuilt :class:`~.local.LocalOperator` of this model to use instead (e.g. with
     closed-form kernels). ``global_flux``: the global term's vertex flux, ``"lightmap"`` (default, the
     light map's hat projection) or ``"point"`` (the backbone's); see :data:`GLOBAL_FLUX`.
+    ``env_transfer``: a precomputed :class:`~.env_transfer.EnvironmentTransfer` of this model for its
+    environment lights (fast, band-limited; :func:`~.lightmap.light_map`).
     """
     from .lightmap import fill_index, light_map
 
@@ -240,7 +242,7 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
         want = ("global",)
     atlas = model.atlas
     sec = {}
-    lm = light_map(model, lights, fresnel)
+    lm = light_map(model, lights, fresnel, env_transfer=env_transfer)
     sec["light_map"] = time.perf_counter() - t0
     nL, N, S = lm.n_lights, model.mesh.n_vertices, int(atlas.size)
     op = None

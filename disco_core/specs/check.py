@@ -78,6 +78,13 @@ def check_lights(mesh: Mesh, lights) -> list[LightSpec]:
 
 
 def _check_environment(l: LightSpec) -> None:
+    if l.image is not None:  # read it now: a bad image is named before any work
+        from .emission import environment_image
+
+        environment_image(l)
+        if not (np.isfinite(l.strength) and l.strength >= 0.0):
+            raise InputError(f"environment light {l.name!r} has strength = {l.strength}", fix="use strength >= 0")
+        return
     k = float(l.lobe_sharpness)
     if not (np.isfinite(k) and k >= 0.0):
         raise InputError(f"environment light {l.name!r} has lobe_sharpness = {l.lobe_sharpness}",

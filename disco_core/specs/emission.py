@@ -11,7 +11,9 @@ shadows, belongs to each renderer.
   sharpness (0: uniform). The lobe is a von Mises-Fisher shape: its peak is ``radiance`` (at
   ``w = d``), it falls to ``radiance * exp(-2 kappa)`` opposite, and for large kappa it is about
   ``1 / sqrt(kappa)`` radians wide; its integral over the sphere is
-  ``radiance * 2 pi (1 - exp(-2 kappa)) / kappa`` (``4 pi radiance`` for kappa = 0).
+  ``radiance * 2 pi (1 - exp(-2 kappa)) / kappa`` (``4 pi radiance`` for kappa = 0). An image sky
+  (``image``) is ``strength * radiance * img(Rz w)`` (:mod:`.environment_map`);
+  :func:`environment_cells` gives either as one directional light per cell of a direction set.
 - :func:`beam_profile`: a collimated Gaussian beam's power per unit cross-section area (mm^-2, per mW),
   ``G(r) = 2 / (pi w^2) exp(-2 r^2 / w^2) / (1 - exp(-2 T^2))`` for ``r <= T w`` and 0 beyond, ``w`` the
   1/e^2 radius, ``r`` the distance to the axis and ``T`` = :data:`~disco_core.constants.BEAM_TRUNCATION_RADII`
@@ -49,18 +51,51 @@ def spot_falloff(light: LightSpec, directions) -> np.ndarray:
 
 def environment_radiance(light: LightSpec, directions) -> np.ndarray:
     """``(n, 3) float64`` radiance (mW mm^-2 sr^-1) of an environment light arriving from unit
-    ``directions (n, 3)`` (from the surface towards the sky); module docstring for the formula."""
+    ``directions (n, 3)`` (from the surface towards the sky); module docstring for the formula, and
+    :mod:`.environment_map` for an image sky (bilinear lookup)."""
     if light.type != "environment":
         raise InputError(f"light {light.name!r} is a {light.type} light, not an environment",
                          fix="call environment_radiance only for type = 'environment'")
     w = as_float_array(directions, shape=(None, 3), name="directions")
     color = np.asarray(light.color, float).reshape(1, 3)
+    if light.image is not None:
+        from .environment_map import image_radiance
+
+        return image_radiance(environment_image(light), w, light.rotation_deg) * (color * float(light.strength))
     kappa = float(light.lobe_sharpness)
     if kappa <= 0.0:
         return np.repeat(color, len(w), axis=0)
     d = np.asarray(light.lobe_direction, float)
     d = d / np.linalg.norm(d)
     return np.exp(kappa * (np.clip(w @ d, -1.0, 1.0) - 1.0))[:, None] * color
+
+
+def environment_image(light: LightSpec) -> np.ndarray:
+    """The ``(H, W, 3) float32`` image of an image environment, read once and cached on the LightSpec."""
+    if "env_image" not in light._cache:
+        from .environment_map import load_environment_image
+
+        light._cache["env_image"] = load_environment_image(light.image, light.name)
+    return light._cache["env_image"]
+
+
+def environment_cells(light: LightSpec, directions) -> tuple[np.ndarray, np.ndarray]:
+    """An environment as directional lights, one per Voronoi cell of unit ``directions (K, 3)`` (an
+    equal-area set): ``(power (K, 3) float64 mW/mm^2, direction (K, 3) float64 unit)``, the radiance
+    integrated over each cell and where it comes from. A lobe sky: ``L(w_k) 4 pi / K`` at ``w_k``; an
+    image sky: every pixel's radiance times its solid angle summed into its cell, at the cell's
+    brightness-weighted mean direction (:func:`~.environment_map.cell_integrals`; the total is exact)."""
+    dirs = as_float_array(directions, shape=(None, 3), name="directions")
+    if light.image is None:
+        return environment_radiance(light, dirs) * (4.0 * np.pi / len(dirs)), dirs
+    key = ("env_cells", hash(np.ascontiguousarray(dirs).tobytes()), float(light.rotation_deg))
+    if key not in light._cache:
+        from .environment_map import cell_integrals
+
+        power, cen = cell_integrals(environment_image(light), dirs, light.rotation_deg)
+        light._cache[key] = (power, cen)
+    power, cen = light._cache[key]
+    return power * (np.asarray(light.color, float).reshape(1, 3) * float(light.strength)), cen
 
 
 def beam_axis(light: LightSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -85,4 +120,5 @@ def beam_profile(light: LightSpec, r2) -> np.ndarray:
     return np.where(x <= t2, norm * np.exp(-2.0 * np.minimum(x, t2)), 0.0)
 
 
-__all__ = ["smoothstep", "spot_falloff", "environment_radiance", "beam_axis", "beam_profile"]
+__all__ = ["smoothstep", "spot_falloff", "environment_radiance", "environment_image", "environment_cells",
+           "beam_axis", "beam_profile"]

@@ -22,8 +22,10 @@ business (the model's :mod:`disco_core.render.lights`, the ground truth's
   the "furnace" light; then a convex object's irradiance is ``pi * radiance`` everywhere);
   ``lobe_direction`` (unit, towards the bright part of the sky) is required when kappa > 0. The
   object shadows itself (a direction blocked by the object brings no light); nothing else occludes.
-  Room for later: an equirectangular ``image`` key (refused today, so a file that names one fails
-  loudly rather than rendering a uniform sky).
+  With an ``image`` (an equirectangular EXR or HDR file, relative to the file that names it) the sky is
+  that image instead: ``L(w) = strength * radiance * img(Rz(rotation_deg) w)``, ``radiance`` a tint
+  (default white), ``strength`` >= 0 (default 1) and ``rotation_deg`` Blender's Mapping-node rotation
+  about +Z (:mod:`.environment_map` defines the mapping; the lobe keys are refused with an image).
 - **beam** (a laser pointer, the rig's own light, paper §3.2 and §4.1): a collimated Gaussian beam
   from ``position`` (mm) along ``direction`` (unit) or towards ``target``, of 1/e^2 radius
   ``radius_mm`` (>= 0; 0 is an infinitely thin ray) and ``power`` mW per channel. Its irradiance on a
@@ -69,7 +71,8 @@ class LightSpec:
     (fraction of the cone that is soft). directional: ``direction`` (unit, pointing *from* the
     light), ``irradiance`` in ``color`` (mW/mm^2 per channel). environment: ``radiance`` in ``color``
     (mW mm^-2 sr^-1 per channel), ``lobe_direction`` (unit, towards the bright sky, or None) and
-    ``lobe_sharpness`` (kappa >= 0; 0 is a uniform sky). beam: ``position`` (the beam's origin, mm),
+    ``lobe_sharpness`` (kappa >= 0; 0 is a uniform sky), or an ``image`` (absolute path of an
+    equirectangular EXR/HDR) with ``strength`` and ``rotation_deg`` (about +Z). beam: ``position`` (the beam's origin, mm),
     ``direction`` (unit, the way the light travels; ``target`` too when the file gave one),
     ``radius_mm`` (1/e^2 radius), ``power`` in ``color`` (mW per channel).
 
@@ -98,6 +101,9 @@ class LightSpec:
     lobe_direction: np.ndarray | None = None
     lobe_sharpness: float = 0.0
     radius_mm: float = 0.0
+    image: str | None = None
+    strength: float = 1.0
+    rotation_deg: float = 0.0
     #: slide images loaded from ``texture`` (filled by :mod:`disco_core.specs.projector`, not compared)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -115,7 +121,7 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
         return LightSpec(name, typ, r.vec("irradiance", default=[1.0, 1.0, 1.0]),
                          direction=unit_vector(r.vec("direction"), r.where, r.prefix + "direction"))
     if typ == "environment":
-        return _environment(r, name)
+        return _environment(r, name, base_dir)
     if typ == "beam":
         return _beam(r, name)
     pos = r.vec("position")
@@ -156,15 +162,31 @@ def _beam(r: TableReader, name: str) -> LightSpec:
                      radius_mm=r.num("radius_mm", 1.0, lo=0.0, hi=1.0e3))
 
 
-def _environment(r: TableReader, name: str) -> LightSpec:
-    """A ``type = "environment"`` table (module docstring)."""
-    if "image" in r.d:
-        raise SchemaError(f"{r.prefix}image: environment images are not supported yet (light {name!r})", r.where,
-                          "describe the sky with radiance, lobe_direction and lobe_sharpness")
+def _environment(r: TableReader, name: str, base_dir: Path | None = None) -> LightSpec:
+    """A ``type = "environment"`` table (module docstring): a lobe sky, or an image sky."""
     radiance = r.vec("radiance", default=[1.0, 1.0, 1.0])
     if np.any(radiance < 0):
         raise SchemaError(f"{r.prefix}radiance {radiance.tolist()} is negative", r.where,
                           "use radiances >= 0 (mW mm^-2 sr^-1)")
+    if "image" in r.d:
+        for k in ("lobe_sharpness", "lobe_direction"):
+            if k in r.d:
+                raise SchemaError(f"{r.prefix}{k}: an image environment has no lobe (light {name!r})", r.where,
+                                  "give either image (with strength, rotation_deg) or the lobe keys")
+        from .environment_map import ENV_IMAGE_SUFFIXES
+
+        img = Path(str(r.get("image")))
+        if img.suffix.lower() not in ENV_IMAGE_SUFFIXES:
+            raise SchemaError(f"{r.prefix}image {str(img)!r} of light {name!r} is neither .exr nor .hdr", r.where,
+                              "use an equirectangular OpenEXR or Radiance HDR file")
+        if not img.is_absolute():
+            img = (base_dir if base_dir is not None else Path.cwd()) / img
+        if not img.is_file():
+            raise SchemaError(f"environment image {str(img)!r} of light {name!r} not found", r.where,
+                              "image paths are relative to the file that names them")
+        return LightSpec(name, "environment", radiance, image=str(img),
+                         strength=r.num("strength", 1.0, lo=0.0, hi=MAX_INTENSITY),
+                         rotation_deg=r.num("rotation_deg", 0.0, lo=-3600.0, hi=3600.0))
     kappa = r.num("lobe_sharpness", 0.0, lo=0.0, hi=MAX_LOBE_SHARPNESS)
     lobe = None
     if "lobe_direction" in r.d:

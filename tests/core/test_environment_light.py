@@ -60,7 +60,7 @@ def test_light_file_with_environments(tmp_path):
     ({"radiance": [1.0, -1.0, 1.0]}, "negative"),
     ({"lobe_sharpness": -1.0, "lobe_direction": [0, 0, 1]}, "lobe_sharpness"),
     ({"lobe_direction": [0, 0, 0], "lobe_sharpness": 1.0}, "zero vector"),
-    ({"image": "sky.exr"}, "not supported yet"),
+    ({"image": "sky.exr"}, "not found"),
 ])
 def test_bad_environment_tables_name_the_file_and_key(table, what):
     with pytest.raises(SchemaError, match=f"sky.toml.*{what}|{what}.*sky.toml"):
