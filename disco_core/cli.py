@@ -157,7 +157,8 @@ def _cmd_process(a) -> int:
 def _cmd_render(a) -> int:
     from .render.render_cli import render_bundle
 
-    stats = render_bundle(a.bundle, [Path(p) for p in a.light], Path(a.camera), Path(a.out), terms=a.terms)
+    stats = render_bundle(a.bundle, [Path(p) for p in a.light], Path(a.camera), Path(a.out), terms=a.terms,
+                          occluder_paths=[Path(p) for p in a.occluder or ()], environment=a.environment)
     print(json.dumps(stats, indent=2))
     return 0
 
@@ -324,6 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output EXR (a PNG preview is written beside it)")
     s.add_argument("--terms", default="local,global",
                    help="terms to render: local,global (default), global or local (paper §8, Figures 10-11)")
+    s.add_argument("--occluder", action="append", metavar="MESH",
+                   help="a mesh (PLY/OBJ/STL, mm, world frame) that casts shadows on the object (repeatable)")
+    s.add_argument("--environment", default="exact", choices=("exact", "sh"),
+                   help="environment lights: exact (every cell a shadowed directional light, default) or sh "
+                        "(the precomputed spherical-harmonic transfer: band-limited, fast for many skies)")
     s.set_defaults(func=_cmd_render)
 
     s = sub.add_parser("evaluate", help="relight model and ground truth under held-out lights and camera")

@@ -29,6 +29,7 @@ from ..errors import FrameError, SchemaError
 from ..fsutil import atomic_save_npy, atomic_write_json, crc32, load_npy, read_json, safe_join
 from ..geometry.frames import Camera, Projector
 from ..geometry.mesh import Mesh, load_mesh
+from ..specs.cameras import opencv_camera
 from .exr import read_frame, read_rgb, write_frame, write_rgb
 
 FORMAT = "disco-capture"
@@ -92,9 +93,9 @@ def _require(d: dict, keys, where: str):
         raise SchemaError(f"missing fields {missing}", where, "re-create the dataset with `disco simulate` or `disco acquire`")
 
 
-#: the keys of a view, its camera and its projector (refused otherwise, with a "did you mean")
+#: the keys of a view and its projector (refused otherwise, with a "did you mean"; the camera's:
+#: :data:`~disco_core.specs.cameras.OPENCV_CAMERA_KEYS`)
 _VIEW_KEYS = ("index", "camera_index", "turntable_deg", "camera", "projector", "lasers", "lit_image")
-_CAMERA_KEYS = ("K", "R", "t", "width", "height")
 _PROJECTOR_KEYS = ("position", "R")
 #: the physical ranges of the manifest's numbers
 ETA_RANGE = (1.0, 3.0)
@@ -103,14 +104,7 @@ LASER_POWER_MAX_MW = 1e4
 
 
 def _camera(d: dict, where: str) -> Camera:
-    schema.known_keys(d, _CAMERA_KEYS, where)
-    w = schema.number(d, "width", where, 1, schema.MAX_IMAGE_SIDE, integer=True)
-    h = schema.number(d, "height", where, 1, schema.MAX_IMAGE_SIDE, integer=True)
-    K = schema.array(d, "K", where, (3, 3))
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0]) and K[1, 0] == 0 and K[2, 0] == 0):
-        raise SchemaError(f"K = {K.tolist()} is not an intrinsic matrix", where,
-                          "give [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)")
-    return Camera(K, schema.rotation(d, "R", where), schema.array(d, "t", where, (3,)), w, h)
+    return Camera(*opencv_camera(d, where))
 
 
 def _view(d, i: int, n_grid: int, root: Path, where: str) -> View:

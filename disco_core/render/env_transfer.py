@@ -27,6 +27,7 @@ import numpy as np
 
 from ..constants import ENV_DIRECTIONS, ENV_RAY_BLOCK, ENV_SH_ORDER, RAY_OFFSET_MM
 from ..errors import InputError
+from ..geometry.occluders import shadow_mesh
 from ..geometry.raycast import any_hit
 from ..specs.lights import LightSpec
 from .lights import fibonacci_directions, transmittance
@@ -65,33 +66,39 @@ def environment_coefficients(light: LightSpec, order: int) -> np.ndarray:
 class EnvironmentTransfer:
     """The entering-light transfer of a model's chart texels (module docstring).
 
-    ``texel ((n_chart, (order + 1)^2) float32``, mm^... per unit radiance coefficient: ``texel @ L_j`` is
-    the entering light in mW/mm^2), ``order``, ``n_dirs`` (directions it was integrated with), ``eta``,
-    ``fresnel``, ``seconds`` (to build)."""
+    ``texel ((n_chart, (order + 1)^2) float32``, sr per unit radiance coefficient: ``texel @ L_j`` is the
+    entering light in mW/mm^2), ``order``, ``n_dirs`` (directions it was integrated with), ``eta``,
+    ``fresnel``, ``occluders`` (ids of the occluder meshes it was built with), ``seconds`` (to build)."""
 
     texel: np.ndarray
     order: int
     n_dirs: int
     eta: float
     fresnel: bool
+    occluders: tuple = ()
     seconds: float = 0.0
 
     @classmethod
-    def build(cls, model, order: int = ENV_SH_ORDER, n_dirs: int = ENV_DIRECTIONS,
-              fresnel: bool = True) -> "EnvironmentTransfer":
-        """The transfer of ``model``'s chart texels (cached with the model per order, directions, Fresnel)."""
+    def build(cls, model, order: int = ENV_SH_ORDER, n_dirs: int = ENV_DIRECTIONS, fresnel: bool = True,
+              occluders=()) -> "EnvironmentTransfer":
+        """The transfer of ``model``'s chart texels, shadows by the object and ``occluders`` (cached with the
+        model per order, directions, Fresnel and occluder set; the last one built is kept)."""
         from .lightmap import check_atlas, object_cache, texel_geometry
 
-        key = ("env_transfer", int(order), int(n_dirs), bool(fresnel), float(model.eta))
+        occ = tuple(occluders or ())
+        key = ("env_transfer", int(order), int(n_dirs), bool(fresnel), float(model.eta), tuple(id(o) for o in occ))
         cache = object_cache(model)
-        if key in cache:
-            return cache[key]
+        if key in cache and cache[key][0] == occ:
+            return cache[key][1]
+        for old in [k for k in cache if isinstance(k, tuple) and k and k[0] == "env_transfer"]:
+            del cache[old]  # a moved occluder is a new one: keep one transfer (tens of MB)
         t0 = time.perf_counter()
         atlas = check_atlas(model)
         P, Nrm, _ = texel_geometry(atlas)
-        T = transfer_at(model.mesh, P, Nrm, float(model.eta), order, n_dirs, fresnel)
-        out = cls(T, int(order), int(n_dirs), float(model.eta), bool(fresnel), time.perf_counter() - t0)
-        cache[key] = out
+        T = transfer_at(shadow_mesh(model.mesh, occ), P, Nrm, float(model.eta), order, n_dirs, fresnel)
+        out = cls(T, int(order), int(n_dirs), float(model.eta), bool(fresnel), tuple(id(o) for o in occ),
+                  time.perf_counter() - t0)
+        cache[key] = (occ, out)
         return out
 
     @property
@@ -108,7 +115,8 @@ class EnvironmentTransfer:
 def transfer_at(mesh, points, normals, eta: float, order: int = ENV_SH_ORDER, n_dirs: int = ENV_DIRECTIONS,
                 fresnel: bool = True) -> np.ndarray:
     """``(n, (order + 1)^2) float32``: the entering-light transfer at surface ``points (n, 3)`` mm with
-    unit ``normals (n, 3)`` (module docstring), shadow rays against ``mesh`` in blocks of
+    unit ``normals (n, 3)`` (module docstring), shadow rays against ``mesh`` (the object, or
+    :func:`~disco_core.geometry.occluders.shadow_mesh` with its occluders) in blocks of
     :data:`~disco_core.constants.ENV_RAY_BLOCK` pairs."""
     p = np.asarray(points, np.float64)
     n = np.asarray(normals, np.float64)

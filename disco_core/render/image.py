@@ -24,6 +24,16 @@ Camera files (TOML)::
     width = 128
     height = 112
     fov_x_deg = 36.0
+
+or OpenCV's pinhole, as the capture format and ``disco calibrate`` store it (``x_cam = R x_world + t``;
+fx != fy, an off-centre principal point and roll allowed; :mod:`disco_core.specs.cameras`)::
+
+    [camera]
+    K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]   # pixels
+    R = [[...], [...], [...]]                  # world -> camera rotation
+    t = [tx, ty, tz]                           # mm
+    width = 960
+    height = 540
 """
 from __future__ import annotations
 
@@ -39,7 +49,8 @@ from ..fsutil import atomic_write_bytes
 from ..geometry.frames import Camera, intrinsics, look_at
 from ..geometry.raycast import first_hits
 from ..model.bundle import Model
-from ..specs.cameras import CameraSpec, parse_camera_table
+from .. import schema
+from ..specs.cameras import CameraSpec, opencv_camera, parse_camera_table
 from ..tomlio import read_toml
 from .lights import transmittance
 from .relight import Relit
@@ -60,8 +71,13 @@ def load_camera(path: str | Path) -> Camera:
     where = str(path)
     raw = read_toml(path, "camera file", "check the path given to --camera")
     if not isinstance(raw.get("camera"), dict):
-        raise SchemaError("missing [camera] table", where, "add [camera] with position, target, width, height, fov_x_deg")
-    return camera_from_spec(parse_camera_table(raw["camera"], where))
+        raise SchemaError("missing [camera] table", where, "add [camera] with position, target, width, height, fov_x_deg"
+                          " (or K, R, t, width, height)")
+    schema.known_keys(raw, ("camera",), where)
+    d = raw["camera"]
+    if "K" in d or "R" in d or "t" in d:  # OpenCV's form, as calibration stores it
+        return Camera(*opencv_camera(d, f"{where} [camera]", min_side=8))
+    return camera_from_spec(parse_camera_table(d, where))
 
 
 def pixel_hits(mesh, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

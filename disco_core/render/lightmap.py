@@ -198,9 +198,13 @@ class LightMap:
         return int(self.flux.shape[0])
 
 
-def light_map(model, lights, fresnel: bool = True) -> LightMap:
-    """The light map of ``lights`` (a LightSpec or a list) on ``model.atlas``; shadows by ray casting.
+def light_map(model, lights, fresnel: bool = True, env_transfer=None, occluders=()) -> LightMap:
+    """The light map of ``lights`` (a LightSpec or a list) on ``model.atlas``; shadows by ray casting,
+    cast by the object and ``occluders`` (other meshes of the scene, :mod:`disco_core.geometry.occluders`).
 
+    ``env_transfer``: an :class:`~.env_transfer.EnvironmentTransfer` of this model (built with the same
+    occluders); environment lights are then its dot products (band-limited, fast) instead of ray-cast
+    directions, and their ``E`` holds the entering light (the transfer has no separate irradiance).
     Raises ``InputError`` for a model without an atlas or a bad light (e.g. inside the object).
     """
     atlas = check_atlas(model)
@@ -208,10 +212,29 @@ def light_map(model, lights, fresnel: bool = True) -> LightMap:
     S = int(atlas.size)
     ids = chart_texels(atlas)
     P, Nrm, area = texel_geometry(atlas)
-    E, e_in = irradiance_and_entering(mesh, P, Nrm, lights, model.eta, fresnel)  # (nL, n_chart, 3) each
+    lights = as_light_list(lights)
+    env = [i for i, l in enumerate(lights) if l.type == "environment"] if env_transfer is not None else []
+    if env:
+        if env_transfer.texel.shape[0] != len(ids):
+            raise InputError(f"the environment transfer has {env_transfer.texel.shape[0]} texels, the atlas "
+                             f"{len(ids)}", fix="build the transfer from this model")
+        if bool(env_transfer.fresnel) != bool(fresnel) or abs(env_transfer.eta - float(model.eta)) > 1e-9:
+            raise InputError("the environment transfer was built for another eta or Fresnel setting",
+                             fix="build it with this model's eta and the same fresnel flag")
+        if env_transfer.occluders != tuple(id(o) for o in occluders or ()):
+            raise InputError("the environment transfer was built with other occluders",
+                             fix="build it with the occluders of this render")
+    rest = [i for i in range(len(lights)) if i not in env]
+    E = np.zeros((len(lights), len(ids), 3))
+    e_in = np.zeros_like(E)
+    if rest:  # (nL, n_chart, 3) each
+        E[rest], e_in[rest] = irradiance_and_entering(mesh, P, Nrm, [lights[i] for i in rest], model.eta, fresnel,
+                                                      occluders=occluders)
+    if env:
+        e_in[env] = env_transfer.entering([lights[i] for i in env])
+        E[env] = e_in[env]
     nL = E.shape[0]
     flux = finite_or_zero((e_in * area[None, :, None]).astype(np.float32))
-    lights = as_light_list(lights)
     beams = [i for i, l in enumerate(lights) if l.type == "beam"]
     if beams:  # narrow beams: the exact entering power (module docstring)
         flux[beams] = beam_texel_flux(mesh, atlas, [lights[i] for i in beams], flux[beams], model.eta, fresnel)[0]

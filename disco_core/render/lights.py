@@ -33,9 +33,10 @@ integrates it for the model (the ground truth has its own integration,
   the total is ``P F_t`` wherever the whole beam lands. The light map
   (:func:`~disco_core.render.lightmap.light_map`) uses the cubature's totals too.
 
-Shadows are cast by the object itself (:mod:`disco_core.geometry.raycast`); there are no other
-occluders. Lights are validated first (:func:`disco_core.specs.check.check_lights`: a point, spot
-or projector light inside a closed object is rejected).
+Shadows are cast by the object itself (:mod:`disco_core.geometry.raycast`) and by any ``occluders``
+(other meshes of the scene, :mod:`disco_core.geometry.occluders`; not for beams). Lights are validated
+first (:func:`disco_core.specs.check.check_lights`: a point, spot or projector light inside a closed
+object is rejected).
 """
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ from ..constants import (BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_I
 from ..dtypes import as_float_array
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
+from ..geometry.occluders import shadow_mesh
 from ..geometry.raycast import any_hit, first_hits, unoccluded_along, unoccluded_towards
 from ..optics.fresnel import fresnel_transmittance
 from ..specs.check import check_lights
@@ -194,7 +196,8 @@ def beam_vertex_flux(mesh: Mesh, lights, eta: float, fresnel: bool = True, n_ray
 
 
 def _single(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec) -> tuple[np.ndarray, np.ndarray]:
-    """``(E (n, 3), cos (n,))`` of a light with one direction of incidence (point/spot/projector/directional)."""
+    """``(E (n, 3), cos (n,))`` of a light with one direction of incidence (point/spot/projector/directional);
+    ``mesh`` is what casts shadows (the object and its occluders)."""
     color = np.asarray(l.color, float)
     if l.type == "directional":
         d = np.asarray(l.direction, float)
@@ -260,10 +263,11 @@ def _environments(mesh: Mesh, p: np.ndarray, n: np.ndarray, lights: list[LightSp
     return E, Ein, np.clip(mean_cos, 0.0, 1.0)
 
 
-def _integrate(mesh: Mesh, points, normals, lights, eta: float | None, fresnel: bool, n_dirs: int):
+def _integrate(mesh: Mesh, points, normals, lights, eta: float | None, fresnel: bool, n_dirs: int, occluders=()):
     p = as_float_array(points, shape=(None, 3), name="points")
     n = as_float_array(normals, shape=(len(p), 3), name="normals")
     lights = check_lights(mesh, lights)
+    vis = shadow_mesh(mesh, occluders)
     E = np.zeros((len(lights), len(p), 3))
     Ein = None if eta is None else np.zeros((len(lights), len(p), 3))
     cos = np.zeros((len(lights), len(p)))
@@ -275,19 +279,19 @@ def _integrate(mesh: Mesh, points, normals, lights, eta: float | None, fresnel: 
     for i in on:  # loop over lights (few), vectorised over points
         if lights[i].type != "environment":
             if lights[i].type != "beam":
-                E[i], cos[i] = _single(mesh, p, n, lights[i])
+                E[i], cos[i] = _single(vis, p, n, lights[i])
             if Ein is not None:
                 nz = np.flatnonzero(cos[i] > 0)  # E is 0 elsewhere
                 Ein[i, nz] = E[i, nz] * transmittance(cos[i, nz], eta, fresnel)[:, None]
     if env:  # all environments at once: one set of shadow rays
-        E[env], e_in, cos[env] = _environments(mesh, p, n, [lights[i] for i in env], eta, fresnel, n_dirs)
+        E[env], e_in, cos[env] = _environments(vis, p, n, [lights[i] for i in env], eta, fresnel, n_dirs)
         if Ein is not None:
             Ein[env] = e_in
     return E, Ein, cos
 
 
-def irradiance_and_cosine(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DIRECTIONS
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def irradiance_and_cosine(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DIRECTIONS,
+                          occluders=()) -> tuple[np.ndarray, np.ndarray]:
     """Irradiance and incidence cosines of each light at each surface point.
 
     ``points (n, 3)`` mm, ``normals (n, 3)`` unit outward, ``lights``: a LightSpec or a list.
@@ -295,31 +299,32 @@ def irradiance_and_cosine(mesh: Mesh, points, normals, lights, env_directions: i
     ``cos`` is 0 where the point faces away from the light or is shadowed. For an environment light
     ``cos`` is the irradiance-weighted mean cosine of its directions: ``E * F_t(cos)`` is *not* its
     entering light (use :func:`entering_light`). ``env_directions``: directions of an environment.
+    ``occluders``: meshes that cast shadows too (:mod:`disco_core.geometry.occluders`).
     """
-    E, _, cos = _integrate(mesh, points, normals, lights, None, True, env_directions)
+    E, _, cos = _integrate(mesh, points, normals, lights, None, True, env_directions, occluders)
     return E, cos
 
 
 def irradiance_and_entering(mesh: Mesh, points, normals, lights, eta: float, fresnel: bool = True,
-                            env_directions: int = ENV_DIRECTIONS) -> tuple[np.ndarray, np.ndarray]:
+                            env_directions: int = ENV_DIRECTIONS, occluders=()) -> tuple[np.ndarray, np.ndarray]:
     """``(E, entering)``, both ``(n_lights, n, 3) float64`` mW/mm^2: the irradiance (as
     :func:`irradiance`) and the light entering the surface, ``E * F_t(cos, eta)`` for a light with one
     direction (exactly), summed over directions for an environment (module docstring). With
     ``fresnel=False`` the Fresnel factor is 1 where lit."""
-    E, Ein, _ = _integrate(mesh, points, normals, lights, float(eta), fresnel, env_directions)
+    E, Ein, _ = _integrate(mesh, points, normals, lights, float(eta), fresnel, env_directions, occluders)
     return E, Ein
 
 
 def entering_light(mesh: Mesh, points, normals, lights, eta: float, fresnel: bool = True,
-                   env_directions: int = ENV_DIRECTIONS) -> np.ndarray:
+                   env_directions: int = ENV_DIRECTIONS, occluders=()) -> np.ndarray:
     """``(n_lights, n, 3) float64`` mW/mm^2: the light entering the surface at each point,
     ``sum over directions of E_w F_t(eta, w)`` (see :func:`irradiance_and_entering`)."""
-    return irradiance_and_entering(mesh, points, normals, lights, eta, fresnel, env_directions)[1]
+    return irradiance_and_entering(mesh, points, normals, lights, eta, fresnel, env_directions, occluders)[1]
 
 
-def irradiance(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DIRECTIONS) -> np.ndarray:
+def irradiance(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DIRECTIONS, occluders=()) -> np.ndarray:
     """``(n_lights, n, 3) float64`` irradiance (mW/mm^2) with shadows; see :func:`irradiance_and_cosine`."""
-    return irradiance_and_cosine(mesh, points, normals, lights, env_directions)[0]
+    return irradiance_and_cosine(mesh, points, normals, lights, env_directions, occluders)[0]
 
 
 __all__ = ["transmittance", "fibonacci_directions", "beam_disc", "beam_cubature", "beam_vertex_flux",

@@ -53,13 +53,13 @@ TERMS = ("local", "global")
 GLOBAL_FLUX = ("lightmap", "point")
 
 
-def incident_flux(model: Model, lights, fresnel: bool = True) -> np.ndarray:
+def incident_flux(model: Model, lights, fresnel: bool = True, occluders=()) -> np.ndarray:
     """``(n_lights, N, 3) float64`` Phi_k = E_k Ft_i(k) A_k in mW through each vertex's hat function; for a
     beam light (narrower than a vertex fan) the exact hat projection of its entering flux instead
-    (:func:`~disco_core.render.lights.beam_vertex_flux`)."""
+    (:func:`~disco_core.render.lights.beam_vertex_flux`). ``occluders``: meshes casting shadows too."""
     mesh = model.mesh
     lights = as_light_list(lights)
-    phi = entering_light(mesh, mesh.vertices, mesh.vertex_normals, lights, model.eta, fresnel)
+    phi = entering_light(mesh, mesh.vertices, mesh.vertex_normals, lights, model.eta, fresnel, occluders=occluders)
     phi *= mesh.vertex_areas[None, :, None]
     beams = [i for i, l in enumerate(lights) if l.type == "beam"]
     if beams:
@@ -99,12 +99,13 @@ def apply_F(F, phi, F_scale: float = 1.0) -> np.ndarray:
     return fphi(F, phi, F_scale)
 
 
-def relight_vertices(model: Model, lights, fresnel: bool = True) -> np.ndarray:
+def relight_vertices(model: Model, lights, fresnel: bool = True, occluders=()) -> np.ndarray:
     """Radiosity at every vertex: ``(n_lights, N, 3) float32`` in mW/mm^2 (= pi x radiance / Ft_o).
 
-    ``lights``: one LightSpec or a list (:func:`~disco_core.specs.lights.load_lights`).
+    ``lights``: one LightSpec or a list (:func:`~disco_core.specs.lights.load_lights`); ``occluders``:
+    meshes that cast shadows on the object too.
     """
-    phi = incident_flux(model, lights, fresnel)
+    phi = incident_flux(model, lights, fresnel, occluders)
     return apply_F(model.F, phi, model.F_scale).astype(MODEL_DTYPE)
 
 
@@ -208,7 +209,7 @@ def has_local_term(model: Model) -> bool:
 
 
 def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split: str = "window",
-                 operator=None, global_flux: str = "lightmap", env_transfer=None) -> Relit:
+                 operator=None, global_flux: str = "lightmap", env_transfer=None, occluders=()) -> Relit:
     """Relight ``model`` under ``lights`` with the hierarchical model (see the module docstring).
 
     ``terms``: ``("local", "global")`` (default), ``("global",)`` (the global term alone, full F, light-map
@@ -220,7 +221,8 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     closed-form kernels). ``global_flux``: the global term's vertex flux, ``"lightmap"`` (default, the
     light map's hat projection) or ``"point"`` (the backbone's); see :data:`GLOBAL_FLUX`.
     ``env_transfer``: a precomputed :class:`~.env_transfer.EnvironmentTransfer` of this model for its
-    environment lights (fast, band-limited; :func:`~.lightmap.light_map`).
+    environment lights (fast, band-limited; :func:`~.lightmap.light_map`). ``occluders``: other meshes of
+    the scene that cast shadows on the object (:mod:`disco_core.geometry.occluders`).
     """
     from .lightmap import fill_index, light_map
 
@@ -236,13 +238,13 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
             raise InputError("the model has no local term (no atlas or no kernels)",
                              fix="render --terms global, or process with an atlas and a kernel size")
         if getattr(model, "atlas", None) is None:
-            B = relight_vertices(model, lights, fresnel)
+            B = relight_vertices(model, lights, fresnel, occluders)
             return Relit(B, None, None, ("global",), None, tuple(light_names(lights)),
                          {"global": time.perf_counter() - t0})
         want = ("global",)
     atlas = model.atlas
     sec = {}
-    lm = light_map(model, lights, fresnel, env_transfer=env_transfer)
+    lm = light_map(model, lights, fresnel, env_transfer=env_transfer, occluders=occluders)
     sec["light_map"] = time.perf_counter() - t0
     nL, N, S = lm.n_lights, model.mesh.n_vertices, int(atlas.size)
     op = None
@@ -266,7 +268,7 @@ def relight_full(model: Model, lights, terms=TERMS, fresnel: bool = True, split:
     if "global" in want:
         t = time.perf_counter()
         phi = lm.vertex_flux if global_flux == "lightmap" else \
-            np.asarray(incident_flux(model, lights, fresnel), np.float64).reshape(nL, N, 3)
+            np.asarray(incident_flux(model, lights, fresnel, occluders), np.float64).reshape(nL, N, 3)
         if op is not None:  # the far part, column-balanced (LocalOperator.far_flux)
             phi = op.far_flux(phi)
             B = apply_F_fast(model, phi) - op.near_apply(phi)

@@ -1,7 +1,8 @@
 """``disco render``: relight a model bundle under lights from TOML files and write an image (paper §8).
 
     disco render cow.disco --light spot.toml [--light more.toml] --camera view.toml --out relit.exr
-                           [--terms local,global | global | local]
+                           [--terms local,global | global | local] [--occluder vase.ply]
+                           [--environment exact | sh]
 
 :func:`render_bundle` loads the bundle with F memory-mapped (float32 or float16; F is read in
 blocks of rows), reads every light of every light file (:func:`~disco_core.specs.lights.load_lights`)
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DiscoError, InputError
+from ..geometry.mesh import load_mesh
 from ..model.bundle import load_bundle
 from .image import load_camera, render_model_image, write_exr_image, write_preview
 from ..specs.check import check_lights
@@ -38,6 +40,8 @@ from .relight import has_local_term, parse_terms, relight_full
 
 #: the values of ``--terms``
 SUPPORTED_TERMS = ("local,global", "global", "local")
+#: the values of ``--environment``
+ENVIRONMENT_MODES = ("exact", "sh")
 
 
 def _check_terms(terms) -> tuple[str, ...]:
@@ -49,9 +53,12 @@ def _check_terms(terms) -> tuple[str, ...]:
 
 
 def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path, terms: str = "local,global",
-                  fresnel: bool = True) -> dict:
+                  fresnel: bool = True, occluder_paths=(), environment: str = "exact") -> dict:
     """Relight the bundle at ``bundle`` under all lights of ``light_paths`` (summed) from the camera
     in ``camera_path``; write ``out`` (``.exr``, float RGB radiance) and ``out`` with ``.png``.
+    ``occluder_paths``: meshes (mm, world frame) that cast shadows on the object
+    (:mod:`disco_core.geometry.occluders`); ``environment``: ``"exact"`` or ``"sh"`` (the precomputed
+    transfer, :mod:`~disco_core.render.env_transfer`).
 
     Returns stats: ``seconds`` (wall time), ``pixels`` (width x height), ``object_pixels`` (pixels
     on the object), ``width``, ``height``, ``lights`` (count), ``light_names``, ``terms`` (rendered,
@@ -68,7 +75,10 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
     light_paths = [Path(p) for p in light_paths]
     if not light_paths:
         raise InputError("no light files given", fix="pass --light FILE.toml (repeatable)")
+    if environment not in ENVIRONMENT_MODES:
+        raise InputError(f"--environment {environment!r}", fix=f"use one of {', '.join(ENVIRONMENT_MODES)}")
     per_file = [(p, load_lights(p)) for p in light_paths]  # file errors name the file
+    occluders = [load_mesh(p, unit="mm") for p in occluder_paths]
     camera_path = Path(camera_path)
     camera = load_camera(camera_path)
     model = load_bundle(bundle, mmap=True)
@@ -89,7 +99,12 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
                          f"{model.meta.get('schema_version')}, kernel size {model.kernel_size})", str(bundle),
                          "render --terms global, or process with a kernel size (--kernel-size 7)")
     t1 = time.perf_counter()
-    relit = relight_full(model, lights, terms, fresnel).summed()  # light adds up
+    transfer = None
+    if environment == "sh" and any(l.type == "environment" for l in lights) and getattr(model, "atlas", None) is not None:
+        from .env_transfer import EnvironmentTransfer
+
+        transfer = EnvironmentTransfer.build(model, fresnel=fresnel, occluders=occluders)
+    relit = relight_full(model, lights, terms, fresnel, env_transfer=transfer, occluders=occluders).summed()
     t_relight = time.perf_counter() - t1
     image, mask = render_model_image(model, relit, camera, fresnel)
     image = image[0]
@@ -103,8 +118,8 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
     return {"seconds": time.perf_counter() - t0, "pixels": int(camera.width * camera.height),
             "object_pixels": int(mask.sum()), "width": int(camera.width), "height": int(camera.height),
             "lights": len(lights), "light_names": [l.name for l in lights], "terms": ",".join(relit.terms),
-            "seconds_relight": t_relight,
+            "seconds_relight": t_relight, "occluders": len(occluders), "environment": environment,
             "exposure": float(exposure), "F_dtype": str(model.F.dtype), "exr": str(out), "png": str(png)}
 
 
-__all__ = ["render_bundle", "SUPPORTED_TERMS"]
+__all__ = ["render_bundle", "SUPPORTED_TERMS", "ENVIRONMENT_MODES"]

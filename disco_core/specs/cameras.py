@@ -1,8 +1,14 @@
 """Camera specifications: a posed pinhole camera from a TOML table (``[evaluate.camera]`` of a scene,
 ``[camera]`` of a camera file for ``disco render``; ``docs/scene.md``, ``docs/rendering.md``).
 
-All lengths are millimetres in the world (turntable) frame; the camera looks from ``position`` at
-``target`` with +Z up (:func:`disco_core.geometry.frames.look_at`).
+All lengths are millimetres in the world (turntable) frame. Two forms:
+
+- ``position``, ``target``, ``width``, ``height``, ``fov_x_deg``: the camera looks from ``position`` at
+  ``target`` with +Z up (:func:`disco_core.geometry.frames.look_at`), square pixels, centred principal point;
+- ``K``, ``R``, ``t``, ``width``, ``height`` (a camera file only): OpenCV's pinhole, as the capture format
+  and ``disco calibrate`` store it — ``x_cam = R x_world + t``, pixels ``K x_cam`` (x right, y down, z
+  forward; ``K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]``, fx != fy, an off-centre principal point and roll
+  allowed) — :func:`opencv_camera`.
 """
 from __future__ import annotations
 
@@ -10,8 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import schema
 from ..errors import SchemaError
 from .reader import TableReader
+
+#: the keys of an OpenCV camera (the capture format's ``camera`` table)
+OPENCV_CAMERA_KEYS = ("K", "R", "t", "width", "height")
 
 
 @dataclass(frozen=True)
@@ -53,4 +63,24 @@ def parse_camera_table(d: dict, where: str, prefix: str = "camera.") -> CameraSp
     return cam
 
 
-__all__ = ["CameraSpec", "camera_spec", "parse_camera_table"]
+def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
+    """``K (3, 3)`` if it is an intrinsic matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0;
+    otherwise ``SchemaError`` naming ``where``."""
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0]) and K[1, 0] == 0 and K[2, 0] == 0):
+        raise SchemaError(f"K = {K.tolist()} is not an intrinsic matrix", where,
+                          "give [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)")
+    return K
+
+
+def opencv_camera(d: dict, where: str, min_side: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """An OpenCV camera table (module docstring) -> ``(K (3, 3), R (3, 3) rotation, t (3,) mm, width, height)``,
+    every key checked (types, shapes, finiteness, a proper rotation, unknown keys refused)."""
+    schema.known_keys(d, OPENCV_CAMERA_KEYS, where)
+    w = schema.number(d, "width", where, min_side, schema.MAX_IMAGE_SIDE, integer=True)
+    h = schema.number(d, "height", where, min_side, schema.MAX_IMAGE_SIDE, integer=True)
+    K = check_intrinsics(schema.array(d, "K", where, (3, 3)), where)
+    return K, schema.rotation(d, "R", where), schema.array(d, "t", where, (3,)), int(w), int(h)
+
+
+__all__ = ["CameraSpec", "camera_spec", "parse_camera_table", "opencv_camera", "check_intrinsics",
+           "OPENCV_CAMERA_KEYS"]
