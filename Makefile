@@ -1,11 +1,18 @@
-# disco — make targets. Two environments, each created on first use:
-#   .venv      development (numpy 2.x): demo, bench, extension, test-numpy2
-#   .venv-bpy  bpy 5.0.1 from PyPI, which pins numpy 1.26.4 (the numpy Blender 4.2-5.0 ships): make test
+# disco — make targets. Four environments, each created on first use:
+#   .venv        development (numpy 2.x): demo, bench, extension, test-numpy2
+#   .venv-bpy    bpy 5.0.1 from PyPI, which pins numpy 1.26.4 (the numpy Blender 4.2-5.0 ships): make test
+#   .venv-bpy42  bpy 4.2 LTS (Python 3.11, numpy 1.26.4): make test's Blender suite
+#   .venv-bpy53  bpy 5.3 (Python 3.13, the numpy 2.x that bpy 5.3 asks for): make test's Blender suite
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
+# Python 3.13 for bpy 5.1+: on PATH, else pyenv's (a pyenv shim without 3.13 selected does not count)
+PYTHON313 ?= $(shell for p in python3.13 $$HOME/.pyenv/versions/3.13*/bin/python3.13; do \
+	$$p -c 'import sys; assert sys.version_info[:2] == (3, 13)' >/dev/null 2>&1 && { echo $$p; break; }; done)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 BPY_VERSION := 5.0.1
+BPY_LTS_VERSION := 4.2.23
+BPY_CURRENT_VERSION := 5.3.1
 BLENDER_NUMPY := 1.26.4
 
 .PHONY: test test-numpy2 fuzz demo bench bench-accuracy bench-calibration validate validate-tuning extension clean venv soak
@@ -29,8 +36,27 @@ $(VENV_BPY)/.installed: pyproject.toml
 	$(VENV_BPY)/bin/python -m pip install --quiet "bpy==$(BPY_VERSION)" "numpy==$(BLENDER_NUMPY)" -e ".[test]"
 	touch $(VENV_BPY)/.installed
 
-test: $(VENV_BPY)/.installed
+VENV_BPY42 := .venv-bpy42
+$(VENV_BPY42)/.installed: pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need Python 3.11 (set PYTHON=...)"; exit 1; }
+	test -x $(VENV_BPY42)/bin/python || $(PYTHON) -m venv $(VENV_BPY42)
+	$(VENV_BPY42)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV_BPY42)/bin/python -m pip install --quiet "bpy==$(BPY_LTS_VERSION)" "numpy==$(BLENDER_NUMPY)" -e ".[test]"
+	touch $(VENV_BPY42)/.installed
+
+VENV_BPY53 := .venv-bpy53
+$(VENV_BPY53)/.installed: pyproject.toml
+	@test -n "$(PYTHON313)" || { echo "need Python 3.13 for bpy $(BPY_CURRENT_VERSION) (set PYTHON313=...)"; exit 1; }
+	test -x $(VENV_BPY53)/bin/python || $(PYTHON313) -m venv $(VENV_BPY53)
+	$(VENV_BPY53)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV_BPY53)/bin/python -m pip install --quiet "bpy==$(BPY_CURRENT_VERSION)" -e ".[test]"
+	touch $(VENV_BPY53)/.installed
+
+# every test on bpy 5.0.1; the Blender suite again on Blender 4.2 LTS and on the current Blender (Python 3.13)
+test: $(VENV_BPY)/.installed $(VENV_BPY42)/.installed $(VENV_BPY53)/.installed
 	DISCO_REQUIRE_BPY=1 $(VENV_BPY)/bin/python -m pytest -q
+	DISCO_REQUIRE_BPY=1 $(VENV_BPY42)/bin/python -m pytest -q -p no:cacheprovider tests/blender
+	DISCO_REQUIRE_BPY=1 $(VENV_BPY53)/bin/python -m pytest -q -p no:cacheprovider tests/blender
 
 # the core suite on numpy 2.x as well (the CLI and library run on either)
 test-numpy2: $(STAMP)

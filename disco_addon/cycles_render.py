@@ -4,7 +4,7 @@
 as they are) into a multilayer EXR and returns its passes (:func:`disco_core.render.blender_compare.read_layers`).
 The settings: Cycles on the CPU, a fixed sample count and seed, no denoising, no adaptive sampling and
 no clamping (the numbers are compared), a 0.01-pixel filter (every sample at the pixel centre, as
-disco's one ray per pixel), a black world (disco's relighting knows only the lights), transparent film
+disco's one ray per pixel), a black world unless the relight used the scene's world, transparent film
 (alpha = coverage), the Standard view transform, and the diffuse and glossy passes (the twin's
 subsurface light is the diffuse part in Cycles 4+). Every value changed is restored in reverse order,
 also when the render fails.
@@ -16,6 +16,7 @@ import bpy
 
 from ..disco_core.errors import InputError
 from ..disco_core.render.blender_compare import read_layers
+from . import compat
 
 #: object types that render geometry (hidden unless asked for)
 GEOMETRY_TYPES = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "VOLUME", "POINTCLOUD", "GREASEPENCIL"}
@@ -25,10 +26,11 @@ PASSES = ("use_pass_combined", "use_pass_diffuse_direct", "use_pass_diffuse_indi
 
 @contextmanager
 def temporary(scene, view_layer, width: int, height: int, samples: int, show: set, moves: dict | None = None,
-              filepath: str = ""):
+              filepath: str = "", keep_world: bool = False):
     """Settings for :func:`render_layers` while the block runs (module docstring); ``show``: names of the
     objects to render; ``moves``: object name -> ``matrix_world`` to place it at meanwhile; ``filepath``:
-    where the render is written."""
+    where the render is written; ``keep_world``: render with the scene's world (when the relight used it)
+    instead of a black one."""
     saved, fmt = [], []
 
     def put(owner, attr, value):
@@ -39,7 +41,8 @@ def temporary(scene, view_layer, width: int, height: int, samples: int, show: se
 
     world = bpy.data.worlds.new("DISCO black")
     world.color = (0.0, 0.0, 0.0)
-    bg = world.node_tree.nodes.get("Background") if world.node_tree is not None else None
+    nt = compat.node_tree(world)
+    bg = nt.nodes.get("Background") if nt is not None else None
     if bg is not None:
         bg.inputs["Strength"].default_value = 0.0
     try:
@@ -62,7 +65,8 @@ def temporary(scene, view_layer, width: int, height: int, samples: int, show: se
                 setattr(im, a, v)
         for attr, v in (("view_transform", "Standard"), ("look", "None"), ("exposure", 0.0), ("gamma", 1.0)):
             put(vs, attr, v)
-        put(scene, "world", world)
+        if not keep_world:
+            put(scene, "world", world)
         for p in PASSES:
             put(view_layer, p, True)
         for o in scene.objects:
@@ -79,14 +83,15 @@ def temporary(scene, view_layer, width: int, height: int, samples: int, show: se
         bpy.data.worlds.remove(world)
 
 
-def render_layers(context, path, width: int, height: int, samples: int, show: set, moves: dict | None = None) -> dict:
+def render_layers(context, path, width: int, height: int, samples: int, show: set, moves: dict | None = None,
+                  keep_world: bool = False) -> dict:
     """Render the scene camera's view of the objects named in ``show`` into the multilayer EXR ``path``;
-    returns its passes (name -> ``(H, W, C) float32``, row 0 = top)."""
+    returns its passes (name -> ``(H, W, C) float32``, row 0 = top). ``keep_world``: see :func:`temporary`."""
     scene = context.scene
     if scene.camera is None:
         raise InputError("the scene has no camera", "Compare", "add a camera and make it the scene's camera")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with temporary(scene, context.view_layer, width, height, samples, show, moves, str(path)):
+    with temporary(scene, context.view_layer, width, height, samples, show, moves, str(path), keep_world):
         bpy.ops.render.render(write_still=True)
     return read_layers(path)

@@ -6,7 +6,11 @@ axis, unit and slide convention is in :mod:`disco_core.render.blender_lights`, n
 - :func:`scene_lights` — the lights a render sees (in the view layer, not hidden from renders,
   with power): what relighting and the Cycles comparison both use;
 - :func:`add_light` — a light object from a :class:`BlenderLight`; a textured spot (the projector)
-  gets the node tree below.
+  gets the node tree below;
+- :func:`read_world` — the scene's world as a :class:`BlenderWorld`: a Background node's colour and
+  strength, or an Environment Texture (equirectangular) into it, optionally through a Mapping node that
+  turns it about Z. Anything else in the world's tree (a Sky Texture, other nodes, links into the
+  strength) is reported as an :class:`InputError` rather than relit as something it is not.
 
 **A textured spot** (Blender has no projector light): a spot whose light shader reads its image
 through the light-local direction. Cycles gives a light shader's Texture Coordinate > Normal as the
@@ -21,8 +25,8 @@ import numpy as np
 from mathutils import Matrix
 
 from ..disco_core.errors import InputError
-from ..disco_core.render.blender_lights import BlenderLight
-from . import images
+from ..disco_core.render.blender_lights import BlenderLight, BlenderWorld
+from . import compat, images
 
 #: node names of a projector light's tree
 SLIDE_NODE = "DISCO slide"
@@ -54,7 +58,7 @@ def slide_pixels(img, light_name: str) -> np.ndarray:
 
 def _slide(data):
     """``(slide, mapping)`` of a spot light's node tree, or ``(None, None)`` for a plain spot."""
-    nt = data.node_tree if getattr(data, "use_nodes", False) else None
+    nt = compat.node_tree(data)
     if nt is None:
         return None, None
     node = nt.nodes.get(SLIDE_NODE)
@@ -94,9 +98,79 @@ def scene_lights(context) -> list:
     return [(o, read_light(o)) for o in objs]
 
 
+def _world_error(world, what: str, fix: str) -> InputError:
+    return InputError(f"world {world.name!r}: {what}", "Relight", fix)
+
+
+def _linked_from(socket):
+    return socket.links[0].from_node if socket.is_linked and socket.links else None
+
+
+def _world_rotation(world, tex) -> float:
+    """The Z rotation (degrees) of a Mapping node before an Environment Texture, 0 without one."""
+    node = _linked_from(tex.inputs["Vector"])
+    if node is None:
+        return 0.0
+    fix = "feed the Environment Texture from Texture Coordinate > Generated, through a Mapping node (Point) at most"
+    if node.type != "MAPPING" or node.vector_type != "POINT":
+        raise _world_error(world, f"its Environment Texture's vector comes from a {node.bl_label} node", fix)
+    src = _linked_from(node.inputs["Vector"])
+    out = node.inputs["Vector"].links[0].from_socket.name if src is not None else None
+    if src is None or src.type != "TEX_COORD" or out != "Generated":
+        raise _world_error(world, "its Mapping node is not fed by Texture Coordinate > Generated", fix)
+    loc = [float(x) for x in node.inputs["Location"].default_value]
+    rot = [float(x) for x in node.inputs["Rotation"].default_value]
+    scale = [float(x) for x in node.inputs["Scale"].default_value]
+    if any(n.is_linked for n in node.inputs[1:]) or abs(rot[0]) > 1e-9 or abs(rot[1]) > 1e-9 or \
+            any(abs(x) > 1e-9 for x in loc) or any(abs(x - 1.0) > 1e-9 for x in scale):
+        raise _world_error(world, "its Mapping node does more than turn the sky about Z", "keep location 0, scale 1 "
+                           "and X, Y rotation 0 (disco's environment turns about +Z only)")
+    return float(np.degrees(rot[2]))
+
+
+def read_world(scene) -> BlenderWorld | None:
+    """The world of ``scene`` as a :class:`BlenderWorld` (module docstring), or None without a world.
+    Raises :class:`InputError` naming the node disco cannot read."""
+    world = scene.world
+    if world is None:
+        return None
+    nt = compat.node_tree(world)
+    if nt is None:
+        return BlenderWorld(world.name, np.array(world.color, np.float64), 1.0)
+    outs = [n for n in nt.nodes if n.type == "OUTPUT_WORLD" and n.is_active_output] or \
+        [n for n in nt.nodes if n.type == "OUTPUT_WORLD"]
+    if not outs:
+        return None
+    bg = _linked_from(outs[0].inputs["Surface"])
+    if bg is None:
+        return None
+    if bg.type != "BACKGROUND":
+        raise _world_error(world, f"its surface is a {bg.bl_label} node", "connect a Background node to the World "
+                           "Output (disco reads its colour or Environment Texture and its strength)")
+    if bg.inputs["Strength"].is_linked:
+        raise _world_error(world, "its Background strength is driven by nodes", "give the Strength a plain value")
+    strength = float(bg.inputs["Strength"].default_value)
+    col = bg.inputs["Color"]
+    src = _linked_from(col)
+    if src is None:
+        return BlenderWorld(world.name, np.array(col.default_value[:3], np.float64), strength)
+    if src.type == "TEX_SKY":
+        raise _world_error(world, "its colour is a Sky Texture, which disco cannot read", "bake the sky to an "
+                           "equirectangular image and use it in an Environment Texture")
+    if src.type != "TEX_ENVIRONMENT":
+        raise _world_error(world, f"its colour comes from a {src.bl_label} node", "use a plain colour or an "
+                           "Environment Texture (equirectangular)")
+    if src.image is None:
+        raise _world_error(world, "its Environment Texture has no image", "open an HDRI in it")
+    if src.projection != "EQUIRECTANGULAR":
+        raise _world_error(world, f"its Environment Texture uses the {src.projection.lower()} projection",
+                           "use an equirectangular image")
+    return BlenderWorld(world.name, np.ones(3), strength, slide_pixels(src.image, world.name),
+                        _world_rotation(world, src))
+
+
 def _projector_tree(data, img, mapping) -> None:
-    data.use_nodes = True
-    nt = data.node_tree
+    nt = compat.node_tree(data, create=True)
     for n in [n for n in nt.nodes if n.type not in ("EMISSION", "OUTPUT_LIGHT")]:
         nt.nodes.remove(n)
     emission = next(n for n in nt.nodes if n.type == "EMISSION")

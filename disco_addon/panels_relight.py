@@ -3,6 +3,7 @@ comparison). They act on the active DISCO model; what the operators did last is 
 custom properties (``disco_relight``, ``disco_twin``, ``disco_compare``)."""
 import bpy
 
+from . import compat
 from .lights_io import SLIDE_NODE
 from .relight_node import GLOBAL_ATTRIBUTE, material_name
 
@@ -23,7 +24,8 @@ def _light_counts(context) -> str:
     for o in context.view_layer.objects:
         if o.type == "LIGHT" and not o.hide_render and o.data.energy > 0:
             t = o.data.type
-            if t == "SPOT" and o.data.node_tree is not None and o.data.node_tree.nodes.get(SLIDE_NODE) is not None:
+            nt = compat.node_tree(o.data)
+            if t == "SPOT" and nt is not None and nt.nodes.get(SLIDE_NODE) is not None:
                 t = "PROJECTOR"
             kinds[t] = kinds.get(t, 0) + 1
     return ", ".join(f"{n} {k.lower()}" for k, n in sorted(kinds.items())) or "no lights"

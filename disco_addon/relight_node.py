@@ -24,6 +24,8 @@ import math
 
 import bpy
 
+from . import compat
+
 #: the colour attribute the relight operator writes (global-term radiosity per vertex, mW/mm^2)
 GLOBAL_ATTRIBUTE = "disco_global"
 #: the model's atlas UV map (operators.model / mesh_io.new_mesh)
@@ -180,7 +182,8 @@ def material_name(obj_name: str) -> str:
 
 def translucency_node(mat):
     """The material's DISCO Translucency node (None if it has none)."""
-    return next((n for n in mat.node_tree.nodes if n.bl_idname == NODE_IDNAME), None) if mat and mat.node_tree else None
+    nt = compat.node_tree(mat) if mat else None
+    return next((n for n in nt.nodes if n.bl_idname == NODE_IDNAME), None) if nt is not None else None
 
 
 def ensure_material(obj, detail_image, local_image, ior: float, strength: float):
@@ -189,7 +192,7 @@ def ensure_material(obj, detail_image, local_image, ior: float, strength: float)
     material (reused when it exists)."""
     name = material_name(obj.name)
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    nt = mat.node_tree
+    nt = compat.node_tree(mat, create=True)
     node = translucency_node(mat)
     if node is None:
         for n in list(nt.nodes):

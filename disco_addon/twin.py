@@ -15,6 +15,7 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from ..disco_core.render.cycles_twin import TwinParameters
+from . import compat
 
 #: the model's custom property naming its twin, and the twin's holding the parameters
 TWIN_KEY = "disco_twin"
@@ -34,13 +35,16 @@ def find_twin(obj):
 
 def twin_material(name: str, p: TwinParameters):
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    nt = mat.node_tree
+    nt = compat.node_tree(mat, create=True)
     for n in list(nt.nodes):
         nt.nodes.remove(n)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (300, 0)
     b = nt.nodes.new("ShaderNodeBsdfPrincipled")
-    b.subsurface_method = "RANDOM_WALK"
+    # the walk disco_core.render.cycles_twin models (Blender 4.0 - 5.0): from Blender 5.1 it is called
+    # "Random Walk (Legacy)", and "Random Walk" is a newer walk with other formulas
+    methods = {e.identifier for e in b.bl_rna.properties["subsurface_method"].enum_items}
+    b.subsurface_method = "RANDOM_WALK_LEGACY" if "RANDOM_WALK_LEGACY" in methods else "RANDOM_WALK"
     i = b.inputs
     i["Base Color"].default_value = [float(x) for x in p.base_color] + [1.0]
     i["Subsurface Weight"].default_value = 1.0

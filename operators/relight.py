@@ -5,7 +5,9 @@
 1. main thread: the scene's point, spot, sun and textured-spot lights
    (:func:`disco_addon.lights_io.scene_lights`) converted to disco lights in the model's own
    millimetres (:func:`disco_core.render.blender_lights.light_spec` with
-   :func:`~disco_core.render.blender_lights.model_frame` of the object: wherever it was moved);
+   :func:`~disco_core.render.blender_lights.model_frame` of the object: wherever it was moved), and the
+   world (:func:`disco_addon.lights_io.read_world`: a colour or an HDRI, an ``environment`` light,
+   :func:`~disco_core.render.blender_lights.world_light`; a world disco cannot read is reported);
 2. worker thread: the bundle opened once (F memory-mapped, kept for the next relight) and
    :func:`disco_core.render.relight.relight_full`, all lights summed;
 3. main thread: the global term's radiosity as the colour attribute ``disco_global`` and the local
@@ -30,7 +32,7 @@ from ..disco_core.constants import BLENDER_PROJECTOR_CONE_MARGIN
 from ..disco_core.errors import DiscoError, InputError
 from ..disco_core.model.bundle import load_bundle
 from ..disco_core.render.blender_lights import (light_spec, model_frame, projector_spot_size, radiance_scale,
-                                                slide_mapping)
+                                                slide_mapping, world_light)
 from ..disco_core.render.relight import relight_full
 from .background import Stage, StagedOperator
 from .model import image_name
@@ -71,11 +73,15 @@ def model_object(context):
 def gather(context, obj) -> tuple[list, float]:
     """``(lights as LightSpecs in the model's mm, mm per Blender unit)`` of the scene (main thread)."""
     frame = model_frame(np.array(obj.matrix_world, np.float64))
-    found = lights_io.scene_lights(context)
+    found = [light_spec(bl, frame) for _, bl in lights_io.scene_lights(context)]
+    world = lights_io.read_world(context.scene)
+    sky = world_light(world, frame) if world is not None else None
+    if sky is not None:
+        found.append(sky)
     if not found:
         raise InputError("the scene has no lights that render", "Relight",
-                         "add a point, spot or sun light (or DISCO > Add projector)")
-    return [light_spec(bl, frame) for _, bl in found], float(frame.mm_per_unit)
+                         "add a point, spot or sun light (or DISCO > Add projector), or light the world")
+    return found, float(frame.mm_per_unit)
 
 
 def relight_stages(context, obj, terms: str, fresnel: bool) -> tuple[list, dict]:

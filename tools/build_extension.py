@@ -7,9 +7,11 @@
 
 Steps per platform:
 
-1. resolve the runtime wheels for CPython 3.11 on that platform (``pip install --dry-run --report``
-   with ``--only-binary=:all: --python-version 3.11 --platform ...``), with Blender's numpy pinned so
-   every wheel works with the numpy Blender ships (numpy itself is left out: Blender has it);
+1. resolve the runtime wheels for each Python Blender embeds (``PYTHONS``: CPython 3.11 for Blender
+   4.2 LTS - 5.0, CPython 3.13 for 5.1 and later) on that platform (``pip install --dry-run --report``
+   with ``--only-binary=:all: --python-version X.Y --platform ...``), with Blender's numpy pinned so every
+   wheel works with the numpy that Blender ships (numpy itself is left out: Blender has it). A wheel
+   that serves both (pure Python, or the stable ABI) is listed once;
 2. download them with ``pip download`` into ``wheels/<platform>/`` (git-ignored; a rebuild with the
    same request reuses the files without asking the registry — ``--refresh`` asks again);
 3. copy ``__init__.py``, ``blender_manifest.toml``, ``disco_addon/``, ``operators/`` and ``disco_core/``
@@ -17,6 +19,14 @@ Steps per platform:
    adding ``platforms`` and the ``wheels`` list to the copied manifest (the repository's manifest has
    neither: they are build outputs, never written by hand);
 4. zip that folder.
+
+How Blender picks the wheels (``bl_pkg``'s ``_extensions_wheel_filter_for_this_system``, Blender 4.2 and
+later): at install it keeps the listed wheels whose platform tag matches the running system (any
+``manylinux`` of the same architecture, any ``macosx`` of the same architecture) and whose Python tag is
+the running Python's (``cp311`` on 3.11; ``py3``; a stable-ABI ``cp3X-abi3`` wheel on 3.X and later), and
+installs only those into its own site-packages. So one zip per platform carries the cp311 and the cp313
+wheels side by side; ``tests/blender/test_extension.py`` installs a zip with a cp311 and a cp313 wheel of
+one probe module and checks that the running Blender imports its own Python's.
 
 What the extension needs at run time, and why (``RUNTIME``): scipy (sparse matrices and ndimage:
 mesh adjacency, the atlas, relighting), trimesh (PLY meshes, ray casting), rtree (trimesh's own ray
@@ -49,9 +59,10 @@ ROOT = Path(__file__).resolve().parents[1]
 CONTENT = ("__init__.py", "blender_manifest.toml", "disco_addon", "operators", "disco_core")
 #: runtime distributions (name as in pyproject.toml) and whether the build fails without them
 RUNTIME = {"scipy": True, "trimesh": True, "rtree": True, "OpenEXR": True, "pyserial": True, "embreex": False}
-#: the numpy of Blender 4.2 - 5.0 (and of the bpy 5.0.1 wheel): the wheels must work with it
-BLENDER_NUMPY = "1.26.4"
-PYTHON_VERSION = "3.11"
+#: the Pythons Blender embeds and the numpy requirement the wheels must work with: Blender 4.2 - 5.0 embed
+#: CPython 3.11 with numpy 1.26.4 (bpy 4.5's metadata: numpy >= 1.26, < 2); 5.1 and later CPython 3.13
+#: with numpy 2 (bpy 5.3.1's metadata: numpy >= 2.2, < 3)
+PYTHONS = {"3.11": "numpy==1.26.4", "3.13": "numpy>=2.2,<3"}
 #: Blender platform -> pip platform tags for the required wheels and for the optional ones. Blender 4.2+
 #: needs glibc 2.28 on Linux; scipy's Apple-silicon wheels need macOS 12, embreex's macOS 13
 PLATFORMS = {
@@ -110,16 +121,21 @@ def _tags(tags) -> list[str]:
     return [a for t in tags for a in ("--platform", t)]
 
 
-def resolve(specs: list[str], tags) -> list[dict]:
-    """``[{"name", "version", "filename", "sha256"}]`` the wheels pip chooses for ``specs`` on ``tags``
-    (numpy pinned to Blender's; numpy itself not returned)."""
+def _python_args(py: str) -> list[str]:
+    return ["--python-version", py, "--implementation", "cp", "--abi", "cp" + py.replace(".", ""), "--abi", "abi3",
+            "--abi", "none"]
+
+
+def resolve(specs: list[str], tags, py: str) -> list[dict]:
+    """``[{"name", "version", "filename", "sha256"}]`` the wheels pip chooses for ``specs`` on ``tags`` for
+    CPython ``py`` (numpy pinned to Blender's, :data:`PYTHONS`; numpy itself not returned)."""
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "report.json"
         r = _pip("install", "--quiet", "--dry-run", "--ignore-installed", "--report", str(report),
-                 "--only-binary=:all:", "--python-version", PYTHON_VERSION, "--implementation", "cp",
-                 "--abi", "cp" + PYTHON_VERSION.replace(".", ""), *_tags(tags), f"numpy=={BLENDER_NUMPY}", *specs)
+                 "--only-binary=:all:", *_python_args(py), *_tags(tags), PYTHONS[py], *specs)
         if r.returncode != 0:
-            raise BuildError(f"pip could not resolve {specs} for {list(tags)}:\n{r.stderr.strip()[-1500:]}")
+            raise BuildError(f"pip could not resolve {specs} for Python {py} on {list(tags)}:\n"
+                             f"{r.stderr.strip()[-1500:]}")
         items = json.loads(report.read_text())["install"]
     out = []
     for it in items:
@@ -127,7 +143,7 @@ def resolve(specs: list[str], tags) -> list[dict]:
         if name.lower() == "numpy":
             continue
         url = it["download_info"]["url"]
-        out.append({"name": name, "version": it["metadata"]["version"], "filename": url.rsplit("/", 1)[-1],
+        out.append({"name": name, "version": it["metadata"]["version"], "filename": url.rsplit("/", 1)[-1], "py": py,
                     "sha256": it["download_info"].get("archive_info", {}).get("hash", "").partition("=")[2]})
     return out
 
@@ -146,21 +162,23 @@ def fetch_wheels(platform: str, cache: Path, refresh: bool = False) -> list[Path
     reqs = requirements()
     d = cache / platform
     d.mkdir(parents=True, exist_ok=True)
-    key = json.dumps({"reqs": reqs, "tags": [req_tags, opt_tags], "numpy": BLENDER_NUMPY, "py": PYTHON_VERSION},
-                     sort_keys=True)
+    key = json.dumps({"reqs": reqs, "tags": [req_tags, opt_tags], "pythons": PYTHONS}, sort_keys=True)
     lock = d / "resolved.json"
     if lock.is_file() and not refresh:
         saved = json.loads(lock.read_text())
         if saved.get("key") == key and all((d / w["filename"]).is_file() for w in saved["wheels"]):
             return [d / w["filename"] for w in saved["wheels"]]
-    wheels = resolve([s for n, s in reqs.items() if RUNTIME[n]], req_tags)
-    for name, spec in reqs.items():
-        if RUNTIME[name]:
-            continue
-        try:
-            wheels += [w for w in resolve([spec], opt_tags) if w["name"].lower() == name.lower()]
-        except BuildError:
-            print(f"  {platform}: no {name} wheel; the extension works without it (see the module docstring)")
+    wheels = []
+    for py in PYTHONS:
+        wheels += resolve([s for n, s in reqs.items() if RUNTIME[n]], req_tags, py)
+        for name, spec in reqs.items():
+            if RUNTIME[name]:
+                continue
+            try:
+                wheels += [w for w in resolve([spec], opt_tags, py) if w["name"].lower() == name.lower()]
+            except BuildError:
+                print(f"  {platform}, Python {py}: no {name} wheel; the extension works without it (see the module "
+                      "docstring)")
     seen, unique = set(), []
     for w in wheels:
         if w["filename"] not in seen:
@@ -168,15 +186,15 @@ def fetch_wheels(platform: str, cache: Path, refresh: bool = False) -> list[Path
             unique.append(w)
     optional = {n.lower() for n, required in RUNTIME.items() if not required}
     need = [w for w in unique if not (d / w["filename"]).is_file()]
-    for tags, group in ((req_tags, [w for w in need if w["name"].lower() not in optional]),
-                        (opt_tags, [w for w in need if w["name"].lower() in optional])):
-        if not group:
-            continue
-        r = _pip("download", "--quiet", "--no-deps", "--only-binary=:all:", "--python-version", PYTHON_VERSION,
-                 "--implementation", "cp", "--abi", "cp" + PYTHON_VERSION.replace(".", ""), *_tags(tags),
-                 "--dest", str(d), *[f"{w['name']}=={w['version']}" for w in group])
-        if r.returncode != 0:
-            raise BuildError(f"pip download failed for {platform}:\n{r.stderr.strip()[-1500:]}")
+    for py in PYTHONS:
+        for tags, group in ((req_tags, [w for w in need if w["name"].lower() not in optional and w["py"] == py]),
+                            (opt_tags, [w for w in need if w["name"].lower() in optional and w["py"] == py])):
+            if not group:
+                continue
+            r = _pip("download", "--quiet", "--no-deps", "--only-binary=:all:", *_python_args(py), *_tags(tags),
+                     "--dest", str(d), *[f"{w['name']}=={w['version']}" for w in group])
+            if r.returncode != 0:
+                raise BuildError(f"pip download failed for {platform}, Python {py}:\n{r.stderr.strip()[-1500:]}")
     for w in unique:
         p = d / w["filename"]
         if not p.is_file():

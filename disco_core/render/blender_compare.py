@@ -38,9 +38,15 @@ ORDER = ("relit", "twin", "truth", "disco", "dipole", "twin_combined")
 ERROR_WHITE = 0.5
 
 
+#: Blender 4.2 writes the passes of a multilayer EXR under short names; later versions under these
+_SHORT_PASS_NAMES = {"DiffDir": "Diffuse Direct", "DiffInd": "Diffuse Indirect", "DiffCol": "Diffuse Color",
+                     "GlossDir": "Glossy Direct", "GlossInd": "Glossy Indirect", "GlossCol": "Glossy Color"}
+
+
 def read_layers(path: str | Path) -> dict[str, np.ndarray]:
     """The passes of a Cycles multilayer EXR: ``{"Combined": (H, W, 4), "Diffuse Direct": (H, W, 3),
-    ...}`` float32, row 0 the top of the image (view layer prefix removed). Raises ``FrameError``."""
+    ...}`` float32, row 0 the top of the image (view layer prefix removed; Blender 4.2's short pass names,
+    ``DiffDir`` etc., read as the long ones). Raises ``FrameError``."""
     import OpenEXR
 
     path = Path(path)
@@ -52,7 +58,8 @@ def read_layers(path: str | Path) -> dict[str, np.ndarray]:
             for part in f.parts:
                 for name, ch in part.channels.items():
                     a = np.asarray(ch.pixels, np.float32)
-                    out[name.split(".", 1)[-1]] = a if a.ndim == 3 else a[..., None]
+                    key = name.split(".", 1)[-1]
+                    out[_SHORT_PASS_NAMES.get(key, key)] = a if a.ndim == 3 else a[..., None]
     except (OSError, RuntimeError, ValueError) as exc:
         raise FrameError(f"unreadable EXR: {exc}", str(path)) from exc
     if not out:

@@ -28,8 +28,13 @@ ellipse, which disco has not got).
   slide turned upside down (Blender stores the bottom row first, disco's slide the top row first).
   The spot's cone must cover the slide's frustum (``spot_size >=`` :func:`projector_spot_size`) and
   ``spot_blend`` must be 0, or Cycles would dim or cut the picture where disco does not.
-  Area lights are refused (disco has none). disco's ``environment`` light (a distant sky) is
-  Blender's world; :func:`blender_light` refuses it for now (the world is not exported yet).
+  Area lights are refused (disco has none).
+- the **world** -> ``environment`` (:class:`BlenderWorld`, :func:`world_light`): a Background colour
+  (uniform sky), or an Environment Texture (equirectangular image, Cycles' mapping as
+  :mod:`disco_core.specs.environment_map` defines it) optionally behind a Mapping node that turns it about
+  Z, times the Background's strength. The extension reports what else a world holds (a Sky Texture, other
+  nodes) instead of ignoring it. :func:`blender_light` still refuses to write an environment back
+  (export a world by hand: its image and rotation are the light file's keys).
 
 **Units.** Cycles knows no units: a point light of ``P`` "watts" gives ``P / (4 pi d^2)`` per
 Blender unit squared. disco works in mW and mm (:mod:`disco_core.specs.lights`). We take a Blender
@@ -37,7 +42,7 @@ watt as a watt: intensity ``I = 1000 P / (4 pi)`` mW/sr per channel (times the l
 ``2^exposure``); a sun's strength ``S`` is ``S * 1000 / k^2`` mW/mm^2, ``k`` the millimetres per
 Blender unit (for a metre scene exactly W/m^2 -> mW/mm^2). Then disco's radiance in mW mm^-2 sr^-1
 times :func:`radiance_scale` ``= k^2 / 1000`` is what Cycles shows for the same scene, whatever the
-unit; the translucency node multiplies by it, so the relit object and the Cycles twin are rendered
+unit; a world's radiance ``L`` (colour x strength x image) is ``L * 1000 / k^2`` mW mm^-2 sr^-1, as a sun's; the translucency node multiplies by it, so the relit object and the Cycles twin are rendered
 in the same numbers.
 
 Departures: a point or spot light's radius (``shadow_soft_size``) and a sun's angle are ignored
@@ -62,6 +67,8 @@ BLENDER_TYPES = ("POINT", "SPOT", "SUN")
 MW_PER_W = 1000.0
 #: placeholder ``texture`` of a projector LightSpec whose slide came from a Blender image (in ``_cache``)
 BLENDER_SLIDE_PREFIX = "blender-image:"
+#: placeholder ``image`` of an environment LightSpec whose sky came from a Blender world (in ``_cache``)
+BLENDER_WORLD_PREFIX = "blender-world:"
 
 
 @dataclass(eq=False)
@@ -83,6 +90,57 @@ class BlenderLight:
     spot_blend: float = 0.15
     slide: np.ndarray | None = None
     slide_mapping: tuple[float, float] | None = None
+
+
+@dataclass(eq=False)
+class BlenderWorld:
+    """A Blender world as plain data (the extension reads it, :func:`world_light` converts it).
+
+    ``color (3,)`` linear RGB and ``strength`` of its Background node; ``image``: the Environment
+    Texture's pixels, ``(H, W, 3) float`` linear, **Blender's row order** (row 0 = bottom), or None for a
+    plain colour (the image replaces the colour); ``rotation_z_deg``: the Mapping node's Z rotation
+    (0 without one)."""
+
+    name: str
+    color: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    strength: float = 1.0
+    image: np.ndarray | None = None
+    rotation_z_deg: float = 0.0
+
+
+def world_light(world: BlenderWorld, frame: TurntableFrame) -> LightSpec | None:
+    """The ``environment`` light of a Blender world in ``frame`` (module docstring), or None for a black
+    world. Raises :class:`InputError` for a non-finite or negative colour, strength or image, or a turntable
+    frame that is not upright (an environment turns about +Z only)."""
+    c = np.asarray(world.color, np.float64).reshape(3) * float(world.strength)
+    if not (np.all(np.isfinite(c)) and np.all(c >= 0) and np.isfinite(world.rotation_z_deg)):
+        raise InputError(f"world {world.name!r}: colour x strength {c.tolist()} or rotation is not a finite "
+                         "value >= 0", "blender world", "set the Background's colour and strength to values >= 0")
+    R = frame.matrix[:3, :3]  # turntable axes in Blender's world
+    if abs(R[2, 2] - 1.0) > 1e-9:
+        raise InputError("the turntable frame is tilted: an environment turns about +Z only", "blender world",
+                         "keep the model's frame upright (rotate it about Z only)")
+    frame_deg = float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))  # disco direction w is Blender's Rz(frame) w
+    k = float(frame.mm_per_unit)
+    scale = MW_PER_W / (k * k)
+    if world.image is None:
+        if not np.any(c > 0):
+            return None
+        return LightSpec(world.name, "environment", c * scale)
+    img = np.asarray(world.image, np.float64)
+    if img.ndim != 3 or img.shape[2] != 3 or min(img.shape[:2]) < 2:
+        raise InputError(f"world {world.name!r}: its image has shape {img.shape}", "blender world",
+                         "use an RGB equirectangular image")
+    bad = ~np.isfinite(img) | (img < 0)
+    if bad.any():
+        raise InputError(f"world {world.name!r}: its image has {int(bad.any(axis=2).sum())} negative, NaN or Inf "
+                         "pixels", "blender world", "fix or clamp them in the image")
+    tint = np.full(3, float(world.strength)) * scale
+    # L_blender(d) = img(Rz(rot) d) and d = Rz(frame) w for a disco direction w
+    spec = LightSpec(world.name, "environment", tint, image=BLENDER_WORLD_PREFIX + world.name,
+                     rotation_deg=float(world.rotation_z_deg) + frame_deg)
+    spec._cache["env_image"] = np.ascontiguousarray(img[::-1], np.float32)  # disco's images: top row first
+    return spec
 
 
 def radiance_scale(mm_per_unit: float) -> float:
@@ -274,4 +332,5 @@ def model_frame(matrix_world) -> TurntableFrame:
 
 
 __all__ = ["BlenderLight", "BLENDER_TYPES", "light_spec", "blender_light", "radiance_scale", "slide_mapping",
-           "fov_from_mapping", "projector_spot_size", "model_frame", "MW_PER_W", "BLENDER_SLIDE_PREFIX"]
+           "fov_from_mapping", "projector_spot_size", "model_frame", "MW_PER_W", "BLENDER_SLIDE_PREFIX",
+           "BlenderWorld", "world_light", "BLENDER_WORLD_PREFIX"]

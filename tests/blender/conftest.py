@@ -51,6 +51,19 @@ except ImportError:
 
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(USER_DIR, ignore_errors=True)
+    session.config._disco_exitstatus = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """bpy 4.2 as a Python module crashes at interpreter exit once an extension's UI classes have been
+    registered and unregistered (``bpy_class_free`` from a SpaceType destructor after Python has finalised;
+    gdb backtrace in docs/blender.md; 4.5 and later exit cleanly): end the process here, after pytest's
+    summary, with pytest's own exit status."""
+    if bpy is not None and tuple(bpy.app.version) < (4, 3, 0) and hasattr(config, "_disco_exitstatus"):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(config._disco_exitstatus)
 
 
 @pytest.fixture(scope="session")
@@ -94,6 +107,14 @@ def factory_reset():
         bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
+def material_tree(mat):
+    """A new material's node tree on every supported Blender: in 4.x a tree exists once ``use_nodes`` is set;
+    from 5.0 it always does and ``use_nodes`` is deprecated (the extension's ``compat.node_tree``)."""
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    return mat.node_tree
+
+
 def assert_clean() -> None:
     """Nothing of the extension is registered: classes, properties, operators, menu entries, handlers."""
     assert MODULE not in bpy.context.preferences.addons
@@ -116,6 +137,12 @@ def disco(installed):
     module = sys.modules[MODULE]
     classes = module.disco_addon.CLASSES
     yield module
+    # materials go first, while the node type is registered: Blender 4.2's factory reset disables the
+    # add-ons and only then frees the depsgraph's evaluated copies of node trees, whose DISCO Translucency
+    # node then has no type and crashes it (fixed in later versions; docs/blender.md)
+    for mat in list(bpy.data.materials):
+        bpy.data.materials.remove(mat)
+    bpy.context.view_layer.update()
     assert bpy.ops.preferences.addon_disable(module=MODULE) == {"FINISHED"}
     assert not [c.__name__ for c in classes if c.is_registered]
     assert_clean()

@@ -221,3 +221,66 @@ def test_platform_manifests_validate(tmp_path):
     cli = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
     r = subprocess.run([sys.executable, str(cli), "validate", str(z)], capture_output=True, text=True)
     assert r.returncode == 0 and "Success" in r.stdout, r.stdout + r.stderr
+
+
+def _probe_wheel(folder: Path, py_tag: str) -> Path:
+    """A minimal wheel of the module ``discoprobe`` whose value names the Python it was built for."""
+    import base64
+    import hashlib
+    import sysconfig
+
+    plat = sysconfig.get_platform().replace("-", "_").replace(".", "_")
+    if plat.startswith("linux_"):
+        plat = "manylinux_2_17_" + plat.partition("_")[2]
+    name = f"discoprobe-1.0-{py_tag}-{py_tag}-{plat}.whl"
+    files = {"discoprobe/__init__.py": f"BUILT_FOR = {py_tag!r}\n",
+             "discoprobe-1.0.dist-info/METADATA": "Metadata-Version: 2.1\nName: discoprobe\nVersion: 1.0\n",
+             "discoprobe-1.0.dist-info/WHEEL": f"Wheel-Version: 1.0\nGenerator: disco-test\nRoot-Is-Purelib: false\n"
+                                               f"Tag: {py_tag}-{py_tag}-{plat}\n"}
+    record = []
+    for p, text in files.items():
+        digest = base64.urlsafe_b64encode(hashlib.sha256(text.encode()).digest()).rstrip(b"=").decode()
+        record.append(f"{p},sha256={digest},{len(text.encode())}")
+    record.append("discoprobe-1.0.dist-info/RECORD,,")
+    files["discoprobe-1.0.dist-info/RECORD"] = "\n".join(record) + "\n"
+    with zipfile.ZipFile(folder / name, "w") as z:
+        for p, text in files.items():
+            z.writestr(p, text)
+    return folder / name
+
+
+def test_blender_installs_the_wheels_of_its_own_python(tmp_path):
+    """One zip carries a cp311 and a cp313 wheel of the same module (as the platform zips carry scipy etc. for
+    Blender 4.2-5.0 and for 5.1+): Blender installs and imports the one of the Python it embeds."""
+    src = tmp_path / "probe_ext"
+    (src / "wheels").mkdir(parents=True)
+    wheels = [_probe_wheel(src / "wheels", t) for t in ("cp311", "cp313")]
+    (src / "__init__.py").write_text("def register():\n    import discoprobe\n    global BUILT_FOR\n"
+                                     "    BUILT_FOR = discoprobe.BUILT_FOR\n\ndef unregister():\n    pass\n")
+    (src / "blender_manifest.toml").write_text(
+        'schema_version = "1.0.0"\nid = "discoprobe_ext"\nversion = "1.0.0"\nname = "Probe"\n'
+        'tagline = "Which wheel Blender picks"\nmaintainer = "disco tests"\ntype = "add-on"\n'
+        'blender_version_min = "4.2.0"\nlicense = ["SPDX:MIT"]\n'
+        "wheels = [" + ", ".join(f'"./wheels/{w.name}"' for w in wheels) + "]\n")
+    z = tmp_path / "probe.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for p in sorted(src.rglob("*")):
+            if p.is_file():
+                zf.write(p, p.relative_to(src).as_posix())
+    REPO = "user_default"
+
+    def _repo_index():
+        return next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == REPO)
+
+    assert bpy.ops.extensions.package_install_files(filepath=str(z), repo=REPO, enable_on_install=True) == {"FINISHED"}
+    try:
+        mod = sys.modules[f"bl_ext.{REPO}.discoprobe_ext"]
+        want = f"cp{sys.version_info.major}{sys.version_info.minor}"
+        assert mod.BUILT_FOR == want
+        import discoprobe
+
+        assert discoprobe.BUILT_FOR == want
+    finally:
+        bpy.ops.preferences.addon_disable(module=f"bl_ext.{REPO}.discoprobe_ext")
+        assert bpy.ops.extensions.package_uninstall(repo_index=_repo_index(), pkg_id="discoprobe_ext") == {"FINISHED"}
+        sys.modules.pop("discoprobe", None)

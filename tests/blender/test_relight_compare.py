@@ -37,6 +37,8 @@ from disco_core.render.relight import relight_full
 from disco_core.specs.lights import LightSpec
 from disco_core.specs.projector import slide_uv
 
+from .conftest import material_tree
+
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = "bl_ext.user_default.disco"
 _spec = importlib.util.spec_from_file_location("blender_smoke", ROOT / "tools" / "blender_smoke.py")
@@ -168,7 +170,7 @@ def _white_plane():
     obj = bpy.data.objects.new("plane", me)
     bpy.context.scene.collection.objects.link(obj)
     mat = bpy.data.materials.new("white")
-    nt = mat.node_tree
+    nt = material_tree(mat)
     for n in list(nt.nodes):
         nt.nodes.remove(n)
     d = nt.nodes.new("ShaderNodeBsdfDiffuse")
@@ -241,7 +243,7 @@ def test_cycles_twin_and_comparison(disco, pebble, tmp_path):
     co.matrix_world = Matrix(b["matrix_world"].tolist())
     sc = bpy.context.scene
     sc.camera, sc.render.resolution_x, sc.render.resolution_y = co, n, n
-    sc.render.engine, sc.render.filepath = "BLENDER_EEVEE", "//keep"
+    sc.render.engine, sc.render.filepath = "BLENDER_WORKBENCH", "//keep"
     bpy.context.view_layer.objects.active = obj
     assert bpy.ops.disco.relight() == {"FINISHED"}
     assert bpy.ops.disco.build_twin() == {"FINISHED"}
@@ -250,7 +252,11 @@ def test_cycles_twin_and_comparison(disco, pebble, tmp_path):
     p = twin_from_fit(fit_dipole(model), 1000.0)
     assert twin.data == obj.data and twin.material_slots[0].link == "OBJECT"
     bsdf = next(n for n in twin.material_slots[0].material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
-    assert bsdf.subsurface_method == "RANDOM_WALK" and bsdf.inputs["Subsurface Weight"].default_value == 1.0
+    # the walk the twin's formulas model: "Random Walk" up to Blender 5.0, "Random Walk (Legacy)" from 5.1
+    assert bsdf.subsurface_method in ("RANDOM_WALK", "RANDOM_WALK_LEGACY")
+    assert bsdf.inputs["Subsurface Weight"].default_value == 1.0
+    if bpy.app.version >= (5, 1, 0):
+        assert bsdf.subsurface_method == "RANDOM_WALK_LEGACY"
     np.testing.assert_allclose(bsdf.inputs["Subsurface Radius"].default_value, p.radius_mm, rtol=1e-5)
     np.testing.assert_allclose(bsdf.inputs["Base Color"].default_value[:3], p.base_color, rtol=1e-5)
     assert bsdf.inputs["Subsurface Scale"].default_value == pytest.approx(1e-3)
@@ -280,7 +286,7 @@ def test_cycles_twin_and_comparison(disco, pebble, tmp_path):
     assert 0.85 < m["twin_vs_dipole"]["mean_ratio"] < 1.15
     print("compare:", {k: round(v["rel_rmse"], 3) for k, v in m.items()}, rep["info"]["seconds"])
     # the scene is as it was
-    assert sc.render.engine == "BLENDER_EEVEE" and sc.render.filepath == "//keep"
+    assert sc.render.engine == "BLENDER_WORKBENCH" and sc.render.filepath == "//keep"
     assert not obj.hide_render and not twin.hide_render
     np.testing.assert_allclose(np.array(twin.matrix_world), before)
     assert obj["disco_compare"]["relit_vs_twin"]["rel_rmse"] == pytest.approx(m["relit_vs_twin"]["rel_rmse"])
@@ -344,7 +350,7 @@ def test_the_node_is_in_the_add_menu_and_leaves_with_the_extension(disco):
     mine = lambda: [f for f in menu._dyn_ui_initialize() if getattr(f, "__module__", "").startswith(MODULE)]  # noqa
     assert len(mine()) == 1
     mat = bpy.data.materials.new("m")
-    node = mat.node_tree.nodes.new("DISCO_ShaderNodeTranslucency")
+    node = material_tree(mat).nodes.new("DISCO_ShaderNodeTranslucency")
     assert [s.name for s in node.outputs] == ["Emission", "Radiance"]
     assert {s.name for s in node.inputs} == {"Strength", "IOR"}
     copy = mat.copy()
