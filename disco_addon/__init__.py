@@ -13,7 +13,7 @@ from ..operators import compare as _compare_ops
 from ..operators import model as _model_ops
 from ..operators import plan as _plan_ops
 from ..operators import relight as _relight_ops
-from . import panels, preferences, properties, relight_node
+from . import live, panels, preferences, properties, relight_node
 
 CLASSES = (
     preferences.DISCO_AddonPreferences,
@@ -49,9 +49,11 @@ def register():
     bpy.types.Scene.disco = bpy.props.PointerProperty(type=properties.DISCO_PG_scene)
     bpy.types.Object.disco = bpy.props.PointerProperty(type=properties.DISCO_PG_object)
     bpy.types.TOPBAR_MT_file_import.append(_menu_import)
+    live.register()
 
 
 def unregister():
+    live.unregister()
     bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
     del bpy.types.Object.disco
     del bpy.types.Scene.disco

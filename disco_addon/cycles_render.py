@@ -26,11 +26,12 @@ PASSES = ("use_pass_combined", "use_pass_diffuse_direct", "use_pass_diffuse_indi
 
 @contextmanager
 def temporary(scene, view_layer, width: int, height: int, samples: int, show: set, moves: dict | None = None,
-              filepath: str = "", keep_world: bool = False):
+              filepath: str = "", keep_world: bool = False, casters=()):
     """Settings for :func:`render_layers` while the block runs (module docstring); ``show``: names of the
     objects to render; ``moves``: object name -> ``matrix_world`` to place it at meanwhile; ``filepath``:
     where the render is written; ``keep_world``: render with the scene's world (when the relight used it)
-    instead of a black one."""
+    instead of a black one; ``casters``: names of objects that render as shadow casters only (invisible to
+    the camera: the occluders the relight saw)."""
     saved, fmt = [], []
 
     def put(owner, attr, value):
@@ -71,7 +72,9 @@ def temporary(scene, view_layer, width: int, height: int, samples: int, show: se
             put(view_layer, p, True)
         for o in scene.objects:
             if o.type in GEOMETRY_TYPES:
-                put(o, "hide_render", o.name not in show)
+                put(o, "hide_render", o.name not in show and o.name not in casters)
+                if o.name in casters:
+                    put(o, "visible_camera", False)
         for name, m in (moves or {}).items():
             put(scene.objects[name], "matrix_world", m)
         yield
@@ -84,14 +87,15 @@ def temporary(scene, view_layer, width: int, height: int, samples: int, show: se
 
 
 def render_layers(context, path, width: int, height: int, samples: int, show: set, moves: dict | None = None,
-                  keep_world: bool = False) -> dict:
+                  keep_world: bool = False, casters=()) -> dict:
     """Render the scene camera's view of the objects named in ``show`` into the multilayer EXR ``path``;
-    returns its passes (name -> ``(H, W, C) float32``, row 0 = top). ``keep_world``: see :func:`temporary`."""
+    returns its passes (name -> ``(H, W, C) float32``, row 0 = top). ``keep_world``, ``casters``: see
+    :func:`temporary`."""
     scene = context.scene
     if scene.camera is None:
         raise InputError("the scene has no camera", "Compare", "add a camera and make it the scene's camera")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with temporary(scene, context.view_layer, width, height, samples, show, moves, str(path), keep_world):
+    with temporary(scene, context.view_layer, width, height, samples, show, moves, str(path), keep_world, casters):
         bpy.ops.render.render(write_still=True)
     return read_layers(path)

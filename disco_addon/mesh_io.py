@@ -4,6 +4,8 @@ typed arrays, as glTF-Blender-IO does; no per-vertex Python loop).
 - :func:`read_triangles` — an object's vertices (local coordinates) and its loop triangles;
 - :func:`target_mesh_mm` — a scan target as a validated :class:`disco_core.geometry.mesh.Mesh` in
   turntable millimetres (through :meth:`TurntableFrame.mesh_to_mm`, the one conversion);
+- :func:`scene_occluders` — the other mesh objects a render sees, as occluders in the model's millimetres
+  (their evaluated geometry, modifiers included: what casts the shadows in Cycles);
 - :func:`new_mesh` — a triangle mesh from arrays, with per-corner UVs;
 - :func:`set_point_attribute`, :func:`set_color_attribute` — per-vertex data.
 
@@ -14,6 +16,7 @@ import bpy
 import numpy as np
 
 from ..disco_core.geometry.mesh import make_mesh
+from ..disco_core.geometry.occluders import occluder_mesh
 
 _KIND = {"FLOAT": ("value", np.float32), "INT": ("value", np.int32), "BOOLEAN": ("value", bool),
          "FLOAT_COLOR": ("color", np.float32)}
@@ -36,6 +39,33 @@ def target_mesh_mm(obj, frame):
     processing could not use (loose vertices, non-manifold edges, degenerate faces...)."""
     v, t = read_triangles(obj)
     return make_mesh(frame.mesh_to_mm(v, np.array(obj.matrix_world, dtype=np.float64)), t, name=obj.name)
+
+
+def scene_occluders(context, model_obj, frame, skip=()) -> list:
+    """``[Mesh]``: every mesh object of the view layer that renders (not hidden from renders), other than
+    the model itself, its Cycles twin, rig objects (those with a DISCO role) and the objects named in
+    ``skip``, as an occluder (:func:`disco_core.geometry.occluders.occluder_mesh`) in ``frame``'s mm."""
+    deps = context.evaluated_depsgraph_get()
+    out = []
+    for o in sorted(context.view_layer.objects, key=lambda o: o.name):
+        if o.type != "MESH" or o.hide_render or o == model_obj or o.name in skip or o.get("disco_twin_of") \
+                or getattr(getattr(o, "disco", None), "role", "NONE") != "NONE":
+            continue
+        ev = o.evaluated_get(deps)
+        me = ev.to_mesh()
+        try:
+            me.calc_loop_triangles()
+            v = np.empty(len(me.vertices) * 3, np.float32)
+            me.vertices.foreach_get("co", v)
+            t = np.empty(len(me.loop_triangles) * 3, np.int32)
+            me.loop_triangles.foreach_get("vertices", t)
+        finally:
+            ev.to_mesh_clear()
+        if len(t) == 0:
+            continue
+        v_mm = frame.mesh_to_mm(v.reshape(-1, 3).astype(np.float64), np.array(o.matrix_world, np.float64))
+        out.append(occluder_mesh(v_mm, t.reshape(-1, 3), o.name))
+    return out
 
 
 def new_mesh(name: str, vertices, faces, corner_uv=None, uv_name: str = "atlas"):

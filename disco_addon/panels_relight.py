@@ -46,8 +46,10 @@ class DISCO_PT_relight(_DiscoPanel, bpy.types.Panel):
             layout.label(text="Select an imported DISCO model", icon="INFO")
             return
         col = layout.column(align=True)
-        op = col.operator("disco.relight", icon="SHADING_RENDERED")
+        row = col.row(align=True)
+        op = row.operator("disco.relight", icon="SHADING_RENDERED")
         op.terms, op.fresnel = "BOTH", True
+        row.prop(context.scene.disco, "live_relight", toggle=True, icon="RECORD_ON")
         rec = obj.get("disco_relight")
         if rec is not None:
             col.label(text=f"{len(rec['lights'])} light(s), {'+'.join(rec['terms'])}, "

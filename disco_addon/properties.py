@@ -32,6 +32,12 @@ HEATMAPS = (
 )
 
 
+def _live_toggled(self, context):
+    from . import live
+
+    live.toggled(self, context)
+
+
 def _is_mesh(self, obj):
     return obj.type == "MESH"
 
@@ -69,6 +75,10 @@ class DISCO_PG_scene(bpy.types.PropertyGroup):
         name="Compression", default="zip",
         items=tuple((c, c.upper(), f"EXR {c} compression") for c in ("none", "rle", "zips", "zip", "piz")))
     heatmap: bpy.props.EnumProperty(name="Heat map", items=HEATMAPS, default="state")
+    live_relight: bpy.props.BoolProperty(
+        name="Live", default=False, update=lambda self, context: _live_toggled(self, context),
+        description="Relight the models by themselves when a light, the world or an occluder changes (coarse "
+                    "first, then refined, in the background) and on every frame of playback and renders")
     suggest_count: bpy.props.IntProperty(name="Cameras", default=1, min=1, max=12,
                                          description="How many camera positions to suggest")
     suggest_candidates: bpy.props.IntProperty(name="Candidates", default=48, min=4, max=512,

@@ -355,7 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_validate)
 
     s = sub.add_parser("bench", help="benchmarks that print tables")
-    s.add_argument("what", choices=["resampling", "streaming", "scaling", "holefill", "exr", "relight", "compact",
+    s.add_argument("what", choices=["resampling", "streaming", "scaling", "holefill", "exr", "relight", "environment",
+                                    "compact",
                                     "scan", "accuracy",
                                     "calibration", "montecarlo", "validation", "all"],
                    help="accuracy: the accuracy-versus-time sweep (10-20 min; not part of 'all'); montecarlo: the "

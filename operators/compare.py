@@ -174,12 +174,13 @@ class DISCO_OT_compare(StagedOperator, bpy.types.Operator):
             else None
         samples = int(self.samples)
         keep_world = any(l.type == "environment" for l in state["lights"])  # the relight used the world
+        casters = {m.name for m in state["occluders"]}  # they shadow the twin as they shadowed the relight
 
         def render_relit(s):
             t = time.perf_counter()
             s["relit_layers"] = cycles_render.render_layers(bpy.context, os.path.join(s["out"], "relit_layers.exr"),
                                                             s["w"], s["h"], samples, {s["obj_name"]},
-                                                            keep_world=keep_world)
+                                                            keep_world=keep_world, casters=casters)
             s["t_render_relit"] = time.perf_counter() - t
 
         def render_twin(s):
@@ -187,7 +188,7 @@ class DISCO_OT_compare(StagedOperator, bpy.types.Operator):
             m = bpy.data.objects[s["obj_name"]].matrix_world.copy()
             s["twin_layers"] = cycles_render.render_layers(bpy.context, os.path.join(s["out"], "twin_layers.exr"),
                                                            s["w"], s["h"], samples, {s["twin"]}, {s["twin"]: m},
-                                                           keep_world=keep_world)
+                                                           keep_world=keep_world, casters=casters)
             s["t_render_twin"] = time.perf_counter() - t
 
         def own_image(s):

@@ -9,7 +9,8 @@
    world (:func:`disco_addon.lights_io.read_world`: a colour or an HDRI, an ``environment`` light,
    :func:`~disco_core.render.blender_lights.world_light`; a world disco cannot read is reported);
 2. worker thread: the bundle opened once (F memory-mapped, kept for the next relight) and
-   :func:`disco_core.render.relight.relight_full`, all lights summed;
+   :func:`disco_core.render.relight.relight_full`, all lights summed, with every other mesh object that
+   renders casting shadows on the model (:func:`disco_addon.mesh_io.scene_occluders`);
 3. main thread: the global term's radiosity as the colour attribute ``disco_global`` and the local
    term as the float image ``<object>.disco_local`` (``foreach_set``), and the material with the
    DISCO Translucency node (T_rho = the imported ``<object>.T_rho``, ``IOR = eta``, ``Strength`` =
@@ -27,7 +28,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..disco_addon import images, lights_io, relight_node
+from ..disco_addon import images, lights_io, mesh_io, relight_node
 from ..disco_core.constants import BLENDER_PROJECTOR_CONE_MARGIN
 from ..disco_core.errors import DiscoError, InputError
 from ..disco_core.model.bundle import load_bundle
@@ -87,14 +88,16 @@ def gather(context, obj) -> tuple[list, float]:
 def relight_stages(context, obj, terms: str, fresnel: bool) -> tuple[list, dict]:
     """The stages of a relight of ``obj`` and their shared state (used by the compare operator too)."""
     lights, mm = gather(context, obj)
-    state = {"obj_name": obj.name, "bundle": bpy.path.abspath(obj.disco.bundle_path), "lights": lights, "mm": mm}
+    occluders = mesh_io.scene_occluders(context, obj, model_frame(np.array(obj.matrix_world, np.float64)))
+    state = {"obj_name": obj.name, "bundle": bpy.path.abspath(obj.disco.bundle_path), "lights": lights, "mm": mm,
+             "occluders": occluders}
 
     def compute(s):
         t = time.perf_counter()
         model = open_model(s["bundle"])
         s["t_open"] = time.perf_counter() - t
         t = time.perf_counter()
-        s["relit"] = relight_full(model, s["lights"], _TERMS[terms], fresnel).summed()
+        s["relit"] = relight_full(model, s["lights"], _TERMS[terms], fresnel, occluders=s["occluders"]).summed()
         s["t_relight"] = time.perf_counter() - t
         s["model"] = model
 
@@ -102,6 +105,7 @@ def relight_stages(context, obj, terms: str, fresnel: bool) -> tuple[list, dict]
         apply_relit(bpy.data.objects[s["obj_name"]], s["model"], s["relit"], s["mm"])
         rec = {"lights": [l.name for l in s["lights"]], "types": [l.type for l in s["lights"]],
                "terms": list(s["relit"].terms), "fresnel": bool(fresnel), "seconds_relight": s["t_relight"],
+               "occluders": [m.name for m in s["occluders"]],
                "seconds_open": s["t_open"], "radiance_scale": radiance_scale(s["mm"])}
         bpy.data.objects[s["obj_name"]]["disco_relight"] = rec
 

@@ -12,8 +12,56 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import InputError
-from .mesh import Mesh, make_mesh
+from pathlib import Path
+
+from ..errors import InputError, MeshError
+from .mesh import Mesh
+
+#: the largest occluder (triangles): shadow rays against more would cost more than the relight
+MAX_OCCLUDER_FACES = 5_000_000
+
+
+def occluder_mesh(vertices, faces, name: str = "occluder") -> Mesh:
+    """An occluder from triangle arrays (mm): it only blocks rays, so it need not be manifold, closed or
+    oriented (a plane, a cloth, a scan with holes all cast shadows); faces of zero area and vertices no face
+    uses are dropped. Raises ``MeshError`` naming ``name`` for non-finite coordinates, bad face indices or
+    no triangle at all."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if not np.all(np.isfinite(v)):
+        raise MeshError("occluder vertex coordinates hold NaN or Inf", name, "repair the mesh")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise MeshError(f"an occluder face names a vertex outside 0..{len(v) - 1}", name, "repair the mesh")
+    if len(f) > MAX_OCCLUDER_FACES:
+        raise MeshError(f"occluder has {len(f)} triangles", name, f"decimate it below {MAX_OCCLUDER_FACES}")
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    f = f[area > 1e-12]
+    if not len(f):
+        raise MeshError("occluder has no triangle of non-zero area", name, "give it faces")
+    used, inverse = np.unique(f, return_inverse=True)
+    return Mesh(v[used], inverse.reshape(-1, 3).astype(np.int64), name=name)
+
+
+def load_occluder(path, unit: str = "mm") -> Mesh:
+    """An occluder from a PLY/OBJ/STL file in the world frame (``unit``; default mm), as
+    :func:`occluder_mesh`. Raises ``MeshError`` naming the file."""
+    import trimesh
+
+    from .mesh import UNIT_TO_MM
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError("occluder mesh file not found", str(path), "check the path given to --occluder")
+    if unit not in UNIT_TO_MM:
+        raise MeshError(f"unknown unit {unit!r}", str(path), f"use one of {sorted(UNIT_TO_MM)}")
+    try:
+        tm = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds; name the file and keep the cause
+        raise MeshError(f"cannot read occluder mesh: {exc}", str(path)) from exc
+    if not hasattr(tm, "faces") or len(tm.faces) == 0:
+        raise MeshError("occluder file holds no triangles", str(path))
+    return occluder_mesh(np.asarray(tm.vertices, np.float64) * UNIT_TO_MM[unit], np.asarray(tm.faces), str(path))
 
 
 def shadow_mesh(mesh: Mesh, occluders=()) -> Mesh:
@@ -31,10 +79,10 @@ def shadow_mesh(mesh: Mesh, occluders=()) -> Mesh:
         verts = [mesh.vertices] + [o.vertices for o in occ]
         offs = np.cumsum([0] + [len(v) for v in verts[:-1]])
         faces = [f + k for f, k in zip([mesh.faces] + [o.faces for o in occ], offs)]
-        combined = make_mesh(np.concatenate(verts), np.concatenate(faces), name=f"{mesh.name}+{len(occ)} occluders")
+        combined = Mesh(np.concatenate(verts), np.concatenate(faces), name=f"{mesh.name}+{len(occ)} occluders")
         ent = (occ, combined)
         mesh._cache[key] = ent
     return ent[1]
 
 
-__all__ = ["shadow_mesh"]
+__all__ = ["shadow_mesh", "occluder_mesh", "load_occluder", "MAX_OCCLUDER_FACES"]

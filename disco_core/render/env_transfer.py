@@ -47,19 +47,38 @@ def environment_coefficients(light: LightSpec, order: int) -> np.ndarray:
         raise InputError(f"light {light.name!r} is a {light.type} light, not an environment",
                          fix="environment transfer applies to type = 'environment' only")
     from ..specs.emission import environment_image, environment_radiance
-    from ..specs.environment_map import downsample, pixel_directions
 
     if light.image is None:
         d = fibonacci_directions(_LOBE_PROJECTION_DIRECTIONS)
         return sh_basis(d, order).T @ environment_radiance(light, d) * (4.0 * np.pi / len(d))
     key = ("env_sh", int(order))
     if key not in light._cache:
-        img = downsample(environment_image(light), _IMAGE_PROJECTION_WIDTH)
-        w, omega = pixel_directions(*img.shape[:2])
-        light._cache[key] = sh_basis(w, order).T @ (img.reshape(-1, 3) * omega[:, None])
+        light._cache[key] = _image_projection(environment_image(light), int(order))
     tint = np.asarray(light.color, float).reshape(1, 3) * float(light.strength)
     # L(w) = img(Rz(theta) w): the image's function rotated by -theta
     return rotate_z(light._cache[key], -float(light.rotation_deg)) * tint
+
+
+#: projections of the last few images, by content: a sky turned in Blender is a new LightSpec of the same image
+_PROJECTIONS: dict = {}
+_PROJECTIONS_KEPT = 4
+
+
+def _image_projection(image: np.ndarray, order: int) -> np.ndarray:
+    """``((order + 1)^2, 3)``: the unrotated image's coefficients (pixels weighted by their solid angles),
+    cached by the image's content (CRC-32 and shape) and order."""
+    from ..fsutil import crc32
+    from ..specs.environment_map import downsample, pixel_directions
+
+    a = np.ascontiguousarray(image, np.float32)
+    key = (crc32(a.data), a.shape, int(order))
+    if key not in _PROJECTIONS:
+        img = downsample(a, _IMAGE_PROJECTION_WIDTH)
+        w, omega = pixel_directions(*img.shape[:2])
+        if len(_PROJECTIONS) >= _PROJECTIONS_KEPT:
+            _PROJECTIONS.pop(next(iter(_PROJECTIONS)))
+        _PROJECTIONS[key] = sh_basis(w, order).T @ (img.reshape(-1, 3) * omega[:, None])
+    return _PROJECTIONS[key]
 
 
 @dataclass(eq=False)

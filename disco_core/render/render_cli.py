@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DiscoError, InputError
-from ..geometry.mesh import load_mesh
+from ..geometry.occluders import load_occluder
 from ..model.bundle import load_bundle
 from .image import load_camera, render_model_image, write_exr_image, write_preview
 from ..specs.check import check_lights
@@ -78,7 +78,7 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
     if environment not in ENVIRONMENT_MODES:
         raise InputError(f"--environment {environment!r}", fix=f"use one of {', '.join(ENVIRONMENT_MODES)}")
     per_file = [(p, load_lights(p)) for p in light_paths]  # file errors name the file
-    occluders = [load_mesh(p, unit="mm") for p in occluder_paths]
+    occluders = [load_occluder(p) for p in occluder_paths]
     camera_path = Path(camera_path)
     camera = load_camera(camera_path)
     model = load_bundle(bundle, mmap=True)

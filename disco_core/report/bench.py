@@ -257,6 +257,10 @@ def run_bench(what: str, out: Path, quick: bool = False, figures: Path | None = 
         parts.append(f"read bandwidth {fp['bandwidth_GBps']:.1f} GB/s ({fp['how']})\n" + "\n".join(fp["lines"]) + "\n")
         parts.append(table(bench_relight(), TITLE))
         parts.append(table(bench_full_relight(figures=Path(figures) if figures is not None else out), FULL_TITLE))
+    if what in ("environment", "all"):
+        from ..render.environment_bench import TITLE as ENV_TITLE, bench_environment
+
+        parts.append(table(bench_environment(), ENV_TITLE))
     if what in ("compact", "all"):
         from .compact_bench import SYNTH_TITLE, bench_compact_synthetic
 

@@ -118,6 +118,106 @@ def test_the_node_reads_disco_cores_relight_of_the_same_lights(disco, pebble):
     print(f"relight in Blender: {rec['seconds_relight']:.3f} s for {len(rec['lights'])} lights")
 
 
+def test_a_scene_object_shadows_the_model_as_disco_cores_ray_casting_says(disco, pebble):
+    """A box between the spot light and the model (any mesh object that renders) darkens the relit model
+    exactly as disco_core's relight with that box as an occluder; the twin and rig objects do not count."""
+    from disco_core.geometry.occluders import occluder_mesh
+
+    obj = import_model(pebble)
+    bpy.context.view_layer.objects.active = obj
+    spot = lights()[0]
+    add_lights(disco, obj, [spot])
+    frame = model_frame(np.array(obj.matrix_world))
+    assert bpy.ops.disco.relight() == {"FINISHED"}
+    me = obj.data
+    free = np.empty(len(me.vertices) * 4, np.float32)
+    me.color_attributes["disco_global"].data.foreach_get("color", free)
+    # a box halfway between the spot and the model, in the model's millimetres
+    centre = frame.points_from_mm(0.5 * spot.position[None])[0]  # Blender world coordinates
+    bpy.ops.mesh.primitive_cube_add(size=0.012, location=[float(x) for x in centre])  # 12 mm (1 m per unit)
+    box = bpy.context.active_object
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.disco.relight() == {"FINISHED"}
+    shadowed = np.empty_like(free)
+    me.color_attributes["disco_global"].data.foreach_get("color", shadowed)
+    assert list(obj["disco_relight"]["occluders"]) == [box.name]
+    # disco_core with the same box (its evaluated vertices in the model's mm)
+    v = np.array([box.matrix_world @ p.co for p in box.data.vertices], np.float64)
+    box.data.calc_loop_triangles()
+    tris = np.array([t.vertices[:] for t in box.data.loop_triangles], np.int64)
+    occ = occluder_mesh(frame.points_to_mm(v), tris, "box")
+    model = load_bundle(pebble)
+    want = relight_full(model, [spot], occluders=[occ]).summed().global_vertex[0]
+    got, before = shadowed.reshape(-1, 4)[:, :3], free.reshape(-1, 4)[:, :3]
+    peak = float(want.max())
+    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-5 * peak)
+    assert got.sum() < 0.95 * before.sum()  # the box takes light away
+
+
+def _global_attribute(obj):
+    me = obj.data
+    g = np.empty(len(me.vertices) * 4, np.float32)
+    me.color_attributes["disco_global"].data.foreach_get("color", g)
+    return g.reshape(-1, 4)[:, :3]
+
+
+def _disco_cores_relight(disco, obj, lamp, model, terms=("local", "global")):
+    frame = model_frame(np.array(obj.matrix_world))
+    spec = light_spec(disco.disco_addon.lights_io.read_light(lamp), frame)
+    return relight_full(model, [spec], terms).summed().global_vertex[0]
+
+
+def test_live_relight_follows_a_moved_lamp_coarse_then_refined(disco, pebble):
+    obj = import_model(pebble)
+    bpy.context.view_layer.objects.active = obj
+    (lamp,), _ = add_lights(disco, obj, lights()[:1])
+    live, scene = disco.disco_addon.live, bpy.context.scene
+    n0 = dict(live.STATS)
+    scene.disco.live_relight = True  # switching it on relights once
+    try:
+        live.wait()
+        assert live.STATS["coarse"] > n0["coarse"] and live.STATS["refined"] > n0["refined"]
+        model = load_bundle(pebble)
+        first = _global_attribute(obj).copy()
+        lamp.location.x += 0.012
+        bpy.context.view_layer.update()  # the depsgraph tells the handler
+        assert live._STATE["dirty_at"] is not None
+        n1 = dict(live.STATS)
+        live.wait()
+        assert live.STATS["coarse"] == n1["coarse"] + 1 and live.STATS["refined"] == n1["refined"] + 1
+        got, want = _global_attribute(obj), _disco_cores_relight(disco, obj, lamp, model)
+        np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-5 * float(want.max()))
+        assert not np.allclose(got, first, rtol=1e-2)
+        assert obj["disco_relight"]["live"] == "refined"
+        # the relight's own writes are not edits: nothing is pending after it
+        bpy.context.view_layer.update()
+        assert live._STATE["dirty_at"] is None and live._STATE["job"] is None
+    finally:
+        scene.disco.live_relight = False
+
+
+def test_an_animation_relights_every_frame_with_its_own_light(disco, pebble):
+    obj = import_model(pebble)
+    bpy.context.view_layer.objects.active = obj
+    (lamp,), _ = add_lights(disco, obj, lights()[:1])
+    scene = bpy.context.scene
+    lamp.keyframe_insert("location", frame=1)
+    lamp.location.z += 0.03
+    lamp.keyframe_insert("location", frame=10)
+    scene.disco.live_relight = True
+    try:
+        model = load_bundle(pebble)
+        seen = []
+        for f in (1, 10):
+            scene.frame_set(f)
+            got, want = _global_attribute(obj).copy(), _disco_cores_relight(disco, obj, lamp, model)
+            np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-5 * float(want.max()))
+            seen.append(got)
+        assert not np.allclose(seen[0], seen[1], rtol=1e-2)
+    finally:
+        scene.disco.live_relight = False
+
+
 def test_a_compact_model_relights_in_blender_as_in_disco_core(disco, pebble, tmp_path):
     from disco_core.model.bundle import write_bundle
     from disco_core.model.compact import CompactF
