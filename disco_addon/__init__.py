@@ -9,6 +9,7 @@ entry :func:`register` added (the extension's tests check that nothing is left).
 """
 import bpy
 
+from ..operators import camera_io as _camera_ops
 from ..operators import compare as _compare_ops
 from ..operators import model as _model_ops
 from ..operators import plan as _plan_ops
@@ -30,6 +31,8 @@ CLASSES = (
     _relight_ops.DISCO_OT_add_projector,
     _compare_ops.DISCO_OT_build_twin,
     _compare_ops.DISCO_OT_compare,
+    _camera_ops.DISCO_OT_export_camera,
+    _camera_ops.DISCO_OT_import_camera,
     relight_node.DISCO_ShaderNodeTranslucency,
     panels.DISCO_PT_scan_plan,
     panels.DISCO_PT_scan_results,

@@ -87,7 +87,11 @@ def read_light(obj) -> BlenderLight:
     energy = float(d.energy) * 2.0 ** float(getattr(d, "exposure", 0.0))
     slide, mapping = _slide(d) if d.type == "SPOT" else (None, None)
     return BlenderLight(obj.name, d.type, np.array(obj.matrix_world, np.float64), color, energy,
-                        float(getattr(d, "spot_size", 0.0)), float(getattr(d, "spot_blend", 0.0)), slide, mapping)
+                        float(getattr(d, "spot_size", 0.0)), float(getattr(d, "spot_blend", 0.0)), slide, mapping,
+                        radius=float(getattr(d, "shadow_soft_size", 0.0)) if d.type in ("POINT", "SPOT") else 0.0,
+                        angle=float(getattr(d, "angle", 0.0)) if d.type == "SUN" else 0.0,
+                        shape=str(getattr(d, "shape", "SQUARE")), size=float(getattr(d, "size", 0.0)),
+                        size_y=float(getattr(d, "size_y", 0.0)), spread=float(getattr(d, "spread", np.pi)))
 
 
 def scene_lights(context) -> list:
@@ -203,18 +207,21 @@ def _projector_tree(data, img, mapping) -> None:
 
 
 def add_light(context, bl: BlenderLight, collection=None):
-    """A light object showing ``bl`` (ideal: radius 0, sun angle 0), linked to ``collection`` (default
+    """A light object showing ``bl`` (its radius, sun angle or area shape as given), linked to ``collection`` (default
     the scene's); a textured spot gets its slide as a packed float image and the node tree of the
     module docstring."""
-    if bl.kind not in ("POINT", "SPOT", "SUN"):
-        raise InputError(f"light {bl.name!r}: kind {bl.kind!r}", "Relight", "use POINT, SPOT or SUN")
+    if bl.kind not in ("POINT", "SPOT", "SUN", "AREA"):
+        raise InputError(f"light {bl.name!r}: kind {bl.kind!r}", "Relight", "use POINT, SPOT, SUN or AREA")
     data = bpy.data.lights.new(bl.name, bl.kind)
     data.color = [float(c) for c in bl.color]
     data.energy = float(bl.energy)
     if bl.kind == "SUN":
-        data.angle = 0.0
+        data.angle = float(bl.angle)
+    elif bl.kind == "AREA":
+        data.shape, data.size, data.size_y, data.spread = str(bl.shape), float(bl.size), float(bl.size_y), \
+            float(bl.spread)
     else:
-        data.shadow_soft_size = 0.0
+        data.shadow_soft_size = float(bl.radius)
     if bl.kind == "SPOT":
         data.spot_size, data.spot_blend = float(bl.spot_size), float(bl.spot_blend)
         data.show_cone = bl.slide is not None

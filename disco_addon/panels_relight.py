@@ -50,6 +50,9 @@ class DISCO_PT_relight(_DiscoPanel, bpy.types.Panel):
         op = row.operator("disco.relight", icon="SHADING_RENDERED")
         op.terms, op.fresnel = "BOTH", True
         row.prop(context.scene.disco, "live_relight", toggle=True, icon="RECORD_ON")
+        row = col.row(align=True)
+        row.operator("disco.export_camera", icon="EXPORT")
+        row.operator("disco.import_camera", icon="IMPORT")
         rec = obj.get("disco_relight")
         if rec is not None:
             col.label(text=f"{len(rec['lights'])} light(s), {'+'.join(rec['terms'])}, "

@@ -315,6 +315,9 @@ COMPARE_MIN_ALPHA = 0.999
 ENV_DIRECTIONS = 1024
 #: point x direction pairs per Embree call of the environment integration (bounded temporaries, ~250 MB)
 ENV_RAY_BLOCK = 2_000_000
+#: samples (shadow rays per point) of a soft light: an area light, a point/spot light with a radius, a sun with an
+#: angle (render.lights); the penumbra is resolved in steps of 1/32
+LIGHT_SAMPLES = 32
 #: an image sky (an HDRI) is integrated over this many Fibonacci cells, each a directional light at the cell's
 #: brightness-weighted mean direction: on the demo cow under a sky with a 2.5-degree sun, 1.1 % rel. RMSE
 #: against every pixel as a light with 1024 cells, 0.4 % with 2048 (tests/core/test_environment_image.py)

@@ -45,9 +45,11 @@ times :func:`radiance_scale` ``= k^2 / 1000`` is what Cycles shows for the same 
 unit; a world's radiance ``L`` (colour x strength x image) is ``L * 1000 / k^2`` mW mm^-2 sr^-1, as a sun's; the translucency node multiplies by it, so the relit object and the Cycles twin are rendered
 in the same numbers.
 
-Departures: a point or spot light's radius (``shadow_soft_size``) and a sun's angle are ignored
-(disco's lights are ideal: Cycles renders softer shadows for them); the light's temperature colour
-is the caller's business (it is part of ``color``).
+Soft lights: a point or spot light's *Radius* (``shadow_soft_size``, times the object's scale) is
+disco's ``radius_mm``, a sun's *Angle* its ``angle_deg``, and an ``AREA`` light (Square, Rectangle, Disk,
+Ellipse; *Spread* 180 deg only) disco's ``area`` light with intensity ``1000 P / pi`` mW/sr along its
+normal (local -Z; local +Y up; sizes times the object's scale). A textured spot must have radius 0.
+The light's temperature colour is the caller's business (it is part of ``color``).
 """
 from __future__ import annotations
 
@@ -62,7 +64,7 @@ from ..specs.lights import LightSpec
 from ..specs.projector import load_slide, projector_frame, slide_aspect, slide_value
 
 #: Blender light types this module converts
-BLENDER_TYPES = ("POINT", "SPOT", "SUN")
+BLENDER_TYPES = ("POINT", "SPOT", "SUN", "AREA")
 #: disco's watts -> milliwatts
 MW_PER_W = 1000.0
 #: placeholder ``texture`` of a projector LightSpec whose slide came from a Blender image (in ``_cache``)
@@ -90,6 +92,12 @@ class BlenderLight:
     spot_blend: float = 0.15
     slide: np.ndarray | None = None
     slide_mapping: tuple[float, float] | None = None
+    radius: float = 0.0  # point/spot: shadow_soft_size (Blender units)
+    angle: float = 0.0  # sun: angular diameter (radians)
+    shape: str = "SQUARE"  # area: SQUARE, RECTANGLE, DISK, ELLIPSE
+    size: float = 0.0  # area: size (Blender units, before the object's scale)
+    size_y: float = 0.0
+    spread: float = float(np.pi)  # area: spread (radians); disco's area lights are Lambertian (pi)
 
 
 @dataclass(eq=False)
@@ -213,19 +221,26 @@ def light_spec(bl: BlenderLight, frame: TurntableFrame) -> LightSpec:
     whose cone cuts its slide, whose blend is not 0 or whose slide is stretched."""
     if bl.kind not in BLENDER_TYPES:
         raise InputError(f"light {bl.name!r} is a {str(bl.kind).lower()} light", "blender lights",
-                         "disco relights with point, spot (plain or textured) and sun lights")
+                         "disco relights with point, spot (plain or textured), sun and area lights")
     pos, axis, up = _pose(bl, frame)
     c = _colour(bl)
     k = float(frame.mm_per_unit)
     if bl.kind == "SUN":
-        return LightSpec(bl.name, "directional", c * MW_PER_W / (k * k), direction=axis)
+        return LightSpec(bl.name, "directional", c * MW_PER_W / (k * k), direction=axis,
+                         angle_deg=float(np.degrees(max(float(bl.angle), 0.0))))
+    if bl.kind == "AREA":
+        return _area_spec(bl, frame, pos, axis, up, c)
     intensity = c * MW_PER_W / (4.0 * np.pi)
+    radius = max(float(bl.radius), 0.0) * _scale(bl, frame)
     if bl.kind == "POINT":
-        return LightSpec(bl.name, "point", intensity, position=pos)
+        return LightSpec(bl.name, "point", intensity, position=pos, radius_mm=radius)
     target = pos + axis * k  # one Blender unit along the axis
     if bl.slide is None:
-        return LightSpec(bl.name, "spot", intensity, position=pos, target=target,
+        return LightSpec(bl.name, "spot", intensity, position=pos, target=target, radius_mm=radius,
                          cone_deg=float(np.degrees(0.5 * float(bl.spot_size))), blend=float(bl.spot_blend))
+    if radius > 0:
+        raise InputError(f"textured spot {bl.name!r} has Radius {bl.radius:g}", "blender lights",
+                         "set its Radius to 0 (a projector is a point light behind its slide)")
     slide = np.asarray(bl.slide, np.float64)
     if slide.ndim != 3 or slide.shape[2] != 3 or min(slide.shape[:2]) < 1:
         raise InputError(f"slide of textured spot {bl.name!r} has shape {slide.shape}", "blender lights",
@@ -260,6 +275,33 @@ def _basis(axis: np.ndarray, up: np.ndarray | None) -> np.ndarray:
     return np.stack([right, np.cross(right, a), -a], axis=1)
 
 
+def _scale(bl: BlenderLight, frame: TurntableFrame) -> float:
+    """Millimetres per Blender unit of the light's own (uniform) scale: its radius is scaled with it."""
+    A = frame.object_to_mm(bl.matrix_world)[:3, :3]
+    return float(np.linalg.norm(A, axis=0).mean())
+
+
+def _area_spec(bl: BlenderLight, frame: TurntableFrame, pos, axis, up, c) -> LightSpec:
+    """An area light (module docstring): Cycles' area light of power ``P`` is a Lambertian emitter of
+    radiance ``P / (pi A)``, i.e. intensity ``P / pi`` along its normal; its size scales with the object."""
+    if abs(float(bl.spread) - np.pi) > 1e-4:
+        raise InputError(f"area light {bl.name!r} has Spread {np.degrees(bl.spread):.1f} deg", "blender lights",
+                         "set Spread to 180 deg (disco's area lights are Lambertian)")
+    A = frame.object_to_mm(bl.matrix_world)[:3, :3]
+    sx, sy = np.linalg.norm(A, axis=0)[:2]
+    shape = str(bl.shape).upper()
+    if shape not in ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE"):
+        raise InputError(f"area light {bl.name!r} has shape {bl.shape!r}", "blender lights",
+                         "use Square, Rectangle, Disk or Ellipse")
+    size_y = float(bl.size_y) if shape in ("RECTANGLE", "ELLIPSE") else float(bl.size)
+    if not (float(bl.size) > 0 and size_y > 0):
+        raise InputError(f"area light {bl.name!r} has size {bl.size:g} x {size_y:g}", "blender lights",
+                         "give it a size > 0")
+    return LightSpec(bl.name, "area", c * MW_PER_W / np.pi, position=pos, direction=axis, up=up,
+                     shape="disk" if shape in ("DISK", "ELLIPSE") else "rectangle",
+                     size_mm=float(bl.size) * float(sx), size_y_mm=size_y * float(sy))
+
+
 def _split(c: np.ndarray) -> tuple[np.ndarray, float]:
     """``(colour with max 1, scale)`` of a non-negative RGB value."""
     m = float(np.max(c))
@@ -278,16 +320,23 @@ def blender_light(spec: LightSpec, frame: TurntableFrame) -> BlenderLight:
     if spec.type == "directional":
         colour, s = _split(c)
         R = _basis(spec.direction, None)
-        return BlenderLight(spec.name, "SUN", _placement(frame, R, np.zeros(3)), colour, s * k * k / MW_PER_W)
+        return BlenderLight(spec.name, "SUN", _placement(frame, R, np.zeros(3)), colour, s * k * k / MW_PER_W,
+                            angle=float(np.radians(spec.angle_deg)))
     colour, s = _split(c)
-    energy = s * 4.0 * np.pi / MW_PER_W
     pos = np.asarray(spec.position, float)
+    if spec.type == "area":
+        shape = {"rectangle": "RECTANGLE", "disk": "ELLIPSE"}[spec.shape]
+        return BlenderLight(spec.name, "AREA", _placement(frame, _basis(spec.direction, spec.up), pos), colour,
+                            s * np.pi / MW_PER_W, shape=shape, size=float(spec.size_mm) / k,
+                            size_y=float(spec.size_y_mm) / k)
+    energy = s * 4.0 * np.pi / MW_PER_W
+    radius = float(spec.radius_mm) / k if spec.type in ("point", "spot") else 0.0
     if spec.type == "point":
-        return BlenderLight(spec.name, "POINT", _placement(frame, np.eye(3), pos), colour, energy)
+        return BlenderLight(spec.name, "POINT", _placement(frame, np.eye(3), pos), colour, energy, radius=radius)
     axis = np.asarray(spec.target, float) - pos
     if spec.type == "spot":
         return BlenderLight(spec.name, "SPOT", _placement(frame, _basis(axis, None), pos), colour, energy,
-                            float(np.radians(2.0 * spec.cone_deg)), float(spec.blend))
+                            float(np.radians(2.0 * spec.cone_deg)), float(spec.blend), radius=radius)
     if spec.type != "projector":
         raise InputError(f"light {spec.name!r} has type {spec.type!r}", "blender lights")
     rows = projector_frame(spec)  # right, slide-up, axis

@@ -10,6 +10,10 @@ integrates it for the model (the ground truth has its own integration,
 - **point, spot, projector, directional**: one direction of incidence per light and point, so the
   irradiance is a closed form (``E = I cos / d^2`` times the spot falloff or the slide's value;
   ``E = irradiance * cos`` for a directional light) and the entering light is ``E * F_t(cos)``.
+- **soft lights** (an ``area`` light; a point or spot light with ``radius_mm``; a sun with ``angle_deg``):
+  about :data:`~disco_core.constants.LIGHT_SAMPLES` fixed samples of the light (:func:`light_samples`), each
+  with its shadow ray (:func:`_soft`); the entering light is ``E * F_t`` of the irradiance-weighted mean
+  incidence cosine.
 - **environment**: a fixed set of :data:`~disco_core.constants.ENV_DIRECTIONS` directions
   ``w_k`` on a Fibonacci sphere, each a directional light of solid angle ``4 pi / K`` and radiance
   :func:`~disco_core.specs.emission.environment_radiance`: ``E = sum_k L(w_k) <N . w_k>_+ V_k 4 pi / K``
@@ -45,7 +49,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..constants import (BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_IMAGE_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM,
-                         RAY_OFFSET_MM)
+                         LIGHT_SAMPLES, RAY_OFFSET_MM)
 from ..dtypes import as_float_array
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
@@ -54,7 +58,7 @@ from ..geometry.raycast import any_hit, first_hits, unoccluded_along, unoccluded
 from ..optics.fresnel import fresnel_transmittance
 from ..specs.check import check_lights
 from ..specs.emission import beam_axis, beam_profile, environment_cells, spot_falloff
-from ..specs.lights import LightSpec
+from ..specs.lights import LightSpec, is_soft
 from ..specs.projector import projector_transmission
 
 
@@ -195,16 +199,17 @@ def beam_vertex_flux(mesh: Mesh, lights, eta: float, fresnel: bool = True, n_ray
     return acc[:, :, None] * color[:, None, :]
 
 
-def _single(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec) -> tuple[np.ndarray, np.ndarray]:
+def _single(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec, shadows: bool = True
+            ) -> tuple[np.ndarray, np.ndarray]:
     """``(E (n, 3), cos (n,))`` of a light with one direction of incidence (point/spot/projector/directional);
-    ``mesh`` is what casts shadows (the object and its occluders)."""
+    ``mesh`` is what casts shadows (the object and its occluders); ``shadows=False``: unshadowed."""
     color = np.asarray(l.color, float)
     if l.type == "directional":
         d = np.asarray(l.direction, float)
         d = d / np.linalg.norm(d)
         c = np.clip(n @ -d, 0.0, 1.0)
         lit = c > 0
-        if lit.any():
+        if lit.any() and shadows:
             lit[lit] = unoccluded_along(mesh, p[lit], n[lit], -d)
         c = np.where(lit, c, 0.0)
         return c[:, None] * color[None, :], c
@@ -219,10 +224,102 @@ def _single(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec) -> tuple[np.
     else:
         fall = np.ones((len(p), 1))
     lit = (c > 0) & np.any(fall > 0, axis=1)
-    if lit.any():
+    if lit.any() and shadows:
         lit[lit] = unoccluded_towards(mesh, p[lit], n[lit], l.position)
     c = np.where(lit, c, 0.0)
     return (c / dist**2)[:, None] * fall * color[None, :], c
+
+
+def light_samples(shape: str, n: int = LIGHT_SAMPLES, aspect: float = 1.0) -> np.ndarray:
+    """``(m, 2)`` fixed, evenly spread sample offsets, each standing for an equal part of the shape: the
+    unit disk (``"disk"``, the Fibonacci spiral, ``m = n``) or the square [-1/2, 1/2]^2 (``"rectangle"``:
+    the midpoints of a grid of about ``n`` cells shaped by ``aspect`` = width / height, so the sum is the
+    midpoint rule). Shadows from them are reproducible."""
+    if shape == "disk":
+        i = np.arange(int(n), dtype=np.float64)
+        r = np.sqrt((i + 0.5) / n)
+        phi = i * np.pi * (3.0 - np.sqrt(5.0))
+        return np.column_stack([r * np.cos(phi), r * np.sin(phi)])
+    nx = int(max(1, round(np.sqrt(n * max(float(aspect), 1e-6)))))
+    ny = int(max(1, round(n / nx)))
+    gx, gy = np.meshgrid((np.arange(nx) + 0.5) / nx - 0.5, (np.arange(ny) + 0.5) / ny - 0.5)
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def _perpendicular(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors ``(u, v) (n, 3)`` perpendicular to unit ``w (n, 3)`` and to each other."""
+    a = np.where(np.abs(w[:, [2]]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
+    u = np.cross(w, a)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return u, np.cross(w, u)
+
+
+def _soft(mesh: Mesh, p: np.ndarray, n: np.ndarray, l: LightSpec) -> tuple[np.ndarray, np.ndarray]:
+    """``(E (n, 3), cos (n,))`` of a light with soft shadows (:func:`is_soft`), :data:`LIGHT_SAMPLES` samples:
+
+    - a sphere light (point or spot with ``radius_mm``): the ideal light's irradiance times the fraction of
+      samples on the sphere's disk facing the point that the point sees;
+    - a sun with ``angle_deg``: the ideal irradiance times the fraction of directions within its angular
+      radius that leave unblocked;
+    - an area light: ``sum_s (I / S) cos_e cos_r / d^2 V_s`` over samples on its shape (Lambertian:
+      ``cos_e`` against its normal), ``cos`` the irradiance-weighted mean incidence cosine.
+    """
+    color = np.asarray(l.color, float)
+    S = LIGHT_SAMPLES
+    if l.type != "area":
+        E, c = _single(mesh, p, n, l, shadows=False)
+        lit = np.flatnonzero(c > 0)
+        if not len(lit):
+            return E, c
+        off = light_samples("disk", S)
+        pl, nl = p[lit], n[lit]
+        if l.type == "directional":
+            d = -np.asarray(l.direction, float) / np.linalg.norm(l.direction)
+            u, v = _perpendicular(d[None])
+            t = np.tan(np.radians(0.5 * float(l.angle_deg)))
+            dirs = d[None] + t * (off[:, [0]] * u + off[:, [1]] * v)
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            seen = np.zeros(len(lit))
+            for k in range(S):
+                seen += unoccluded_along(mesh, pl, nl, dirs[k])
+        else:
+            w = np.asarray(l.position, float)[None] - pl
+            w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), EPS_LENGTH_MM)
+            u, v = _perpendicular(w)
+            r = float(l.radius_mm)
+            seen = np.zeros(len(lit))
+            for k in range(S):  # a loop over light samples; every point at once
+                q = np.asarray(l.position, float)[None] + r * (off[k, 0] * u + off[k, 1] * v)
+                seen += unoccluded_towards(mesh, pl, nl, q)
+        frac = np.zeros(len(p))
+        frac[lit] = seen / S
+        return E * frac[:, None], np.where(frac > 0, c, 0.0)
+    d = np.asarray(l.direction, float) / np.linalg.norm(l.direction)
+    right = np.cross(d, np.asarray(l.up, float))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, d)
+    off = light_samples(l.shape, S, float(l.size_mm) / float(l.size_y_mm))
+    S = len(off)
+    half = 0.5 if l.shape == "disk" else 1.0  # disk offsets are in the unit disk: size is a diameter
+    q = np.asarray(l.position, float)[None] + (off[:, [0]] * half * float(l.size_mm)) * right \
+        + (off[:, [1]] * half * float(l.size_y_mm)) * up
+    E = np.zeros(len(p))
+    cw = np.zeros(len(p))
+    for k in range(S):
+        w = q[k][None] - p
+        dist = np.maximum(np.linalg.norm(w, axis=1), EPS_LENGTH_MM)
+        w /= dist[:, None]
+        cr = np.clip(np.einsum("ij,ij->i", n, w), 0.0, 1.0)
+        ce = np.clip(-(w @ d), 0.0, 1.0)
+        g = ce * cr / dist**2
+        on = np.flatnonzero(g > 0)
+        if len(on):
+            vis = unoccluded_towards(mesh, p[on], n[on], q[k])
+            E[on] += g[on] * vis
+            cw[on] += g[on] * vis * cr[on]
+    E /= S
+    cos = np.where(E > 0, cw / S / np.where(E > 0, E, 1.0), 0.0)
+    return E[:, None] * color[None, :], np.clip(cos, 0.0, 1.0)
 
 
 def _environments(mesh: Mesh, p: np.ndarray, n: np.ndarray, lights: list[LightSpec], eta: float | None,
@@ -279,7 +376,7 @@ def _integrate(mesh: Mesh, points, normals, lights, eta: float | None, fresnel: 
     for i in on:  # loop over lights (few), vectorised over points
         if lights[i].type != "environment":
             if lights[i].type != "beam":
-                E[i], cos[i] = _single(vis, p, n, lights[i])
+                E[i], cos[i] = (_soft if is_soft(lights[i]) else _single)(vis, p, n, lights[i])
             if Ein is not None:
                 nz = np.flatnonzero(cos[i] > 0)  # E is 0 elsewhere
                 Ein[i, nz] = E[i, nz] * transmittance(cos[i, nz], eta, fresnel)[:, None]
@@ -327,6 +424,6 @@ def irradiance(mesh: Mesh, points, normals, lights, env_directions: int = ENV_DI
     return irradiance_and_cosine(mesh, points, normals, lights, env_directions, occluders)[0]
 
 
-__all__ = ["transmittance", "fibonacci_directions", "beam_disc", "beam_cubature", "beam_vertex_flux",
+__all__ = ["transmittance", "fibonacci_directions", "light_samples", "beam_disc", "beam_cubature", "beam_vertex_flux",
            "irradiance_and_cosine", "irradiance_and_entering",
            "entering_light", "irradiance"]

@@ -47,7 +47,7 @@ from ..errors import SchemaError
 from ..geometry.mesh import Mesh, load_mesh
 from ..optics.dipole import JENSEN_2001, Material
 from ..specs.cameras import CameraSpec, camera_spec
-from ..specs.lights import LightSpec, parse_light_table
+from ..specs.lights import LightSpec, is_soft, parse_light_table
 from ..specs.reader import TableReader, unit_vector
 from .material_field import Crack, MaterialField, Patch, Veins
 from .montecarlo.settings import parse_settings, parse_truth
@@ -225,6 +225,12 @@ def load_scene(path: str | Path) -> Scene:
     names = [l.name for l in lights]
     if len(set(names)) != len(names):
         raise SchemaError(f"evaluate.lights names repeat: {names}", where)
+    for l, t in zip(lights, light_tables):
+        if is_soft(l):  # the truths (diffusion and Monte Carlo) integrate ideal lights only
+            raise SchemaError(f"{t.prefix.rstrip('.')}: {l.name!r} is an area light or has a radius or angle; the "
+                              "simulated truth knows ideal lights only", where,
+                              "use point, spot, directional, projector or environment lights without radius_mm / "
+                              "angle_deg (disco render and Blender take soft lights)")
     eval_cam = camera_spec(ev.table("camera")) if "camera" in ev.d else None
     light_cams = {l.name: camera_spec(t.table("camera")) for l, t in zip(lights, light_tables) if "camera" in t.d}
     return Scene(

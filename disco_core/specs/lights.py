@@ -26,6 +26,17 @@ business (the model's :mod:`disco_core.render.lights`, the ground truth's
   that image instead: ``L(w) = strength * radiance * img(Rz(rotation_deg) w)``, ``radiance`` a tint
   (default white), ``strength`` >= 0 (default 1) and ``rotation_deg`` Blender's Mapping-node rotation
   about +Z (:mod:`.environment_map` defines the mapping; the lobe keys are refused with an image).
+- **area** (Blender's area light): a flat Lambertian emitter centred at ``position`` (mm), shining along
+  ``direction`` (unit, the way the light travels; or towards ``target``), ``shape`` ``"rectangle"``
+  (``size_mm`` x ``size_y_mm`` along right x up, ``up`` default +Z, or +Y for a light shining straight up
+  or down) or ``"disk"`` (diameters ``size_mm``,
+  ``size_y_mm``: an ellipse), ``intensity`` I mW/sr per channel along its normal (``I cos`` at an angle;
+  the light emits ``pi I`` in all). It casts soft shadows.
+- **soft point, spot and sun lights**: ``radius_mm`` > 0 makes a point or spot light a sphere of that
+  radius (Blender's *Radius*); ``angle_deg`` > 0 gives a directional light that angular diameter
+  (Blender's sun *Angle*). Their irradiance is the ideal light's; their shadows are soft
+  (:mod:`disco_core.render.lights` samples the light). The ground truth of a simulated scene knows
+  ideal lights only: a scene that names an area light or a soft light is refused.
 - **beam** (a laser pointer, the rig's own light, paper §3.2 and §4.1): a collimated Gaussian beam
   from ``position`` (mm) along ``direction`` (unit) or towards ``target``, of 1/e^2 radius
   ``radius_mm`` (>= 0; 0 is an infinitely thin ray) and ``power`` mW per channel. Its irradiance on a
@@ -51,9 +62,11 @@ from .reader import TableReader, unit_vector
 
 #: light types; ``projector`` is a slide projector (a spot light with a texture, paper Figure 10),
 #: ``environment`` a distant sky, ``beam`` a collimated laser beam (the rig's light)
-LIGHT_TYPES = ("point", "spot", "directional", "projector", "environment", "beam")
+LIGHT_TYPES = ("point", "spot", "directional", "projector", "environment", "beam", "area")
 #: light types with a position (rejected inside a closed object)
-POSITIONED_TYPES = ("point", "spot", "projector", "beam")
+POSITIONED_TYPES = ("point", "spot", "projector", "beam", "area")
+#: shapes of an area light
+AREA_SHAPES = ("rectangle", "disk")
 #: light types at infinity: a direction the object does not block brings their light
 DISTANT_TYPES = ("directional", "environment")
 #: procedural slides of a projector and their parameters (defaults)
@@ -74,7 +87,10 @@ class LightSpec:
     ``lobe_sharpness`` (kappa >= 0; 0 is a uniform sky), or an ``image`` (absolute path of an
     equirectangular EXR/HDR) with ``strength`` and ``rotation_deg`` (about +Z). beam: ``position`` (the beam's origin, mm),
     ``direction`` (unit, the way the light travels; ``target`` too when the file gave one),
-    ``radius_mm`` (1/e^2 radius), ``power`` in ``color`` (mW per channel).
+    ``radius_mm`` (1/e^2 radius), ``power`` in ``color`` (mW per channel). area: ``position``,
+    ``direction`` (its normal, the way the light travels), ``up``, ``shape``, ``size_mm``, ``size_y_mm``,
+    ``intensity`` in ``color`` (mW/sr along the normal). A point or spot light's ``radius_mm`` > 0 is a
+    sphere light; a directional light's ``angle_deg`` > 0 its angular diameter (soft shadows).
 
     projector (a slide projector, :mod:`disco_core.specs.projector` documents the slide's
     orientation): ``target`` (a point on the axis), ``up`` (world direction that is up on the slide,
@@ -104,6 +120,10 @@ class LightSpec:
     image: str | None = None
     strength: float = 1.0
     rotation_deg: float = 0.0
+    angle_deg: float = 0.0
+    shape: str = "rectangle"
+    size_mm: float = 0.0
+    size_y_mm: float = 0.0
     #: slide images loaded from ``texture`` (filled by :mod:`disco_core.specs.projector`, not compared)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -119,7 +139,8 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
         raise SchemaError(f"{r.prefix}type {typ!r} unknown", r.where, f"use one of {', '.join(LIGHT_TYPES)}")
     if typ == "directional":
         return LightSpec(name, typ, r.vec("irradiance", default=[1.0, 1.0, 1.0]),
-                         direction=unit_vector(r.vec("direction"), r.where, r.prefix + "direction"))
+                         direction=unit_vector(r.vec("direction"), r.where, r.prefix + "direction"),
+                         angle_deg=r.num("angle_deg", 0.0, lo=0.0, hi=90.0))
     if typ == "environment":
         return _environment(r, name, base_dir)
     if typ == "beam":
@@ -131,13 +152,44 @@ def _light(r: TableReader, base_dir: Path | None = None) -> LightSpec:
                           "use intensities >= 0 (mW/sr) of a real lamp")
     if typ == "projector":
         return _projector(r, name, pos, color, base_dir)
+    if typ == "area":
+        return _area(r, name, pos, color)
     tgt = r.vec("target") if typ == "spot" else None
     if tgt is not None and np.linalg.norm(tgt - pos) < 1e-9:
         raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the spot at a point away from it")
+    radius = r.num("radius_mm", 0.0, lo=0.0, hi=1.0e4)
     if typ != "spot":
-        return LightSpec(name, typ, color, position=pos)
-    return LightSpec(name, typ, color, position=pos, target=tgt,
+        return LightSpec(name, typ, color, position=pos, radius_mm=radius)
+    return LightSpec(name, typ, color, position=pos, target=tgt, radius_mm=radius,
                      cone_deg=r.num("cone_deg", 30.0, lo=0.1, hi=89.9), blend=r.num("blend", 0.1, lo=0, hi=1))
+
+
+def _area(r: TableReader, name: str, pos: np.ndarray, color: np.ndarray) -> LightSpec:
+    """A ``type = "area"`` table (module docstring)."""
+    if ("direction" in r.d) == ("target" in r.d):
+        raise SchemaError(f"area light {name!r} needs exactly one of 'direction' and 'target'", r.where,
+                          "give direction = [x, y, z] (the way the light shines) or target = [x, y, z]")
+    if "target" in r.d:
+        tgt = r.vec("target")
+        if np.linalg.norm(tgt - pos) < 1e-9:
+            raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the area light at a point away from it")
+        d = (tgt - pos) / np.linalg.norm(tgt - pos)
+    else:
+        d = unit_vector(r.vec("direction"), r.where, r.prefix + "direction")
+    given = "up" in r.d
+    up = unit_vector(r.vec("up", default=[0.0, 0.0, 1.0]), r.where, r.prefix + "up")
+    if not given and np.linalg.norm(np.cross(d, up)) < 1e-6:
+        up = np.array([0.0, 1.0, 0.0])  # shining straight up or down: +Y is up on the light
+    if np.linalg.norm(np.cross(d, up)) < 1e-6:
+        raise SchemaError(f"{r.prefix}up {up.tolist()} is parallel to the area light's direction", r.where,
+                          "give an 'up' across it, e.g. [0, 1, 0] for a light shining straight down")
+    shape = str(r.get("shape", "rectangle"))
+    if shape not in AREA_SHAPES:
+        raise SchemaError(f"{r.prefix}shape {shape!r} unknown", r.where, f"use one of {', '.join(AREA_SHAPES)}")
+    size = r.num("size_mm", lo=1e-3, hi=1e5)
+    size_y = r.num("size_y_mm", size, lo=1e-3, hi=1e5)
+    return LightSpec(name, "area", color, position=pos, direction=d, up=up, shape=shape, size_mm=size,
+                     size_y_mm=size_y)
 
 
 def _beam(r: TableReader, name: str) -> LightSpec:
@@ -285,6 +337,12 @@ def load_lights(path: str | Path) -> list[LightSpec]:
     return lights
 
 
+def is_soft(l: LightSpec) -> bool:
+    """Does ``l`` cast soft shadows (an area light, a point or spot light with a radius, a sun with an angle)?"""
+    return l.type == "area" or (l.type in ("point", "spot") and float(l.radius_mm) > 0) or \
+        (l.type == "directional" and float(l.angle_deg) > 0)
+
+
 def as_light_list(lights) -> list[LightSpec]:
     """``lights`` (one LightSpec or an iterable of them) as a list; ``InputError`` for anything else."""
     if isinstance(lights, LightSpec):
@@ -301,4 +359,5 @@ def light_names(lights) -> list[str]:
 
 
 __all__ = ["LightSpec", "LIGHT_TYPES", "POSITIONED_TYPES", "DISTANT_TYPES", "SLIDE_PATTERNS", "MAX_LOBE_SHARPNESS",
+           "AREA_SHAPES", "is_soft",
            "parse_light_table", "load_lights", "as_light_list", "light_names"]

@@ -218,6 +218,40 @@ def test_an_animation_relights_every_frame_with_its_own_light(disco, pebble):
         scene.disco.live_relight = False
 
 
+def test_a_blender_camera_goes_to_opencv_and_back_exactly(disco, pebble, tmp_path):
+    from disco_core.render.image import load_camera
+
+    obj = import_model(pebble)
+    bpy.context.view_layer.objects.active = obj
+    data = bpy.data.cameras.new("shot")
+    data.lens, data.sensor_width, data.shift_x, data.shift_y = 42.0, 36.0, 0.05, -0.03
+    cam = bpy.data.objects.new("shot", data)
+    bpy.context.scene.collection.objects.link(cam)
+    cam.matrix_world = Matrix.Translation((0.35, -0.25, 0.12)) @ Matrix.Rotation(0.9, 4, "Z") @ \
+        Matrix.Rotation(1.2, 4, "X") @ Matrix.Rotation(0.15, 4, "Z")  # looking down at the model, rolled
+    sc = bpy.context.scene
+    sc.camera = cam
+    sc.render.resolution_x, sc.render.resolution_y, sc.render.resolution_percentage = 96, 64, 100
+    path = tmp_path / "shot.toml"
+    assert bpy.ops.disco.export_camera(filepath=str(path)) == {"FINISHED"}
+    cv = load_camera(path)  # what disco render reads
+    assert cv.K[0, 2] != (96 - 1) / 2 and cv.K[1, 2] != (64 - 1) / 2  # the shift is the principal point
+    frame = model_frame(np.array(obj.matrix_world))
+    d = cam.data  # Blender keeps single precision: compare with what it holds
+    want = frame.camera_from_blender(np.array(cam.matrix_world), d.lens, d.sensor_width, 96, 64,
+                                     shift_x=d.shift_x, shift_y=d.shift_y)
+    np.testing.assert_allclose(cv.K, want.K, rtol=1e-12)
+    np.testing.assert_allclose(cv.R, want.R, atol=1e-12)
+    np.testing.assert_allclose(cv.t, want.t, atol=1e-9)
+    sc.render.resolution_x = 10
+    assert bpy.ops.disco.import_camera(filepath=str(path)) == {"FINISHED"}
+    back = sc.camera
+    assert back != cam and (sc.render.resolution_x, sc.render.resolution_y) == (96, 64)
+    np.testing.assert_allclose(np.array(back.matrix_world), np.array(cam.matrix_world), atol=1e-6)
+    assert back.data.lens == pytest.approx(42.0, rel=1e-6)
+    assert (back.data.shift_x, back.data.shift_y) == (pytest.approx(0.05, abs=1e-7), pytest.approx(-0.03, abs=1e-7))
+
+
 def test_a_compact_model_relights_in_blender_as_in_disco_core(disco, pebble, tmp_path):
     from disco_core.model.bundle import write_bundle
     from disco_core.model.compact import CompactF
@@ -328,6 +362,62 @@ def test_cycles_renders_blender_lights_as_disco_lights_them(disco, tmp_path, kin
         assert np.abs(img[want.max(-1) == 0]).max() < 0.02 * peak
 
 
+@pytest.mark.parametrize("kind", ["area", "sphere"])
+def test_cycles_renders_soft_lights_as_disco_lights_them(disco, tmp_path, kind):
+    """A white diffuse plane under a tilted rectangular area light, or under a sphere light (Radius 15 mm)
+    with a slab casting a soft shadow: Cycles' pixels are disco's irradiance / pi (32 light samples)."""
+    from disco_core.geometry.occluders import occluder_mesh
+    from disco_core.specs.lights import parse_light_table
+
+    _white_plane()
+    frame = TurntableFrame.identity(1000.0)
+    occ = []
+    if kind == "area":
+        spec = parse_light_table({"name": "a", "type": "area", "position": [25.0, -15.0, 110.0],
+                                  "target": [0.0, 5.0, 0.0], "shape": "rectangle", "size_mm": 60.0,
+                                  "size_y_mm": 25.0, "intensity": [900.0, 900.0, 900.0]}, "test")
+    else:
+        spec = parse_light_table({"name": "s", "type": "point", "position": [0.0, 0.0, 150.0], "radius_mm": 15.0,
+                                  "intensity": [3000.0, 3000.0, 3000.0]}, "test")
+        bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.01, 0.0, 0.06))
+        box = bpy.context.active_object
+        box.name = "slab"
+        box.scale = (0.03, 0.03, 0.004)
+        bpy.context.view_layer.update()
+        v = np.array([box.matrix_world @ p.co for p in box.data.vertices], np.float64) * 1000.0
+        box.data.calc_loop_triangles()
+        occ = [occluder_mesh(v, np.array([t.vertices[:] for t in box.data.loop_triangles]), "slab")]
+    bl = blender_light(spec, frame)
+    obj = disco.disco_addon.lights_io.add_light(bpy.context, bl)
+    back = light_spec(disco.disco_addon.lights_io.read_light(obj), frame)  # what the extension reads back
+    assert back.type == spec.type and float(back.radius_mm) == pytest.approx(float(spec.radius_mm), rel=1e-5)
+    n = 48
+    layers = disco.disco_addon.cycles_render.render_layers(bpy.context, tmp_path / "plane.exr", n, n, 64, {"plane"},
+                                                           casters={"slab"} if occ else ())
+    img = layers["Combined"][..., :3].astype(np.float64)
+    g = (np.arange(n) + 0.5) / n * 200.0 - 100.0
+    X, Y = np.meshgrid(g, -g)
+    pts = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1)
+    plane = make_mesh(np.array([[-100, -100, 0], [100, -100, 0], [100, 100, 0], [-100, 100, 0.0]]),
+                      np.array([[0, 1, 2], [0, 2, 3]]), "plane")
+    E = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)), [back], occluders=occ)[0].reshape(n, n, 3)
+    want = E / np.pi * radiance_scale(1000.0)
+    peak = want.max()
+    lit = want.max(-1) > 0.3 * peak
+    np.testing.assert_allclose(np.median(img[lit] / want[lit]), 1.0, atol=0.02)
+    err = np.abs(img - want).max(-1)
+    assert np.percentile(err, 95) < 0.06 * peak, np.percentile(err, [50, 90, 95, 100]) / peak
+    if kind == "sphere":  # a penumbra, not a hard edge: disco's and Cycles' agree in it
+        ideal = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)),
+                           [LightSpec("p", "point", back.color, position=back.position)], occluders=occ)[0]
+        free = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)),
+                          [LightSpec("p", "point", back.color, position=back.position)])[0]
+        frac = (E.reshape(-1, 3)[:, 0] / np.maximum(free[:, 0], 1e-300)).reshape(n, n)
+        pen = (frac > 0.1) & (frac < 0.9)
+        assert pen.sum() > 30 and np.all(np.isin((ideal[:, 0] / np.maximum(free[:, 0], 1e-300)).round(6), (0, 1)))
+        np.testing.assert_allclose(img[pen].mean() / want[pen].mean(), 1.0, atol=0.06)
+
+
 def test_cycles_twin_and_comparison(disco, pebble, tmp_path):
     obj = import_model(pebble, moved=False)
     specs = lights()[:2]
@@ -431,9 +521,10 @@ def test_errors_become_reports(disco, pebble):
     with pytest.raises(RuntimeError, match="no lights"):
         bpy.ops.disco.relight()
     area = bpy.data.objects.new("area", bpy.data.lights.new("area", "AREA"))
+    area.data.spread = math.radians(90.0)  # a focused area light is not Lambertian
     bpy.context.scene.collection.objects.link(area)
     bpy.context.view_layer.objects.active = obj
-    with pytest.raises(RuntimeError, match="area light"):
+    with pytest.raises(RuntimeError, match="Spread"):
         bpy.ops.disco.relight()
     with pytest.raises(RuntimeError, match="Build Cycles twin"):
         bpy.ops.disco.compare(directory="/nonexistent")
