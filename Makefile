@@ -15,7 +15,8 @@ BPY_LTS_VERSION := 4.2.23
 BPY_CURRENT_VERSION := 5.3.1
 BLENDER_NUMPY := 1.26.4
 
-.PHONY: test test-numpy2 fuzz demo bench bench-accuracy bench-calibration validate validate-tuning extension clean venv soak
+.PHONY: test test-numpy2 fuzz demo bench bench-accuracy bench-calibration bench-blender blender-figures validate \
+	validate-tuning extension clean venv soak
 
 venv: $(STAMP)
 
@@ -78,6 +79,17 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/disco bench all --out bench_out
+
+# live relighting in Blender on the demo cow (updates per second; builds the demo first), and the pictures of
+# docs/blender.md (960 x 540, the relit cow next to its Cycles twin; ~10 min)
+bench-blender: $(VENV_BPY)/.installed demo_out/cow.disco
+	$(VENV_BPY)/bin/python tools/blender_bench.py --model demo_out/cow.disco
+
+blender-figures: $(VENV_BPY)/.installed demo_out/cow.disco
+	$(VENV_BPY)/bin/python tools/blender_figures.py --model demo_out/cow.disco --out bench_out/blender_figures --docs docs
+
+demo_out/cow.disco: $(STAMP)
+	$(VENV)/bin/disco demo --out demo_out
 
 # the accuracy-versus-time sweep (10-20 min); add --docs docs to regenerate docs/accuracy-vs-time.md
 bench-accuracy: $(STAMP)

@@ -6,12 +6,13 @@ With ``Scene.disco.live_relight`` on:
 - **edits** (a light moved, its power or colour changed, the world changed, an occluder moved) reach
   :func:`on_depsgraph_update`, which notes the time; the relight's own writes (the model's mesh, images
   and material) are not edits. :func:`tick` (a ``bpy.app.timers`` timer, every :data:`TICK_S`) starts a
-  relight once no edit came for :data:`DEBOUNCE_S`: the lights are read on the main thread, the work runs
-  in a worker thread — **coarse first** (the global term alone; an environment through the precomputed
-  spherical-harmonic transfer, :mod:`disco_core.render.env_transfer`), then **refined** (the full model,
-  environments integrated exactly) — and each result is written on the main thread when it is ready, so
-  the UI never waits. An edit during a relight makes the next one start as soon as it ends; stale results
-  are dropped.
+  relight when none is running and the last edit is :data:`DEBOUNCE_S` old (the burst of updates one drag
+  step makes is one relight): the lights are read on the main thread, the work runs in a worker thread —
+  **coarse first** (the global term alone; an environment through the precomputed spherical-harmonic
+  transfer, :mod:`disco_core.render.env_transfer`), then **refined** (the full model, environments
+  integrated exactly) unless another edit came meanwhile — and each result is written on the main thread
+  when it is ready, so the UI never waits. While a lamp is dragged the model follows coarse relights as
+  fast as they come; the refined one follows when the drag stops (a refined result an edit overtook is dropped).
 - **frames** (playback, scrubbing and animation renders): :func:`on_frame_change` relights every model
   synchronously (refined) before the frame is drawn or rendered, so a moving light renders its own
   lighting on every frame.
@@ -24,8 +25,8 @@ import time
 import bpy
 from bpy.app.handlers import persistent
 
-#: seconds without an edit before a relight starts
-DEBOUNCE_S = 0.15
+#: seconds without an edit before a relight starts (one drag step's burst of depsgraph updates is one edit)
+DEBOUNCE_S = 0.02
 #: seconds between timer ticks
 TICK_S = 0.05
 #: what happened: relights started, coarse and refined results written, stale results dropped
@@ -97,6 +98,8 @@ def _start(context) -> None:
                                       occluders=s["occluders"]).summed()
                 results.append(("coarse", dict(s, relit=coarse, t_relight=time.perf_counter() - t)))
             for s in jobs:
+                if gen != _STATE["generation"]:
+                    return  # edited meanwhile: the next relight starts coarse again
                 t = time.perf_counter()
                 fine = relight_full(s["model"], s["lights"], ("local", "global"), True,
                                     occluders=s["occluders"]).summed()
@@ -135,10 +138,10 @@ def tick(context=None):
             if phase == "error":
                 STATS["last_error"] = str(s)
                 print(f"DISCO live relight: {s}")
-            elif gen != _STATE["generation"]:
-                STATS["dropped"] += 1  # an edit came after this relight started
+            elif phase == "refined" and gen != _STATE["generation"]:
+                STATS["dropped"] += 1  # an edit came after this relight started: a newer one follows
             else:
-                _write(phase, s)
+                _write(phase, s)  # a coarse result is newer than what is shown, even if an edit followed
         if not th.is_alive() and done[0] >= len(results):
             _STATE["job"] = None
     scene = context.scene

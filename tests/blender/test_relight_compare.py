@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import bpy
-from mathutils import Matrix
+from mathutils import Matrix, Vector
 
 from disco_core.geometry.blender_frames import TurntableFrame
 from disco_core.geometry.frames import Camera, intrinsics, look_at
@@ -196,7 +196,7 @@ def test_live_relight_follows_a_moved_lamp_coarse_then_refined(disco, pebble):
         scene.disco.live_relight = False
 
 
-def test_an_animation_relights_every_frame_with_its_own_light(disco, pebble):
+def test_an_animation_relights_every_frame_with_its_own_light(disco, pebble, tmp_path):
     obj = import_model(pebble)
     bpy.context.view_layer.objects.active = obj
     (lamp,), _ = add_lights(disco, obj, lights()[:1])
@@ -214,6 +214,31 @@ def test_an_animation_relights_every_frame_with_its_own_light(disco, pebble):
             np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-5 * float(want.max()))
             seen.append(got)
         assert not np.allclose(seen[0], seen[1], rtol=1e-2)
+        # an animation render (frames 1 and 10): each frame is relit before it renders
+        live = disco.disco_addon.live
+        n0 = live.STATS["frames"]
+        cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+        scene.collection.objects.link(cam)
+        cam.matrix_world = Matrix.Translation(obj.matrix_world.translation + Vector((0.0, -0.12, 0.03))) @ \
+            Matrix.Rotation(math.radians(80.0), 4, "X")
+        scene.camera = cam
+        r = scene.render
+        r.engine, r.resolution_x, r.resolution_y, r.resolution_percentage = "CYCLES", 24, 24, 100
+        scene.cycles.samples = 1
+        r.image_settings.file_format = "OPEN_EXR"
+        scene.frame_start, scene.frame_end, scene.frame_step = 1, 10, 9
+        r.filepath = str(tmp_path / "frame_")
+        assert bpy.ops.render.render(animation=True) == {"FINISHED"}
+        assert live.STATS["frames"] >= n0 + 2
+        np.testing.assert_allclose(_global_attribute(obj), _disco_cores_relight(disco, obj, lamp, model), rtol=1e-3,
+                                   atol=1e-5 * float(seen[1].max()))
+        import OpenEXR
+
+        imgs = []
+        for f in (1, 10):
+            with OpenEXR.File(str(tmp_path / f"frame_{f:04d}.exr")) as fh:
+                imgs.append(np.asarray(next(iter(fh.channels().values())).pixels, np.float64))
+        assert np.abs(imgs[0] - imgs[1]).max() > 1e-3 * np.abs(imgs[0]).max()
     finally:
         scene.disco.live_relight = False
 
