@@ -16,6 +16,7 @@ import bpy
 import numpy as np
 
 from ..disco_core.geometry.mesh import make_mesh
+from ..disco_core.fsutil import crc32
 from ..disco_core.geometry.occluders import occluder_mesh
 
 _KIND = {"FLOAT": ("value", np.float32), "INT": ("value", np.int32), "BOOLEAN": ("value", bool),
@@ -64,8 +65,17 @@ def scene_occluders(context, model_obj, frame, skip=()) -> list:
         if len(t) == 0:
             continue
         v_mm = frame.mesh_to_mm(v.reshape(-1, 3).astype(np.float64), np.array(o.matrix_world, np.float64))
-        out.append(occluder_mesh(v_mm, t.reshape(-1, 3), o.name))
+        key = (crc32(np.ascontiguousarray(v_mm).data), crc32(np.ascontiguousarray(t).data), len(t))
+        hit = _OCCLUDERS.get(o.name)
+        if hit is None or hit[0] != key:  # an unchanged occluder stays the same Mesh: the environment
+            hit = (key, occluder_mesh(v_mm, t.reshape(-1, 3), o.name))  # transfer built with it stays valid
+            _OCCLUDERS[o.name] = hit
+        out.append(hit[1])
     return out
+
+
+#: occluder meshes by object name, with the checksums of what they were made from
+_OCCLUDERS: dict = {}
 
 
 def new_mesh(name: str, vertices, faces, corner_uv=None, uv_name: str = "atlas"):

@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     assert bpy.ops.disco.import_model(directory=str(a.model.resolve())) == {"FINISHED"}
     model = bpy.context.view_layer.objects.active
     d = lambda v: np.asarray(v, float) / np.linalg.norm(v)  # noqa: E731
-    R, t = look_at(centre + 5.0 * r * d([-0.55, -0.8, 0.35]), centre)
+    R, t = look_at(centre + 6.5 * r * d([-0.55, -0.8, 0.3]), centre)
     cam = frame.camera_to_blender(Camera(intrinsics(a.width, a.height, 30.0), R, t, a.width, a.height))
     cd = bpy.data.cameras.new("view")
     cd.lens, cd.sensor_width, cd.sensor_fit = cam["lens_mm"], 36.0, "AUTO"

@@ -97,6 +97,12 @@ def _require(d: dict, keys, where: str):
 #: :data:`~disco_core.specs.cameras.OPENCV_CAMERA_KEYS`)
 _VIEW_KEYS = ("index", "camera_index", "turntable_deg", "camera", "projector", "lasers", "lit_image")
 _PROJECTOR_KEYS = ("position", "R")
+#: the manifest's top-level keys (refused otherwise, with a "did you mean"): what the writers (the virtual
+#: rig, the real rig's journal, calibration, drift correction, online processing) put there
+MANIFEST_KEYS = ("format", "schema_version", "units", "mesh", "laser_grid", "lasers", "views", "eta",
+                 "value_per_radiance", "white_balance", "frame_storage", "beam_radius_mm", "acquisition_order",
+                 "frame_pattern", "turntable_axis", "effects", "provenance", "reference", "camera_model",
+                 "acquisition", "calibration", "drift_correction")
 #: the physical ranges of the manifest's numbers
 ETA_RANGE = (1.0, 3.0)
 BEAM_RADIUS_MAX_MM = 50.0
@@ -146,6 +152,7 @@ def read_manifest(root: str | Path) -> Manifest:
     if ver != SCHEMA_VERSION or isinstance(ver, bool):
         raise SchemaError(f"unknown schema_version {ver!r} (this disco reads {SCHEMA_VERSION})", where,
                           "upgrade disco or re-export the dataset")
+    schema.known_keys(raw, MANIFEST_KEYS, where)
     _require(raw, ["units", "mesh", "laser_grid", "lasers", "views", "eta", "value_per_radiance",
                    "white_balance", "frame_storage"], where)
     if raw["units"] != "mm":

@@ -42,8 +42,9 @@ watt as a watt: intensity ``I = 1000 P / (4 pi)`` mW/sr per channel (times the l
 ``2^exposure``); a sun's strength ``S`` is ``S * 1000 / k^2`` mW/mm^2, ``k`` the millimetres per
 Blender unit (for a metre scene exactly W/m^2 -> mW/mm^2). Then disco's radiance in mW mm^-2 sr^-1
 times :func:`radiance_scale` ``= k^2 / 1000`` is what Cycles shows for the same scene, whatever the
-unit; a world's radiance ``L`` (colour x strength x image) is ``L * 1000 / k^2`` mW mm^-2 sr^-1, as a sun's; the translucency node multiplies by it, so the relit object and the Cycles twin are rendered
-in the same numbers.
+unit; a world's radiance ``L`` (colour x strength x image) is ``L * 1000 / k^2`` mW mm^-2 sr^-1, as a
+sun's; the translucency node multiplies by it, so the relit object and the Cycles twin are rendered in
+the same numbers.
 
 Soft lights: a point or spot light's *Radius* (``shadow_soft_size``, times the object's scale) is
 disco's ``radius_mm``, a sun's *Angle* its ``angle_deg``, and an ``AREA`` light (Square, Rectangle, Disk,

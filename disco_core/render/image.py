@@ -71,8 +71,8 @@ def load_camera(path: str | Path) -> Camera:
     where = str(path)
     raw = read_toml(path, "camera file", "check the path given to --camera")
     if not isinstance(raw.get("camera"), dict):
-        raise SchemaError("missing [camera] table", where, "add [camera] with position, target, width, height, fov_x_deg"
-                          " (or K, R, t, width, height)")
+        raise SchemaError("missing [camera] table", where,
+                          "add [camera] with position, target, width, height, fov_x_deg (or K, R, t, width, height)")
     schema.known_keys(raw, ("camera",), where)
     d = raw["camera"]
     if "K" in d or "R" in d or "t" in d:  # OpenCV's form, as calibration stores it

@@ -48,8 +48,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..constants import (BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_IMAGE_DIRECTIONS, ENV_RAY_BLOCK, EPS_LENGTH_MM,
-                         LIGHT_SAMPLES, RAY_OFFSET_MM)
+from ..constants import (BEAM_RAYS, BEAM_TRUNCATION_RADII, ENV_DIRECTIONS, ENV_IMAGE_DIRECTIONS, ENV_RAY_BLOCK,
+                         EPS_LENGTH_MM, LIGHT_SAMPLES, RAY_OFFSET_MM)
 from ..dtypes import as_float_array
 from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals

@@ -100,7 +100,8 @@ def render_bundle(bundle, light_paths: list[Path], camera_path: Path, out: Path,
                          "render --terms global, or process with a kernel size (--kernel-size 7)")
     t1 = time.perf_counter()
     transfer = None
-    if environment == "sh" and any(l.type == "environment" for l in lights) and getattr(model, "atlas", None) is not None:
+    has_atlas = getattr(model, "atlas", None) is not None
+    if environment == "sh" and any(l.type == "environment" for l in lights) and has_atlas:
         from .env_transfer import EnvironmentTransfer
 
         transfer = EnvironmentTransfer.build(model, fresnel=fresnel, occluders=occluders)

@@ -148,6 +148,47 @@ def _resolve_mesh_path(p: str, scene_dir: Path, where: str) -> Path:
     return q if q.is_absolute() else (scene_dir / q)
 
 
+#: the keys of every table of a scene file (the realism and Monte Carlo tables check their own; the
+#: evaluation lights are checked by their parser; [rig.reference] by the drift reference tile): an unknown
+#: key is refused with the nearest known one, so a typo like ``fov_x_dg`` never goes unnoticed
+SCENE_KEYS = {
+    "": {"schema_version", "name", "notes", "seed", "truth", "effects", "mesh", "material", "rig", "evaluate",
+         "montecarlo", "realism"},
+    "mesh": {"path", "unit", "scale", "up", "center", "target_size_mm", "subdivide"},
+    "material": {"base", "eta", "veins", "patches", "cracks", "g", "roughness"},
+    "material.veins": {"material", "direction", "period_mm", "width_mm", "warp_mm", "warp_direction",
+                       "warp_period_mm", "strength"},
+    "material.patches": {"center", "radius_mm", "transmission", "edge_mm"},
+    "material.cracks": {"point", "normal", "radius_mm", "transmission"},
+    "rig": {"camera", "cameras", "turntable_deg", "projector", "lasers", "camera_model", "drift", "frame_storage",
+            "frame_compression", "reference"},
+    "rig.camera": {"width", "height", "fov_x_deg", "target"},
+    "rig.cameras": {"position", "target", "width", "height", "fov_x_deg"},
+    "rig.projector": {"position", "target", "grid_step_mm", "beam_radius_mm"},
+    "rig.lasers": {"power_mw", "wavelength_nm"},
+    "rig.camera_model": {"full_scale", "dynamic_range_db", "read_noise", "photons_at_full_scale"},
+    "rig.drift": {"amplitude", "period_s", "reference_every"},
+    "evaluate": {"camera", "lights"},
+    "evaluate.camera": {"position", "target", "width", "height", "fov_x_deg"},
+}
+
+
+def check_scene_keys(raw: dict, where: str) -> None:
+    """Refuse a key no part of the scene reads (:data:`SCENE_KEYS`), naming it with a "did you mean"."""
+    from .. import schema
+
+    for path, known in SCENE_KEYS.items():
+        node = [raw]
+        for part in path.split(".") if path else ():
+            node = [t for n in node if isinstance(n, dict) for t in
+                    (n.get(part) if isinstance(n.get(part), list) else [n.get(part)]) if isinstance(t, dict)]
+        for t in node:
+            try:
+                schema.known_keys(t, known, where)
+            except SchemaError as exc:
+                raise SchemaError(f"[{path or 'top level'}]: {exc.what}", where, exc.fix) from None
+
+
 def load_scene(path: str | Path) -> Scene:
     """Parse and validate a scene TOML file."""
     path = Path(path)
@@ -162,6 +203,7 @@ def load_scene(path: str | Path) -> Scene:
     if top.get("schema_version") != SCHEMA_VERSION:
         raise SchemaError(f"unknown schema_version {raw.get('schema_version')!r} (this disco reads "
                           f"{SCHEMA_VERSION})", where)
+    check_scene_keys(raw, where)
     m = top.table("mesh")
     mesh = load_mesh(_resolve_mesh_path(str(m.get("path")), path.parent, where), unit=str(m.get("unit", "mm")),
                      scale=m.num("scale", 1.0, lo=1e-9), up=str(m.get("up", "z")),

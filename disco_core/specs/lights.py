@@ -85,7 +85,8 @@ class LightSpec:
     light), ``irradiance`` in ``color`` (mW/mm^2 per channel). environment: ``radiance`` in ``color``
     (mW mm^-2 sr^-1 per channel), ``lobe_direction`` (unit, towards the bright sky, or None) and
     ``lobe_sharpness`` (kappa >= 0; 0 is a uniform sky), or an ``image`` (absolute path of an
-    equirectangular EXR/HDR) with ``strength`` and ``rotation_deg`` (about +Z). beam: ``position`` (the beam's origin, mm),
+    equirectangular EXR/HDR) with ``strength`` and ``rotation_deg`` (about +Z). beam: ``position`` (the
+    beam's origin, mm),
     ``direction`` (unit, the way the light travels; ``target`` too when the file gave one),
     ``radius_mm`` (1/e^2 radius), ``power`` in ``color`` (mW per channel). area: ``position``,
     ``direction`` (its normal, the way the light travels), ``up``, ``shape``, ``size_mm``, ``size_y_mm``,
@@ -172,7 +173,8 @@ def _area(r: TableReader, name: str, pos: np.ndarray, color: np.ndarray) -> Ligh
     if "target" in r.d:
         tgt = r.vec("target")
         if np.linalg.norm(tgt - pos) < 1e-9:
-            raise SchemaError(f"{r.prefix}target equals position", r.where, "aim the area light at a point away from it")
+            raise SchemaError(f"{r.prefix}target equals position", r.where,
+                              "aim the area light at a point away from it")
         d = (tgt - pos) / np.linalg.norm(tgt - pos)
     else:
         d = unit_vector(r.vec("direction"), r.where, r.prefix + "direction")

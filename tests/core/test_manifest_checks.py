@@ -62,6 +62,8 @@ MUTATIONS = [
     (lambda m: m["views"][0]["projector"].update(R=[[0, 0, 0]] * 3), "not a rotation"),
     (lambda m: m["views"][0].update(index=3), "index"),
     (lambda m: m.update(mesh="a\0b"), "'mesh'"),
+    (lambda m: m.update(value_per_radiancee=2.0), "did you mean 'value_per_radiance'"),
+    (lambda m: m.update(wavelengths=[1, 2, 3]), "unknown key 'wavelengths'"),
 ]
 
 
