@@ -238,8 +238,9 @@ def load_scene(path: str | Path) -> Scene:
         raise SchemaError("rig.cameras is empty", where, "add at least one [[rig.cameras]] with position and target")
     tt = rig.get("turntable_deg", [0.0])
     if (not isinstance(tt, list) or not tt
-            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) for a in tt)):
-        raise SchemaError("rig.turntable_deg must be a non-empty list of angles", where)
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and -3600.0 <= a <= 3600.0 for a in tt)):
+        raise SchemaError("rig.turntable_deg must be a non-empty list of angles", where,
+                          "give angles in degrees within +-3600 (NaN, Inf and booleans are refused)")
     pr = rig.table("projector")
     if np.linalg.norm(pr.vec("position") - pr.vec("target", default=[0, 0, 0.0])) < 1e-9:
         raise SchemaError("rig.projector position and target coincide", where, "aim the projector at the object")

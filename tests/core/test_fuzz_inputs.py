@@ -1,6 +1,7 @@
 """Property-based fuzzing of the files a person may hand the product: a valid capture manifest, model.json,
-light file and camera file, mutated at a random place (a value replaced by junk of any JSON/TOML type, a key
-removed, an unknown key added). Every case ends in one of two outcomes: a clean ``DiscoError``, or a load
+light file, camera file and scene file, mutated at a random place (a value replaced by junk of any JSON/TOML
+type, a key removed, an unknown key added), and an EXR frame's bytes and an ASCII PLY mesh, damaged at a
+random place. Every case ends in one of two outcomes: a clean ``DiscoError``, or a load
 whose result holds only finite, in-range values. A traceback (any other exception), a hang (the deadline)
 or an out-of-range value that got through fails the case.
 
@@ -174,26 +175,30 @@ CAMERA = {"camera": {"position": [150.0, 0.0, 40.0], "target": [0.0, 0.0, 20.0],
                      "fov_x_deg": 30.0}}
 
 
+def _toml_value(v) -> str:
+    """A TOML value (inline tables for dicts); ``ValueError`` where TOML cannot hold it (null)."""
+    if v is None:
+        raise ValueError
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        if isinstance(v, float) and math.isnan(v):
+            return "nan"
+        if isinstance(v, float) and math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ValueError
+
+
 def _toml(doc) -> str | None:
     """TOML of a JSON-like document, or None where TOML cannot hold it (null, mixed arrays)."""
-    def val(v):
-        if v is None:
-            raise ValueError
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (int, float)):
-            if isinstance(v, float) and math.isnan(v):
-                return "nan"
-            if isinstance(v, float) and math.isinf(v):
-                return "inf" if v > 0 else "-inf"
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f"{json.dumps(str(k))} = {val(x)}" for k, x in v.items()) + "}"
-        raise ValueError
+    val = _toml_value
 
     lines = []
     try:
@@ -251,3 +256,113 @@ def test_fuzzed_camera_files(tmp_path_factory, data):
     from disco_core.render.image import load_camera
 
     _fuzz_toml(tmp_path_factory, data, CAMERA, "camera.toml", load_camera, _check_camera)
+
+
+# ------------------------------------------------------------------------------ scene files, EXR frames, meshes
+
+def _toml_inline(doc) -> str | None:
+    """TOML of a nested JSON-like document, one top-level key per line (tables inline), or None where TOML
+    cannot hold it (null, a top level that is not a table)."""
+    if not isinstance(doc, dict):
+        return None
+    try:
+        return "".join(f"{json.dumps(str(k))} = {_toml_value(v)}\n" for k, v in doc.items())
+    except ValueError:
+        return None
+
+
+def _check_scene(sc):
+    assert 1.0 <= sc.material.eta <= 3.0 and _finite(sc.turntable_deg, sc.laser_power_mw)
+    assert sc.cameras and all(_finite(c.position, c.target) and 8 <= c.width <= 16384 for c in sc.cameras)
+    assert sc.mesh.n_vertices > 0 and _finite(sc.mesh.vertices)
+    _check_lights(sc.eval_lights) if sc.eval_lights else None
+
+
+@pytest.fixture(scope="module")
+def scene_template():
+    import tomllib
+    from importlib.resources import files
+
+    return tomllib.loads((files("disco_core.data") / "demo_scene.toml").read_text())
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_scene_files(scene_template, tmp_path_factory, data):
+    from disco_core.simulate.scene import load_scene
+
+    text = _toml_inline(mutate(data, scene_template))
+    hypothesis.assume(text is not None)
+    p = tmp_path_factory.mktemp("scase", numbered=True) / "scene.toml"
+    p.write_text(text)
+    _outcome(lambda: load_scene(p), _check_scene)
+
+
+@pytest.fixture(scope="module")
+def frame_template(tmp_path_factory):
+    from disco_core.capture.exr import write_frame
+
+    p = tmp_path_factory.mktemp("fuzzexr") / "f.exr"
+    img = np.random.default_rng(3).random((12, 16)).astype(np.float32)
+    write_frame(p, img, storage="half", compression="none")
+    return p.read_bytes(), img
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_exr_frames(frame_template, tmp_path_factory, data):
+    """An EXR frame's bytes flipped, cut or extended at a drawn place: a clean FrameError, or a frame of the
+    right size and finite values (both the plain reader and OpenEXR's)."""
+    from disco_core.capture.exr import read_frame, read_plain_frame
+
+    raw = bytearray(frame_template[0])
+    how = data.draw(st.sampled_from(["flip", "flip", "cut", "junk"]))
+    at = data.draw(st.integers(0, len(raw) - 1))
+    if how == "flip":
+        for k in range(data.draw(st.integers(1, 8))):
+            i = min(len(raw) - 1, at + k)
+            raw[i] = data.draw(st.integers(0, 255))
+    elif how == "cut":
+        raw = raw[:at]
+    else:
+        raw[at:at] = data.draw(st.binary(min_size=1, max_size=16))
+    p = tmp_path_factory.mktemp("ecase", numbered=True) / "f.exr"
+    p.write_bytes(bytes(raw))
+
+    def check(img):
+        assert img is None or (img.shape == (12, 16) and _finite(img))
+
+    _outcome(lambda: read_plain_frame(p), check)
+    _outcome(lambda: read_frame(p, expect_shape=(12, 16)), check)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_meshes(sphere_mesh_module, tmp_path_factory, data):
+    """An ASCII PLY with a token replaced, a line dropped or the file cut: a clean MeshError, or a valid mesh
+    (finite vertices, faces inside the vertex list)."""
+    from disco_core.geometry.mesh import load_mesh
+
+    m = sphere_mesh_module
+    head = ["ply", "format ascii 1.0", f"element vertex {m.n_vertices}", "property float x", "property float y",
+            "property float z", f"element face {m.n_faces}", "property list uchar int vertex_indices", "end_header"]
+    lines = head + [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in m.vertices] + [f"3 {a} {b} {c}" for a, b, c in m.faces]
+    i = data.draw(st.integers(0, len(lines) - 1))
+    how = data.draw(st.sampled_from(["token", "token", "drop", "cut"]))
+    if how == "token":
+        toks = lines[i].split(" ")
+        j = data.draw(st.integers(0, len(toks) - 1))
+        toks[j] = data.draw(st.sampled_from(["nan", "inf", "-1", "99999", "1e308", "x", "", "3.5"]))
+        lines[i] = " ".join(toks)
+    elif how == "drop":
+        del lines[i]
+    else:
+        lines = lines[:i]
+    p = tmp_path_factory.mktemp("mcase", numbered=True) / "m.ply"
+    p.write_text("\n".join(lines) + "\n")
+
+    def check(mesh):
+        assert mesh.n_faces > 0 and _finite(mesh.vertices)
+        assert mesh.faces.min() >= 0 and mesh.faces.max() < mesh.n_vertices
+
+    _outcome(lambda: load_mesh(p), check)
