@@ -8,9 +8,9 @@ With ``Scene.disco.live_relight`` on:
   and material) are not edits. :func:`tick` (a ``bpy.app.timers`` timer, every :data:`TICK_S`) starts a
   relight when none is running and the last edit is :data:`DEBOUNCE_S` old (the burst of updates one drag
   step makes is one relight): the lights are read on the main thread, the work runs in a worker thread —
-  **coarse first** (the global term alone; an environment through the precomputed spherical-harmonic
-  transfer, :mod:`disco_core.render.env_transfer`), then **refined** (the full model, environments
-  integrated exactly) unless another edit came meanwhile — and each result is written on the main thread
+  **coarse first** (the global term alone), then **refined** (the full model) unless another edit came
+  meanwhile — environments in both through the precomputed spherical-harmonic transfer
+  (:mod:`disco_core.render.env_transfer`; the *Relight* button integrates them exactly, seconds per sky) — and each result is written on the main thread
   when it is ready, so the UI never waits. While a lamp is dragged the model follows coarse relights as
   fast as they come; the refined one follows when the drag stops (a refined result an edit overtook is dropped).
 - **frames** (playback, scrubbing and animation renders): :func:`on_frame_change` relights every model
@@ -93,6 +93,7 @@ def _start(context) -> None:
                 env = any(l.type == "environment" for l in s["lights"])
                 transfer = EnvironmentTransfer.build(model, occluders=s["occluders"]) if env and \
                     getattr(model, "atlas", None) is not None else None
+                s["transfer"] = transfer
                 t = time.perf_counter()
                 coarse = relight_full(model, s["lights"], ("global",), True, env_transfer=transfer,
                                       occluders=s["occluders"]).summed()
@@ -101,7 +102,7 @@ def _start(context) -> None:
                 if gen != _STATE["generation"]:
                     return  # edited meanwhile: the next relight starts coarse again
                 t = time.perf_counter()
-                fine = relight_full(s["model"], s["lights"], ("local", "global"), True,
+                fine = relight_full(s["model"], s["lights"], ("local", "global"), True, env_transfer=s["transfer"],
                                     occluders=s["occluders"]).summed()
                 results.append(("refined", dict(s, relit=fine, t_relight=time.perf_counter() - t)))
         except Exception as exc:  # reported on the main thread by tick()

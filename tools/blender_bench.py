@@ -10,7 +10,7 @@ import the model, switch *Live* on, then
   and run the timer until the model shows the coarse relight of that position (the global term; the
   attribute written back into Blender included): updates/s = steps / time; then the time until the
   refined relight (the full model) is shown after the last step;
-- **a turned HDRI world**: the same with the world's Mapping rotation (the coarse relight goes through the
+- **a turned HDRI world**: the same with the world's Mapping rotation (live relights go through the
   precomputed spherical-harmonic transfer; its one-off build is timed on its own).
 
 Prints a table; the goals are 10 updates/s for a lamp and 20/s for a turned world.
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     live.mark_dirty()
     live.wait()
-    rows.append(("HDRI world: first relight (transfer build, exact refine)", time.perf_counter() - t, "s", ""))
+    rows.append(("HDRI world: first relight (transfer build, coarse and refined)", time.perf_counter() - t, "s", ""))
 
     def turn(i):
         mp.inputs["Rotation"].default_value = (0.0, 0.0, math.radians(10.0 * (i + 1)))
