@@ -63,7 +63,8 @@ test: $(VENV_BPY)/.installed $(VENV_BPY42)/.installed $(VENV_BPY53)/.installed
 test-numpy2: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider tests/core
 
-# 17,500 fuzzed inputs (2,500 per type: capture manifest, model.json, light, camera and scene files, EXR frames, meshes) and
+# 22,500 fuzzed inputs (2,500 per type: capture manifest, model.json, light, camera, scene, rig and plan files, EXR
+# frames, meshes) and
 # kill -9 of `disco process` at 20 random points (docs/reliability.md; ~20 min)
 fuzz: $(STAMP)
 	DISCO_FUZZ_EXAMPLES=2500 $(PY) -m pytest -q -p no:cacheprovider tests/core/test_fuzz_inputs.py

@@ -62,10 +62,10 @@ class _R:
             raise SchemaError(f"{self._k(k)} = {v!r} is outside [{lo}, {hi}]", self.where)
         return float(v)
 
-    def int(self, k, default=None, lo=None) -> int:
+    def int(self, k, default=None, lo=None, hi=None) -> int:
         v = self.d.get(k, default)
-        if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo):
-            raise SchemaError(f"{self._k(k)} = {v!r} must be an integer >= {lo}", self.where)
+        if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise SchemaError(f"{self._k(k)} = {v!r} must be an integer in [{lo}, {hi}]", self.where)
         return int(v)
 
     def arr(self, k, shape, default=None) -> np.ndarray:
@@ -75,8 +75,9 @@ class _R:
         except (TypeError, ValueError):
             a = np.zeros(0)
         ok = a.ndim == len(shape) and all(s is None or s == n for s, n in zip(shape, a.shape))
-        if v is None or not ok or not np.all(np.isfinite(a)):
-            raise SchemaError(f"{self._k(k)} must be a finite array of shape {shape}, got {v!r:.80}", self.where)
+        if v is None or not ok or not np.all(np.isfinite(a)) or np.any(np.abs(a) > ARRAY_LIMIT) or _has_bool(v):
+            raise SchemaError(f"{self._k(k)} must be a finite array of shape {shape} (numbers of magnitude <= "
+                              f"{ARRAY_LIMIT:g}), got {v!r:.80}", self.where)
         return a
 
     def str(self, k, default=None, choices=None) -> str:
@@ -85,6 +86,16 @@ class _R:
             raise SchemaError(f"{self._k(k)} = {v!r} must be " + (f"one of {list(choices)}" if choices else "a string"),
                               self.where)
         return v
+
+
+#: the largest magnitude a plan's array entry may have (beyond, products of poses leave float64's range)
+ARRAY_LIMIT = 1e12
+#: the most laser positions a plan's grid may have (a real scan has 10^4 - 10^6; the paper's ~1 mm spacing)
+MAX_GRID_POSITIONS = 1 << 24
+
+
+def _has_bool(v, depth: int = 0) -> bool:
+    return isinstance(v, bool) or (isinstance(v, list) and depth < 4 and any(_has_bool(x, depth + 1) for x in v))
 
 
 def _path(base: Path, p: str) -> Path:
@@ -102,8 +113,9 @@ def _grid(r: _R, base: Path) -> tuple[np.ndarray, dict]:
     elif r.has("center_rad"):
         c, step = r.arr("center_rad", (2,)), r.num("step_rad", lo=1e-9)
         n = r.arr("n", (2,))
-        if np.any(n < 1) or np.any(n != np.round(n)):
-            raise SchemaError(f"grid.n = {n.tolist()} must be two positive integers", r.where)
+        if np.any(n < 1) or np.any(n != np.round(n)) or float(n[0]) * float(n[1]) > MAX_GRID_POSITIONS:
+            raise SchemaError(f"grid.n = {n.tolist()} must be two positive integers with at most "
+                              f"{MAX_GRID_POSITIONS} positions in all", r.where, "a real scan has 10^4 - 10^6 spots")
         nx, ny = int(n[0]), int(n[1])
         ox = step * (np.arange(nx) - (nx - 1) / 2.0)
         oy = step * (np.arange(ny) - (ny - 1) / 2.0)
@@ -119,12 +131,16 @@ def _grid(r: _R, base: Path) -> tuple[np.ndarray, dict]:
 
 
 def _camera(r: _R) -> Camera:
-    w, h = r.int("width", lo=1), r.int("height", lo=1)
-    K = r.arr("K", (3, 3)) if r.has("K") else intrinsics(w, h, r.num("fov_x_deg", lo=1e-3, hi=179.0))
+    from .. import schema
+    from ..specs.cameras import check_intrinsics
+
+    w, h = r.int("width", lo=1, hi=schema.MAX_IMAGE_SIDE), r.int("height", lo=1, hi=schema.MAX_IMAGE_SIDE)
+    K = check_intrinsics(r.arr("K", (3, 3)), f"{r.where} [[cameras]]") if r.has("K") else \
+        intrinsics(w, h, r.num("fov_x_deg", lo=1e-3, hi=179.0))
     if r.has("R"):
         R, t = r.arr("R", (3, 3)), r.arr("t", (3,))
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
-            raise SchemaError("cameras.R is not a rotation matrix", r.where)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise SchemaError("cameras.R is not a rotation matrix", r.where, "give an orthonormal R with determinant +1")
     else:
         R, t = look_at(r.arr("position", (3,)), r.arr("target", (3,), [0.0, 0.0, 0.0]))
     return Camera(K, R, t, w, h)
@@ -148,9 +164,10 @@ def plan_from_dict(d: dict, where: str = "plan.toml", base: Path | None = None) 
             raise SchemaError("object.effects must be a list of effect names", where)
         effects = tuple(e)
     lz = _R(d.get("lasers", {}), where, "lasers")
-    colors = tuple(lz.d.get("colors", list(CHANNELS)))
-    if sorted(colors) != sorted(CHANNELS):
-        raise SchemaError(f"lasers.colors = {list(colors)} must name r, g and b once each", where)
+    colors = lz.d.get("colors", list(CHANNELS))
+    if not isinstance(colors, list) or not all(isinstance(c, str) for c in colors) or sorted(colors) != sorted(CHANNELS):
+        raise SchemaError(f"lasers.colors = {colors!r} must name r, g and b once each", where)
+    colors = tuple(colors)
     ph = _R(d.get("photometry", {}), where, "photometry")
     pr = _R(d.get("projector", {}), where, "projector")
     if pr.has("R"):
@@ -177,6 +194,8 @@ def plan_from_dict(d: dict, where: str = "plan.toml", base: Path | None = None) 
         else:
             if not isinstance(las, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in las):
                 raise SchemaError(f"views[{i}].lasers must be \"all\" or a list of grid indices", where)
+            if any(not 0 <= x < len(grid) for x in las):  # before numpy: an index of 2^70 does not fit int64
+                raise SchemaError(f"views[{i}].lasers name positions outside the grid of {len(grid)}", where)
             lasers = np.asarray(las, np.int64)
             if lasers.size and (lasers.min() < 0 or lasers.max() >= len(grid)):
                 raise SchemaError(f"views[{i}].lasers name positions outside the grid of {len(grid)}", where)

@@ -1,12 +1,12 @@
 """Property-based fuzzing of the files a person may hand the product: a valid capture manifest, model.json,
-light file, camera file and scene file, mutated at a random place (a value replaced by junk of any JSON/TOML
-type, a key removed, an unknown key added), and an EXR frame's bytes and an ASCII PLY mesh, damaged at a
-random place. Every case ends in one of two outcomes: a clean ``DiscoError``, or a load
+light file, camera file, scene file, rig file and scan plan, mutated at a random place (a value replaced by
+junk of any JSON/TOML type, a key removed, an unknown key added), and an EXR frame's bytes and an ASCII PLY
+mesh, damaged at a random place. Every case ends in one of two outcomes: a clean ``DiscoError``, or a load
 whose result holds only finite, in-range values. A traceback (any other exception), a hang (the deadline)
 or an out-of-range value that got through fails the case.
 
 ``make test`` runs ``FUZZ_EXAMPLES`` cases per file type (default 100); ``make fuzz`` runs 2,500 each
-(10^4 in all) with ``DISCO_FUZZ_EXAMPLES``.
+(22,500 in all) with ``DISCO_FUZZ_EXAMPLES``.
 """
 from __future__ import annotations
 
@@ -366,3 +366,67 @@ def test_fuzzed_meshes(sphere_mesh_module, tmp_path_factory, data):
         assert mesh.faces.min() >= 0 and mesh.faces.max() < mesh.n_vertices
 
     _outcome(lambda: load_mesh(p), check)
+
+
+# ------------------------------------------------------------------------------ rig files and scan plans
+
+RIG = {"format": "disco-rig", "schema_version": 1, "name": "bench 1",
+       "turntable": {"port": "socket://127.0.0.1:5001", "axis": "A", "invert": True, "travel_deg": [-370, 370],
+                     "timeout_s": 2, "retries": 4},
+       "projector": {"port": "socket://127.0.0.1:5000", "settle_timeout_s": 0.25, "limit_deg": 18.5},
+       "camera": {"kind": "folder"}}
+
+
+def _check_rig(cfg):
+    for part in (cfg.turntable, cfg.projector):
+        for k, v in vars(part).items():
+            if isinstance(v, float):
+                assert math.isfinite(v), k
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_rig_files(tmp_path_factory, data):
+    from disco_core.rig import load_rig
+
+    _fuzz_toml(tmp_path_factory, data, RIG, "rig.toml", load_rig, _check_rig)
+
+
+@pytest.fixture(scope="module")
+def plan_template(tmp_path_factory):
+    import tomllib
+    from importlib.resources import files
+
+    from disco_core.rig.plan import plan_from_scene
+    from disco_core.simulate.scene import load_scene
+
+    d = tmp_path_factory.mktemp("fuzzplan")
+    plan = plan_from_scene(load_scene(files("disco_core.data") / "demo_scene.toml"))
+    doc = tomllib.loads(plan.write(d / "plan.toml").read_text())  # its mesh beside it: plan_mesh.ply
+    for k in ("views", "cameras"):  # keep the mutations where the parser's checks are, not in 12 copies
+        if isinstance(doc.get(k), list):
+            doc[k] = doc[k][:2]
+    return d, doc
+
+
+def _check_plan(plan):
+    assert plan.views and all(_finite(c.K, c.R, c.t) and c.K[0, 0] > 0 for c in plan.cameras)
+    assert all(0 <= v.camera_index < len(plan.cameras) for v in plan.views)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_scan_plans(plan_template, tmp_path_factory, data):
+    from disco_core.rig.plan_toml import load_plan
+
+    import tempfile
+
+    d, doc = plan_template
+    text = _toml_inline(mutate(data, doc))
+    hypothesis.assume(text is not None)
+    fd, name = tempfile.mkstemp(dir=d, prefix="case_", suffix=".toml")  # beside the plan's mesh
+    os.close(fd)
+    p = d / os.path.basename(name)
+    p.write_text(text)
+    _outcome(lambda: load_plan(p), _check_plan)
+    p.unlink()
