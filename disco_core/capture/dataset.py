@@ -168,7 +168,7 @@ def read_manifest(root: str | Path) -> Manifest:
         schema.number(l, "power_mw", f"{where} laser {l['name']}", 0.0, LASER_POWER_MAX_MW, open_lo=True)
     views = [_view(vd, i, len(grid), root, where) for i, vd in enumerate(schema.items(raw, "views", where, 1))]
     eta = schema.number(raw, "eta", where, *ETA_RANGE)
-    vpr = schema.number(raw, "value_per_radiance", where, 0.0, 1e30, open_lo=True)
+    vpr = schema.number(raw, "value_per_radiance", where, 1e-30, 1e30)  # no subnormals: 1/vpr must stay finite
     wb = schema.array(raw, "white_balance", where, (3,))
     if not np.all(wb > 0):
         raise SchemaError("white_balance must be three positive numbers", where)

@@ -50,6 +50,7 @@ MUTATIONS = [
     (lambda m: _cam(m).update(width=-4), "width"),
     (lambda m: _cam(m).update(width=32.5), "width"),
     (lambda m: _cam(m).update(height="24"), "height"),
+    (lambda m: _cam(m).update(height=1e6), "height"),  # once a minutes-long hang
     (lambda m: _cam(m).update(K=[[0, 0, 16], [0, 0, 12], [0, 0, 1]]), "intrinsic"),
     (lambda m: _cam(m).update(K=[1, 2, 3]), "'K'"),
     (lambda m: _cam(m).update(R=[[1, 0, 0], [0, 1, 0], [0, 0, 2]]), "not a rotation"),
@@ -96,6 +97,23 @@ def test_duplicate_keys_and_deep_nesting_are_refused(capture, capsys):
     assert main(["validate", str(capture)]) == 2  # one clean line through the CLI
     err = capsys.readouterr().err
     assert "nested too deeply" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("edit", [
+    lambda m: m.update(value_per_radiance=1e-320),  # a subnormal: once a RuntimeWarning before the error
+    lambda m: m.update(eta=float("inf")),
+    lambda m: _cam(m).update(K=[[1e308, 0, 16], [0, 1e308, 12], [0, 0, 1]]),
+    lambda m: m["views"][0]["projector"].update(position=[1e300, 1e300, 1e300]),
+])
+def test_bad_manifests_end_in_one_line_without_warnings(capture, capsys, edit, recwarn):
+    """Through the CLI a bad capture is one clean error line: no traceback and no warning printed before it
+    (pytest makes warnings errors; ``recwarn`` records any that are filtered)."""
+    _edit(capture, edit)
+    rc = main(["process", str(capture), "--out", str(capture.parent / "out.disco")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and err and err[-1].startswith("disco process: error:"), err
+    assert not [l for l in err if "Traceback" in l or "Warning" in l], err
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
 
 
 def test_the_untouched_manifest_still_loads(capture):
