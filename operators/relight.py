@@ -97,7 +97,16 @@ def relight_stages(context, obj, terms: str, fresnel: bool) -> tuple[list, dict]
         model = open_model(s["bundle"])
         s["t_open"] = time.perf_counter() - t
         t = time.perf_counter()
-        s["relit"] = relight_full(model, s["lights"], _TERMS[terms], fresnel, occluders=s["occluders"]).summed()
+        envs = [l for l in s["lights"] if l.type == "environment"]
+        transfer = None
+        if envs and all(l.image is None for l in envs) and getattr(model, "atlas", None) is not None:
+            # a world of one colour is a uniform sky (order 0): the precomputed transfer is exact for it and, once
+            # built for the model, costs milliseconds; an HDRI is integrated exactly
+            from ..disco_core.render.env_transfer import EnvironmentTransfer
+
+            transfer = EnvironmentTransfer.build(model, fresnel=fresnel, occluders=s["occluders"])
+        s["relit"] = relight_full(model, s["lights"], _TERMS[terms], fresnel, env_transfer=transfer,
+                                  occluders=s["occluders"]).summed()
         s["t_relight"] = time.perf_counter() - t
         s["model"] = model
 
