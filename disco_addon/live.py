@@ -74,9 +74,9 @@ def mark_dirty() -> None:
 
 
 def _start(context) -> None:
-    from ..operators.relight import open_model, relight_stages
     from ..disco_core.render.env_transfer import EnvironmentTransfer
     from ..disco_core.render.relight import relight_full
+    from ..operators.relight import open_model, relight_stages
 
     jobs = []
     for obj in _models(context.scene):
