@@ -39,12 +39,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20)
     a = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="disco-bbench-"))
-    os.environ["BLENDER_USER_RESOURCES"] = str(tmp / "user")
-    from blender_smoke import build_zip
+    from blender_smoke import hdri_world, start_blender
 
-    z = build_zip(tmp)
-    import bpy
-
+    bpy, disco = start_blender(tmp)
     from disco_core.capture.exr import write_rgb
     from disco_core.geometry.blender_frames import TurntableFrame
     from disco_core.model.bundle import load_bundle
@@ -52,12 +49,6 @@ def main(argv=None) -> int:
     from disco_core.render.environment_bench import sky_image
     from disco_core.specs.lights import LightSpec
 
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    assert bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default",
-                                                    enable_on_install=True) == {"FINISHED"}
-    if MODULE not in bpy.context.preferences.addons:
-        assert bpy.ops.preferences.addon_enable(module=MODULE) == {"FINISHED"}
-    disco = sys.modules[MODULE]
     live = disco.disco_addon.live
     scene = bpy.context.scene
     frame = TurntableFrame.identity(1000.0)
@@ -94,19 +85,7 @@ def main(argv=None) -> int:
     # a turned HDRI world (the lamp off)
     lo.hide_render = True
     write_rgb(tmp / "sky.exr", sky_image(256, 512), storage="float")
-    world = bpy.data.worlds.new("HDRI")
-    scene.world = world
-    nt = disco.disco_addon.compat.node_tree(world, create=True)
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    outn, bg = nt.nodes.new("ShaderNodeOutputWorld"), nt.nodes.new("ShaderNodeBackground")
-    tex, mp, tc = nt.nodes.new("ShaderNodeTexEnvironment"), nt.nodes.new("ShaderNodeMapping"), \
-        nt.nodes.new("ShaderNodeTexCoord")
-    tex.image = bpy.data.images.load(str(tmp / "sky.exr"))
-    nt.links.new(tc.outputs["Generated"], mp.inputs["Vector"])
-    nt.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
-    nt.links.new(tex.outputs["Color"], bg.inputs["Color"])
-    nt.links.new(bg.outputs["Background"], outn.inputs["Surface"])
+    _, mp = hdri_world(bpy, disco, tmp / "sky.exr")
     t = time.perf_counter()
     live.mark_dirty()
     live.wait()

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
 import shutil
 import sys
 import tempfile
@@ -48,11 +46,9 @@ def main(argv=None) -> int:
     out = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="disco-figures-"))
-    os.environ["BLENDER_USER_RESOURCES"] = str(tmp / "user")
-    from blender_smoke import _look_at_matrix, build_zip
+    from blender_smoke import _look_at_matrix, hdri_world, start_blender
 
-    z = build_zip(tmp)
-    import bpy
+    bpy, disco = start_blender(tmp)
     from mathutils import Matrix
 
     from disco_core.capture.exr import write_rgb
@@ -63,12 +59,6 @@ def main(argv=None) -> int:
     from disco_core.render.environment_bench import sky_image
     from disco_core.specs.lights import LightSpec
 
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    assert bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default",
-                                                    enable_on_install=True) == {"FINISHED"}
-    if MODULE not in bpy.context.preferences.addons:
-        assert bpy.ops.preferences.addon_enable(module=MODULE) == {"FINISHED"}
-    disco = sys.modules[MODULE]
     scene = bpy.context.scene
     scene.unit_settings.scale_length = 1.0
     frame = TurntableFrame.identity(1000.0)
@@ -106,21 +96,7 @@ def main(argv=None) -> int:
     # 1. the HDRI world
     img = sky_image(256, 512, sun=(-0.6, -0.5, 0.6), sun_deg=3.0, sun_value=60.0)
     write_rgb(tmp / "sky.exr", img, storage="float")
-    world = bpy.data.worlds.new("HDRI")
-    scene.world = world
-    nt = disco.disco_addon.compat.node_tree(world, create=True)
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    outn, bg = nt.nodes.new("ShaderNodeOutputWorld"), nt.nodes.new("ShaderNodeBackground")
-    tex, mp, tc = nt.nodes.new("ShaderNodeTexEnvironment"), nt.nodes.new("ShaderNodeMapping"), \
-        nt.nodes.new("ShaderNodeTexCoord")
-    tex.image = bpy.data.images.load(str(tmp / "sky.exr"))
-    mp.inputs["Rotation"].default_value = (0.0, 0.0, math.radians(40.0))
-    bg.inputs["Strength"].default_value = 0.5
-    nt.links.new(tc.outputs["Generated"], mp.inputs["Vector"])
-    nt.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
-    nt.links.new(tex.outputs["Color"], bg.inputs["Color"])
-    nt.links.new(bg.outputs["Background"], outn.inputs["Surface"])
+    hdri_world(bpy, disco, tmp / "sky.exr", rotation_deg=40.0, strength=0.5)
     results["hdri"] = compare("hdri")
     # 2. a soft spot light and an occluder (the world black again)
     scene.world = None

@@ -87,6 +87,44 @@ def build_zip(tmp: Path) -> Path:
     return next((tmp / "dist").glob("disco-*-nowheels.zip"))
 
 
+def start_blender(tmp: Path, zip_path: Path | None = None):
+    """``(bpy, the extension's module)``: Blender with its user folder in ``tmp`` and the extension zip
+    (built there unless given) installed and enabled — for the tools that drive the extension headless."""
+    os.environ["BLENDER_USER_RESOURCES"] = str(Path(tmp) / "user")
+    z = Path(zip_path) if zip_path else build_zip(Path(tmp))
+    import bpy  # after BLENDER_USER_RESOURCES: nothing of the machine's Blender is touched
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    assert bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default",
+                                                    enable_on_install=True) == {"FINISHED"}
+    if MODULE not in bpy.context.preferences.addons:
+        assert bpy.ops.preferences.addon_enable(module=MODULE) == {"FINISHED"}
+    return bpy, sys.modules[MODULE]
+
+
+def hdri_world(bpy, disco, image_path: Path, rotation_deg: float = 0.0, strength: float = 1.0):
+    """A world lit by the equirectangular image at ``image_path`` behind a Mapping node's Z rotation, made the
+    scene's world; returns ``(world, mapping node)``."""
+    import math
+
+    world = bpy.data.worlds.new("HDRI")
+    bpy.context.scene.world = world
+    nt = disco.disco_addon.compat.node_tree(world, create=True)
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out, bg = nt.nodes.new("ShaderNodeOutputWorld"), nt.nodes.new("ShaderNodeBackground")
+    tex, mp, tc = nt.nodes.new("ShaderNodeTexEnvironment"), nt.nodes.new("ShaderNodeMapping"), \
+        nt.nodes.new("ShaderNodeTexCoord")
+    tex.image = bpy.data.images.load(str(image_path))
+    mp.inputs["Rotation"].default_value = (0.0, 0.0, math.radians(rotation_deg))
+    bg.inputs["Strength"].default_value = strength
+    nt.links.new(tc.outputs["Generated"], mp.inputs["Vector"])
+    nt.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
+    nt.links.new(tex.outputs["Color"], bg.inputs["Color"])
+    nt.links.new(bg.outputs["Background"], out.inputs["Surface"])
+    return world, mp
+
+
 def _look_at_matrix(frame, position_mm, target_mm):
     """``matrix_world`` of an object at ``position_mm`` looking (local -Z) at ``target_mm``, +Y up."""
     from disco_core.geometry.frames import Camera, intrinsics, look_at
@@ -160,8 +198,6 @@ def run(out: Path, model: Path | None, zip_path: Path | None, resolution: int, s
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="disco-smoke-"))
-    user = tmp / "blender-user"
-    os.environ["BLENDER_USER_RESOURCES"] = str(user)
     times = {}
     try:
         t = time.perf_counter()
@@ -171,15 +207,8 @@ def run(out: Path, model: Path | None, zip_path: Path | None, resolution: int, s
             t = time.perf_counter()
             model = build_pebble(tmp / "model")
             times["build_model"] = time.perf_counter() - t
-        import bpy  # after BLENDER_USER_RESOURCES: nothing of the machine's Blender is touched
-
-        bpy.ops.wm.read_factory_settings(use_empty=True)
         t = time.perf_counter()
-        assert bpy.ops.extensions.package_install_files(filepath=str(z), repo="user_default",
-                                                        enable_on_install=True) == {"FINISHED"}
-        if MODULE not in bpy.context.preferences.addons:
-            assert bpy.ops.preferences.addon_enable(module=MODULE) == {"FINISHED"}
-        disco = sys.modules[MODULE]
+        bpy, disco = start_blender(tmp, z)
         times["install"] = time.perf_counter() - t
         info = setup_scene(bpy, disco, Path(model).resolve(), tmp, resolution, view)
         for op, kw in (("relight", {}), ("build_twin", {}),

@@ -115,6 +115,18 @@ def material_tree(mat):
     return mat.node_tree
 
 
+def white_material(name: str = "white"):
+    """A material that is a white Diffuse BSDF (radiance = irradiance / pi): what Cycles checks are made on."""
+    mat = bpy.data.materials.new(name)
+    nt = material_tree(mat)
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    nt.links.new(d.outputs[0], nt.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
+    return mat
+
+
 def assert_clean() -> None:
     """Nothing of the extension is registered: classes, properties, operators, menu entries, handlers."""
     assert MODULE not in bpy.context.preferences.addons

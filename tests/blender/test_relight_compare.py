@@ -37,7 +37,7 @@ from disco_core.render.relight import relight_full
 from disco_core.specs.lights import LightSpec
 from disco_core.specs.projector import slide_uv
 
-from .conftest import material_tree
+from .conftest import material_tree, white_material
 
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = "bl_ext.user_default.disco"
@@ -328,14 +328,7 @@ def _white_plane():
     me.from_pydata([(-0.1, -0.1, 0), (0.1, -0.1, 0), (0.1, 0.1, 0), (-0.1, 0.1, 0)], [], [(0, 1, 2, 3)])
     obj = bpy.data.objects.new("plane", me)
     bpy.context.scene.collection.objects.link(obj)
-    mat = bpy.data.materials.new("white")
-    nt = material_tree(mat)
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-    nt.links.new(d.outputs[0], nt.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
-    me.materials.append(mat)
+    me.materials.append(white_material())
     cam = bpy.data.cameras.new("top")
     cam.type, cam.ortho_scale = "ORTHO", 0.2
     co = bpy.data.objects.new("top", cam)

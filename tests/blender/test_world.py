@@ -17,7 +17,7 @@ from disco_core.geometry.mesh import make_mesh
 from disco_core.render.blender_lights import radiance_scale, world_light
 from disco_core.render.lights import irradiance
 
-from .conftest import material_tree
+from .conftest import material_tree, white_material
 
 R_BU = 0.05  # sphere radius, Blender units (metres): 50 mm
 N_PX = 40
@@ -70,14 +70,7 @@ def white_sphere():
     obj.name = "ball"
     for p in obj.data.polygons:
         p.use_smooth = True
-    mat = bpy.data.materials.new("white")
-    nt = material_tree(mat)
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    d.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-    nt.links.new(d.outputs[0], nt.nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
-    obj.data.materials.append(mat)
+    obj.data.materials.append(white_material())
     cam = bpy.data.cameras.new("view")
     cam.type, cam.ortho_scale = "ORTHO", ORTHO
     co = bpy.data.objects.new("view", cam)
