@@ -174,6 +174,26 @@ def make_mesh(vertices, faces, name: str = "mesh") -> Mesh:
     return Mesh(v, f, name=name)
 
 
+def read_triangles_file(path: str | Path, unit: str, fix_missing: str):
+    """The trimesh of a PLY/OBJ/STL file with at least one triangle (``trimesh.load``, no processing), after
+    checking that the file exists (``fix_missing`` says where its path came from) and ``unit`` is known.
+    Raises ``MeshError`` naming the file."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError("mesh file not found", str(path), fix_missing)
+    if unit not in UNIT_TO_MM:
+        raise MeshError(f"unknown unit {unit!r}", str(path), f"use one of {sorted(UNIT_TO_MM)}")
+    try:
+        tm = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds; name the file and keep the cause
+        raise MeshError(f"cannot read mesh: {exc}", str(path)) from exc
+    if not hasattr(tm, "faces") or len(tm.faces) == 0:
+        raise MeshError("file holds no triangles", str(path))
+    return tm
+
+
 def load_mesh(path: str | Path, unit: str = "mm", scale: float | None = None, up: str = "z",
               center: bool = False, target_size_mm: float | None = None) -> Mesh:
     """Load a PLY/OBJ/STL mesh and convert it once to millimetres in the turntable frame.
@@ -183,21 +203,10 @@ def load_mesh(path: str | Path, unit: str = "mm", scale: float | None = None, up
     axis (``z`` or ``y``), turned onto +Z. ``center`` puts the bounding-box centre of x, y on the
     turntable axis and the lowest point on z = 0.
     """
-    import trimesh
-
     path = Path(path)
-    if not path.is_file():
-        raise MeshError("mesh file not found", str(path), "check the path in the scene or manifest")
-    if unit not in UNIT_TO_MM:
-        raise MeshError(f"unknown unit {unit!r}", str(path), f"use one of {sorted(UNIT_TO_MM)}")
     if up not in _UP_TO_Z:
         raise MeshError(f"unknown up axis {up!r}", str(path), "use 'z' or 'y'")
-    try:
-        tm = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many kinds; name the file and keep the cause
-        raise MeshError(f"cannot read mesh: {exc}", str(path)) from exc
-    if not hasattr(tm, "faces") or len(tm.faces) == 0:
-        raise MeshError("file holds no triangles", str(path))
+    tm = read_triangles_file(path, unit, "check the path in the scene or manifest")
     faces, nv = np.asarray(tm.faces), len(tm.vertices)
     if faces.min() < 0 or faces.max() >= nv:  # before trimesh indexes with them
         raise MeshError(f"a face names vertex {int(faces.max()) if faces.max() >= nv else int(faces.min())} of "

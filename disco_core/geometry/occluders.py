@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pathlib import Path
-
 from ..errors import InputError, MeshError
-from .mesh import Mesh
+from .mesh import UNIT_TO_MM, Mesh, read_triangles_file
 
 #: the largest occluder (triangles): shadow rays against more would cost more than the relight
 MAX_OCCLUDER_FACES = 5_000_000
@@ -46,21 +44,7 @@ def occluder_mesh(vertices, faces, name: str = "occluder") -> Mesh:
 def load_occluder(path, unit: str = "mm") -> Mesh:
     """An occluder from a PLY/OBJ/STL file in the world frame (``unit``; default mm), as
     :func:`occluder_mesh`. Raises ``MeshError`` naming the file."""
-    import trimesh
-
-    from .mesh import UNIT_TO_MM
-
-    path = Path(path)
-    if not path.is_file():
-        raise MeshError("occluder mesh file not found", str(path), "check the path given to --occluder")
-    if unit not in UNIT_TO_MM:
-        raise MeshError(f"unknown unit {unit!r}", str(path), f"use one of {sorted(UNIT_TO_MM)}")
-    try:
-        tm = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many kinds; name the file and keep the cause
-        raise MeshError(f"cannot read occluder mesh: {exc}", str(path)) from exc
-    if not hasattr(tm, "faces") or len(tm.faces) == 0:
-        raise MeshError("occluder file holds no triangles", str(path))
+    tm = read_triangles_file(path, unit, "check the path given to --occluder")
     return occluder_mesh(np.asarray(tm.vertices, np.float64) * UNIT_TO_MM[unit], np.asarray(tm.faces), str(path))
 
 

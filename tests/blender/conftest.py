@@ -115,6 +115,13 @@ def material_tree(mat):
     return mat.node_tree
 
 
+def slide(h=12, w=16, seed=4):
+    """A random RGB slide ``(h, w, 3)`` in [0, 1): its orientation shows in any render of it."""
+    import numpy as np
+
+    return np.random.default_rng(seed).random((h, w, 3))
+
+
 def white_material(name: str = "white"):
     """A material that is a white Diffuse BSDF (radiance = irradiance / pi): what Cycles checks are made on."""
     mat = bpy.data.materials.new(name)

@@ -4,8 +4,9 @@ smoke run's model: local term, T_rho, ground truth beside the capture).
 - the images and attributes the DISCO Translucency node reads equal disco_core's own relight of the
   same lights;
 - Blender lights <-> disco lights: a round trip through real light objects (including a projector's
-  node tree), and Cycles renders of a white diffuse plane under a Blender spot and a textured spot
-  equal disco's irradiance (the spot's cone and blend, the slide's orientation, the units);
+  node tree; Cycles renders of the lights on a white plane are in ``test_cycles_lights.py``);
+- scene objects shadow the model, live relighting follows a moved lamp and every frame of an animation,
+  and cameras go to OpenCV's form and back;
 - a small Cycles render of the relit object has the pixel statistics of disco_core's
   render_model_image from the same camera; the twin has the fitted parameters; the measured model is
   closer to the ground truth than the homogeneous twin;
@@ -26,18 +27,15 @@ from mathutils import Matrix, Vector
 
 from disco_core.geometry.blender_frames import TurntableFrame
 from disco_core.geometry.frames import Camera, intrinsics, look_at
-from disco_core.geometry.mesh import make_mesh
 from disco_core.model.bundle import load_bundle
-from disco_core.render.blender_lights import blender_light, light_spec, model_frame, radiance_scale
+from disco_core.render.blender_lights import blender_light, light_spec, model_frame
 from disco_core.render.cycles_twin import twin_from_fit
 from disco_core.render.dipole_fit import fit_dipole
 from disco_core.render.image import render_model_image
-from disco_core.render.lights import irradiance
 from disco_core.render.relight import relight_full
 from disco_core.specs.lights import LightSpec
-from disco_core.specs.projector import slide_uv
 
-from .conftest import material_tree, white_material
+from .conftest import material_tree, slide
 
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = "bl_ext.user_default.disco"
@@ -49,10 +47,6 @@ _spec.loader.exec_module(smoke)
 @pytest.fixture(scope="module")
 def pebble(tmp_path_factory) -> Path:
     return smoke.build_pebble(tmp_path_factory.mktemp("pebble"))
-
-
-def slide(h=12, w=16, seed=4):
-    return np.random.default_rng(seed).random((h, w, 3))
 
 
 def lights():
@@ -321,119 +315,6 @@ def test_lights_round_trip_through_blender_objects(disco):
             np.testing.assert_allclose(back.up @ np.array([0, 0, 1.0]) > 0, True)
         if s.type == "directional":
             np.testing.assert_allclose(back.direction, s.direction / np.linalg.norm(s.direction), atol=1e-6)
-
-
-def _white_plane():
-    me = bpy.data.meshes.new("plane")
-    me.from_pydata([(-0.1, -0.1, 0), (0.1, -0.1, 0), (0.1, 0.1, 0), (-0.1, 0.1, 0)], [], [(0, 1, 2, 3)])
-    obj = bpy.data.objects.new("plane", me)
-    bpy.context.scene.collection.objects.link(obj)
-    me.materials.append(white_material())
-    cam = bpy.data.cameras.new("top")
-    cam.type, cam.ortho_scale = "ORTHO", 0.2
-    co = bpy.data.objects.new("top", cam)
-    co.location = (0.0, 0.0, 0.5)
-    bpy.context.scene.collection.objects.link(co)
-    bpy.context.scene.camera = co
-    return obj
-
-
-@pytest.mark.parametrize("kind", ["spot", "projector"])
-def test_cycles_renders_blender_lights_as_disco_lights_them(disco, tmp_path, kind):
-    """A white diffuse plane (radiance = E / pi) under a Blender spot with a soft edge, or a projector
-    with a random slide: Cycles' pixels are disco's irradiance / pi x radiance_scale."""
-    _white_plane()
-    frame = TurntableFrame.identity(1000.0)
-    if kind == "spot":
-        spec = LightSpec("s", "spot", np.full(3, 3000.0), position=np.array([20.0, -10.0, 150.0]),
-                         target=np.array([0.0, 10.0, 0.0]), cone_deg=17.0, blend=0.4)
-    else:
-        spec = LightSpec("p", "projector", np.full(3, 3000.0), position=np.array([30.0, -60.0, 140.0]),
-                         target=np.array([0.0, 0.0, 0.0]), up=np.array([0.0, 1.0, 0.0]), fov_deg=40.0, texture="mem")
-        spec._cache["slide"] = slide(9, 12, 7)
-    disco.disco_addon.lights_io.add_light(bpy.context, blender_light(spec, frame))
-    n = 48
-    layers = disco.disco_addon.cycles_render.render_layers(bpy.context, tmp_path / "plane.exr", n, n, 4, {"plane"})
-    img = layers["Combined"][..., :3].astype(np.float64)
-    g = (np.arange(n) + 0.5) / n * 200.0 - 100.0  # pixel centres on the plane (mm), row 0 at the top
-    X, Y = np.meshgrid(g, -g)
-    pts = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1)
-    plane = make_mesh(np.array([[-100, -100, 0], [100, -100, 0], [100, 100, 0], [-100, 100, 0.0]]),
-                      np.array([[0, 1, 2], [0, 2, 3]]), "plane")
-    E = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)), [spec])[0].reshape(n, n, 3)
-    want = E / np.pi * radiance_scale(1000.0)
-    peak = want.max()
-    lit = want.max(-1) > 0.05 * peak
-    assert lit.sum() > 200 and (~lit).sum() > 100
-    if kind == "projector":  # Cycles' linear look-up with Clip fades to black over the slide's outer half texel,
-        # disco's clamps: compare inside the slide (the test of the orientation is the random slide itself)
-        uv, inside = slide_uv(spec, pts)
-        H, W = spec._cache["slide"].shape[:2]
-        core = inside & (np.abs(uv[:, 0]) < 1 - 2.0 / W) & (np.abs(uv[:, 1]) < (1 - 2.0 / H) * H / W)
-        lit &= core.reshape(n, n)
-        far = ~inside & ((np.abs(uv[:, 0]) > 1 + 2.0 / W) | (np.abs(uv[:, 1]) > (1 + 2.0 / H) * H / W))
-        assert far.sum() > 100 and np.abs(img[far.reshape(n, n)]).max() < 1e-3 * peak
-    np.testing.assert_allclose(np.median(img[lit] / want[lit]), 1.0, atol=0.01)
-    err = np.abs(img - want).max(-1)
-    assert np.percentile(err[lit], 97) < 0.03 * peak, np.percentile(err[lit], [50, 90, 97, 100]) / peak
-    if kind == "spot":
-        assert np.abs(img[want.max(-1) == 0]).max() < 0.02 * peak
-
-
-@pytest.mark.parametrize("kind", ["area", "sphere"])
-def test_cycles_renders_soft_lights_as_disco_lights_them(disco, tmp_path, kind):
-    """A white diffuse plane under a tilted rectangular area light, or under a sphere light (Radius 15 mm)
-    with a slab casting a soft shadow: Cycles' pixels are disco's irradiance / pi (32 light samples)."""
-    from disco_core.geometry.occluders import occluder_mesh
-    from disco_core.specs.lights import parse_light_table
-
-    _white_plane()
-    frame = TurntableFrame.identity(1000.0)
-    occ = []
-    if kind == "area":
-        spec = parse_light_table({"name": "a", "type": "area", "position": [25.0, -15.0, 110.0],
-                                  "target": [0.0, 5.0, 0.0], "shape": "rectangle", "size_mm": 60.0,
-                                  "size_y_mm": 25.0, "intensity": [900.0, 900.0, 900.0]}, "test")
-    else:
-        spec = parse_light_table({"name": "s", "type": "point", "position": [0.0, 0.0, 150.0], "radius_mm": 15.0,
-                                  "intensity": [3000.0, 3000.0, 3000.0]}, "test")
-        bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.01, 0.0, 0.06))
-        box = bpy.context.active_object
-        box.name = "slab"
-        box.scale = (0.03, 0.03, 0.004)
-        bpy.context.view_layer.update()
-        v = np.array([box.matrix_world @ p.co for p in box.data.vertices], np.float64) * 1000.0
-        box.data.calc_loop_triangles()
-        occ = [occluder_mesh(v, np.array([t.vertices[:] for t in box.data.loop_triangles]), "slab")]
-    bl = blender_light(spec, frame)
-    obj = disco.disco_addon.lights_io.add_light(bpy.context, bl)
-    back = light_spec(disco.disco_addon.lights_io.read_light(obj), frame)  # what the extension reads back
-    assert back.type == spec.type and float(back.radius_mm) == pytest.approx(float(spec.radius_mm), rel=1e-5)
-    n = 48
-    layers = disco.disco_addon.cycles_render.render_layers(bpy.context, tmp_path / "plane.exr", n, n, 64, {"plane"},
-                                                           casters={"slab"} if occ else ())
-    img = layers["Combined"][..., :3].astype(np.float64)
-    g = (np.arange(n) + 0.5) / n * 200.0 - 100.0
-    X, Y = np.meshgrid(g, -g)
-    pts = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1)
-    plane = make_mesh(np.array([[-100, -100, 0], [100, -100, 0], [100, 100, 0], [-100, 100, 0.0]]),
-                      np.array([[0, 1, 2], [0, 2, 3]]), "plane")
-    E = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)), [back], occluders=occ)[0].reshape(n, n, 3)
-    want = E / np.pi * radiance_scale(1000.0)
-    peak = want.max()
-    lit = want.max(-1) > 0.3 * peak
-    np.testing.assert_allclose(np.median(img[lit] / want[lit]), 1.0, atol=0.02)
-    err = np.abs(img - want).max(-1)
-    assert np.percentile(err, 95) < 0.06 * peak, np.percentile(err, [50, 90, 95, 100]) / peak
-    if kind == "sphere":  # a penumbra, not a hard edge: disco's and Cycles' agree in it
-        ideal = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)),
-                           [LightSpec("p", "point", back.color, position=back.position)], occluders=occ)[0]
-        free = irradiance(plane, pts, np.tile([0.0, 0.0, 1.0], (n * n, 1)),
-                          [LightSpec("p", "point", back.color, position=back.position)])[0]
-        frac = (E.reshape(-1, 3)[:, 0] / np.maximum(free[:, 0], 1e-300)).reshape(n, n)
-        pen = (frac > 0.1) & (frac < 0.9)
-        assert pen.sum() > 30 and np.all(np.isin((ideal[:, 0] / np.maximum(free[:, 0], 1e-300)).round(6), (0, 1)))
-        np.testing.assert_allclose(img[pen].mean() / want[pen].mean(), 1.0, atol=0.06)
 
 
 def test_cycles_twin_and_comparison(disco, pebble, tmp_path):
