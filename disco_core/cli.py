@@ -93,6 +93,17 @@ def _cmd_simulate(a) -> int:
     return 0
 
 
+def _local_energy_value(text: str) -> float:
+    """``--local-energy``: a number >= 1."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (1.0 <= v < float("inf")):
+        raise InputError(f"--local-energy {text}", "disco process", "give off or a number >= 1 (e.g. 1.5)")
+    return v
+
+
 def _trust_value(text: str) -> float:
     """``--residual-trust``: a number in [0, 1]."""
     try:
@@ -125,6 +136,8 @@ def _cmd_process(a) -> int:
     opts.local.kernel_pooling = a.kernel_pooling
     opts.local.correction_strength = a.correction_strength
     opts.detail = not a.no_detail
+    if a.detail_strength is not None:
+        opts.local.detail_strength = a.detail_strength
     opts.closure_frames = a.closure_frames
     opts.global_term.estimator = a.global_estimator
     opts.global_term.resolution = a.f_resolution
@@ -134,6 +147,8 @@ def _cmd_process(a) -> int:
         opts.global_term.edge_per_spacing = a.transport_edge
     if a.exit_factor:
         opts.global_term.exit_factor = True
+    opts.global_term.shape_prior = a.shape_prior == "on"
+    opts.global_term.local_energy_factor = None if a.local_energy == "off" else _local_energy_value(a.local_energy)
     opts.global_term.residual_trust = None if a.residual_trust == "cv" else _trust_value(a.residual_trust)
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
     print(json.dumps(stats["stages"], indent=2))
@@ -294,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--correction-strength", type=float, default=0.5,
                    help="correction texture C = (measured C)^strength; 1 = the paper's C (§7.1), default 0.5")
     s.add_argument("--no-detail", action="store_true", help="no detail texture T_rho (§6.3)")
+    s.add_argument("--detail-strength", type=float, default=None,
+                   help="the detail texture's exponent on its measured ratio (0..1; default "
+                        "LocalOptions.detail_strength, docs/processing.md)")
     s.add_argument("--global-estimator", choices=["residual", "paper"], default="residual",
                    help="global term: a fitted physical prior times the measured residual, moved from each spot "
                         "to its vertices (default) or the paper's splat onto the spot's triangle and filter "
@@ -304,6 +322,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--exit-factor", action="store_true",
                    help="residual estimator: a per-vertex exit factor measured on the capture's mesh (F's rows at "
                         "the mesh's resolution instead of the transport mesh's; experimental, docs/processing.md)")
+    s.add_argument("--local-energy", default="1.5", metavar="{off,FACTOR}",
+                   help="residual estimator: a column of F may hold at most FACTOR times the median light of the "
+                        "columns within two spot spacings (default 1.5); off: only the global energy limit")
+    s.add_argument("--shape-prior", choices=["on", "off"], default="on",
+                   help="residual estimator: the prior in the object's own shape, a diffusion solve in the scanned "
+                        "volume times the dipole (on, default); off: the half-space dipole alone")
     s.add_argument("--residual-trust", default="1", metavar="{cv,0..1}",
                    help="residual estimator: the exponent of the measured residual over the fitted material; "
                         "1 (default): the residual as estimated; cv: chosen per colour by predicting withheld "

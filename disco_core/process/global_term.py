@@ -31,8 +31,10 @@ from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .mass import delump_rows
 from .prior import Prior, beam_hits
 from .prior_fit import fit_prior
-from .residual import ResidualOptions, conserve_energy, estimate, form
+from .residual import (LOCAL_ENERGY_FACTOR, LOCAL_ENERGY_RADIUS, ResidualOptions, cap_local_excess,
+                       conserve_energy, estimate, form)
 from .residual_trust import apply_trust, choose_trust
+from .shape_prior import shape_factor
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
 from .spot_samples import SpotSamples
 from .transport import choose_transport
@@ -49,7 +51,9 @@ class GlobalOptions:
     ``exit_factor``: estimate the per-vertex exit factor on the user's mesh (residual estimator);
     ``residual_trust``: the exponent of the residual, per colour the same (None: chosen by
     cross-validation over the spots, :mod:`.residual_trust`; 1: the residual as estimated; 0: the fitted
-    homogeneous material alone)."""
+    homogeneous material alone); ``local_energy_factor``: a column's total at most this many times its
+    neighbourhood's median (None: off); ``shape_prior``: the dipole times the shape factor of
+    :mod:`.shape_prior` (False: the half-space dipole)."""
 
     estimator: str = "residual"
     resolution: str = "auto"
@@ -60,6 +64,10 @@ class GlobalOptions:
     # tuning cow, docs/processing.md)
     residual_trust: float | None = 1.0  # the residual as estimated; None: cross-validated (:mod:`.residual_trust`;
     # not the default: better on the nearly homogeneous tuning figure, worse on the tuning cow, tuning.md)
+    local_energy_factor: float | None = LOCAL_ENERGY_FACTOR  # a column's total at most this many times its
+    # neighbours' median (:func:`.residual.cap_local_excess`); None: only the global energy limit
+    shape_prior: bool = True  # the prior in the object's own shape (:mod:`.shape_prior`): the dipole times a
+    # diffusion solve's shape factor; False: the half-space dipole alone, as before
 
     def check(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -68,6 +76,9 @@ class GlobalOptions:
             raise InputError(f"F resolution {self.resolution!r}", "ProcessOptions", f"use one of {RESOLUTIONS}")
         if not (self.edge_per_spacing > 0 and np.isfinite(self.edge_per_spacing)):
             raise InputError(f"edge_per_spacing = {self.edge_per_spacing}", "ProcessOptions", "give a number > 0")
+        if self.local_energy_factor is not None and not (1.0 <= float(self.local_energy_factor) < np.inf):
+            raise InputError(f"local_energy_factor = {self.local_energy_factor}", "ProcessOptions",
+                             "give a number >= 1 (a column's total over its neighbours' median) or None")
         if self.residual_trust is not None and not (0.0 <= float(self.residual_trust) <= 1.0):
             raise InputError(f"residual_trust = {self.residual_trust}", "ProcessOptions",
                              "give a number in [0, 1] (1: the residual as estimated) or leave it to the cross-validation")
@@ -185,16 +196,25 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         beams = beam_hits(tmesh, spots["point"], spots["face"], spots["bary"], origins, beam_r)
         pf = fit_prior(tmesh, store, spots, beams, eta)
         stages["prior_fit"] = time.perf_counter() - t
+        kappa, shape_stats = None, None
+        if options.shape_prior:
+            t = time.perf_counter()
+            sf = shape_factor(tmesh, pf.prior.sigma_s_prime, pf.prior.sigma_a, pf.prior.eta)
+            kappa, shape_stats = sf.kappa, sf.stats
+            stages["shape_prior"] = time.perf_counter() - t
         t = time.perf_counter()
         rr = estimate(tmesh, store, spots, beams, pf.prior, options.residual, fill,
-                      progress=(lambda i, n: progress("fill", i, n)) if progress else None)
+                      progress=(lambda i, n: progress("fill", i, n)) if progress else None, kappa=kappa)
         stages["residual"] = time.perf_counter() - t
         t = time.perf_counter()
         if options.residual_trust is None:
-            trust = choose_trust(tmesh, store, spots, beams, pf.prior, options.residual, fill).stats
+            trust = choose_trust(tmesh, store, spots, beams, pf.prior, options.residual, fill, kappa=kappa).stats
         else:
             trust = {"lam": [float(options.residual_trust)] * 3, "fixed": True}
         apply_trust(rr.q, np.asarray(trust["lam"], float))
+        if kappa is not None:  # the residual was taken against dipole x kappa: F carries both
+            rr.q *= kappa
+            del kappa
         stages["residual_trust"] = time.perf_counter() - t
         P = tr.P.tocsr()
         ef = None
@@ -204,7 +224,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
                               engine)
             stages["exit_factor"] = time.perf_counter() - t
         del store
-        meta = {"prior": pf.stats(), "transport": tr.info, "residual": rr.stats, "residual_trust": trust,
+        meta = {"prior": pf.stats(), "shape_prior": shape_stats, "transport": tr.info, "residual": rr.stats, "residual_trust": trust,
                 "resample": res.stats,
                 "exit_factor": None if ef is None else ef.stats}
         arrays = {"q": rr.q, "diag_cols": rr.columns, "diag_before": rr.columns_before, "diag_known": rr.columns_known, "known": rr.known, "reached": rr.reached, "row_confidence": res.row_confidence,
@@ -240,7 +260,12 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
                              f"than they received (total diffuse reflectance up to "
                              f"{'/'.join(f'{x:.2f}' for x in energy['worst_total_before'])}); scaled to "
                              f"{energy['limit']:g}")
-    meta = {**meta, "energy": energy}
+    local_energy = None
+    if options.local_energy_factor is not None:
+        spacing = float(meta["transport"].get("spot_spacing_mm") or 0.0)
+        radius = LOCAL_ENERGY_RADIUS * (spacing if spacing > 0 else float(np.median(mesh.edge_lengths)) * 3.0)
+        F, local_energy = cap_local_excess(F, mesh, radius, float(options.local_energy_factor))
+    meta = {**meta, "energy": energy, "local_energy": local_energy}
     stages["form"] = time.perf_counter() - t
     known, reached = np.asarray(arrays["known"], bool), np.asarray(arrays["reached"], bool)
     if same:
@@ -259,6 +284,9 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
                         + "/".join(f"{x:.2f}" for x in prior.diffusion_length_mm) + " mm"
                         + (f", residual trust " + "/".join(f"{x:.2f}" for x in meta["residual_trust"]["lam"])
                            if meta.get("residual_trust") else "")
+                        + ("" if not meta.get("shape_prior") else
+                           ", shape factor on the far light " + "/".join(
+                               "1" if g is None else f"x{g:.2f}" for g in meta["shape_prior"]["far_light_gain_median"]))
                         + ("" if not meta.get("exit_factor") else
                            f", exit factor on {min(meta['exit_factor']['vertices_measured'])}+ vertices (spread "
                            + "/".join(f"{t:.2f}" for t in meta["exit_factor"]["tau"]) + " in ln a)")}

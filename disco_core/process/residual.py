@@ -49,6 +49,7 @@ from ..errors import InputError
 from ..geometry.mesh import Mesh, interpolated_normals
 from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .prior import BeamHits, Prior, spot_prior, vertex_prior
+from .shape_prior import at_spots
 from .spot_samples import distinct_spots
 
 #: a column's total diffuse reflectance (sum_r F[r, k] A_r) may not exceed this. Energy conservation with
@@ -58,6 +59,14 @@ from .spot_samples import distinct_spots
 #: excess of a steep channel carried to the wrong distance (thin skin limbs: up to 27)
 ENERGY_LIMIT = 1.6
 ENERGY_TOL = 2e-3  # ... to within this fraction (the symmetric scaling converges geometrically)
+#: a column's total may not exceed this many times the median total of the columns around it (within
+#: LOCAL_ENERGY_RADIUS spot spacings): total reflectance varies with the material, over millimetres, not
+#: from one vertex to the next (a thin ear's blue column at 4x its neighbours' on the tuning Monte Carlo
+#: figure: the residual's ratio of light that went through the ear, carried to its near field)
+LOCAL_ENERGY_FACTOR = 1.5
+LOCAL_ENERGY_RADIUS = 2.0
+#: ... the neighbourhood: at most this many nearest vertices
+_LOCAL_ENERGY_NEIGHBOURS = 48
 
 #: rows per block when forming F = P_vertex x q
 _ROW_BLOCK = 128
@@ -144,11 +153,13 @@ def transfer_weights(mesh: Mesh, points, normals, conf, h: np.ndarray, reach: fl
 
 
 def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions,
-               h: np.ndarray, spot_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+               h: np.ndarray, spot_weight: np.ndarray | None = None,
+               kappa: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """``(num, den, nsg)`` each ``(N, N, 3) float32`` — the transfer- and confidence-weighted sums of the
     samples, of the prior's predictions for them and of their noise sigmas, ``[r, k]`` = row r, column k
     (the residual is ``num / den``) — and statistics. ``spot_weight (n_spots,)`` multiplies each spot's
-    weight (0: left out, as the cross-validation of :mod:`.residual_trust` does)."""
+    weight (0: left out, as the cross-validation of :mod:`.residual_trust` does). ``kappa (N, N, 3)``: the
+    shape factor of :mod:`.shape_prior`; the prior is then ``spot_prior x kappa``."""
     N = mesh.n_vertices
     num = np.zeros((N, N, 3), np.float32)
     den = np.zeros((N, N, 3), np.float32)
@@ -177,6 +188,7 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
         new = [u for u in need if u not in cache]
         if new:
             Pn = spot_prior(prior, mesh, beams, first[new]).astype(np.float32)  # (len(new), N, 3)
+            Pn *= at_spots(kappa, mesh.faces, spots["face"][first[new]], spots["bary"][first[new]])
             cache.update(zip(new, Pn))
         P = np.stack([cache[u] for u in spot_of[vs]])[:, rows]  # (len(vs), n, 3)
         st["prior_seconds"] += time.perf_counter() - t0
@@ -210,15 +222,18 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
 
 
 def estimate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, options: ResidualOptions | None = None,
-             fill: FillOptions | None = None, progress=None, spot_weight: np.ndarray | None = None) -> ResidualResult:
+             fill: FillOptions | None = None, progress=None, spot_weight: np.ndarray | None = None,
+             kappa: np.ndarray | None = None) -> ResidualResult:
     """The hole-filled residual of a capture on ``mesh`` (module docstring); :func:`form` makes F of it.
-    ``spot_weight (n_spots,)``: 0 leaves a spot out (bandwidths from the others too)."""
+    ``spot_weight (n_spots,)``: 0 leaves a spot out (bandwidths from the others too). ``kappa``: the shape
+    factor (:mod:`.shape_prior`); the residual is then relative to ``prior x kappa`` (multiply it in
+    before :func:`form`)."""
     options = options or ResidualOptions()
     options.check()
     t0 = time.perf_counter()
     pts = np.asarray(spots["point"], float)
     h, spacing = bandwidths(mesh, pts if spot_weight is None else pts[np.asarray(spot_weight) > 0], options)
-    num, den, nsg, st = accumulate(mesh, samples, spots, beams, prior, options, h, spot_weight)
+    num, den, nsg, st = accumulate(mesh, samples, spots, beams, prior, options, h, spot_weight, kappa)
     N = mesh.n_vertices
     seen = den > 0
     q = np.where(seen, num / np.maximum(den, 1e-30), 0.0).astype(np.float32)
@@ -305,27 +320,66 @@ def conserve_energy(F: np.ndarray, areas: np.ndarray, limit: float = ENERGY_LIMI
     their neighbours' factors, which are 1 unless those exceed it too. Where the residual's ratio of a
     steep, short-range channel (diffusion length under an edge) is carried to a vertex the spots missed by
     a fraction of an edge, a column could otherwise come out with many times the light it received."""
-    A = np.asarray(areas, np.float64)
-    N = F.shape[0]
-    capped = np.zeros((N, 3), bool)
+    capped = np.zeros((F.shape[0], 3), bool)
     worst = np.zeros(3)
     for _ in range(int(rounds)):
-        tot = np.zeros((N, 3))
-        for r0 in range(0, N, _ROW_BLOCK):
-            r1 = min(N, r0 + _ROW_BLOCK)
-            tot += np.einsum("r,rkc->kc", A[r0:r1], F[r0:r1], dtype=np.float64)
+        tot = column_totals(F, areas)
         over = tot > limit * (1.0 + ENERGY_TOL)
         if not over.any():
             break
         worst = np.maximum(worst, tot.max(axis=0))
         capped |= over
-        d = np.sqrt(np.where(over, limit / np.maximum(tot, 1e-30), 1.0)).astype(np.float32)
-        for r0 in range(0, N, _ROW_BLOCK):
-            r1 = min(N, r0 + _ROW_BLOCK)
-            F[r0:r1] *= d[r0:r1, None, :]
-            F[r0:r1] *= d[None, :, :]
+        _scale_symmetric(F, np.sqrt(np.where(over, limit / np.maximum(tot, 1e-30), 1.0)))
     return F, {"limit": float(limit), "columns_capped": [int(x) for x in capped.sum(axis=0)],
                "worst_total_before": [float(x) for x in worst]}
 
 
-__all__ = ["ResidualOptions", "conserve_energy", "ResidualResult", "estimate", "form", "accumulate", "bandwidths", "transfer_weights", "spot_spacing_mm"]
+def _scale_symmetric(F: np.ndarray, d: np.ndarray) -> None:
+    """``F <- D F D`` in place, ``d (N, 3)`` per vertex and colour (blocks of rows; F may be a memory map)."""
+    d = np.asarray(d, np.float32)
+    for r0 in range(0, F.shape[0], _ROW_BLOCK):
+        r1 = min(F.shape[0], r0 + _ROW_BLOCK)
+        F[r0:r1] *= d[r0:r1, None, :]
+        F[r0:r1] *= d[None, :, :]
+
+
+def column_totals(F: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """``(N, 3)``: each column's total diffuse reflectance ``sum_r F[r, k] A_r`` (blocks of rows)."""
+    A = np.asarray(areas, np.float64)
+    tot = np.zeros((F.shape[0], 3))
+    for r0 in range(0, F.shape[0], _ROW_BLOCK):
+        r1 = min(F.shape[0], r0 + _ROW_BLOCK)
+        tot += np.einsum("r,rkc->kc", A[r0:r1], F[r0:r1], dtype=np.float64)
+    return tot
+
+
+def cap_local_excess(F: np.ndarray, mesh: Mesh, radius_mm: float, factor: float = LOCAL_ENERGY_FACTOR,
+                     rounds: int = 12) -> tuple[np.ndarray, dict]:
+    """Scale down, in place and symmetrically (``F <- D F D``, as :func:`conserve_energy`), every column
+    whose total exceeds ``factor`` times the median total of the columns within ``radius_mm`` of its
+    vertex (at most 48 nearest), per channel. A column at or below its neighbourhood is unchanged up to
+    its neighbours' factors; a painted patch (darker) is never raised."""
+    N = F.shape[0]
+    tree = cKDTree(mesh.vertices)
+    _, nb = tree.query(mesh.vertices, k=min(_LOCAL_ENERGY_NEIGHBOURS, N), distance_upper_bound=float(radius_mm))
+    nb = np.asarray(nb).reshape(N, -1)
+    valid = nb < N
+    capped = np.zeros((N, 3), bool)
+    worst = np.zeros(3)
+    for _ in range(int(rounds)):
+        tot = column_totals(F, mesh.vertex_areas)
+        padded = np.vstack([tot, np.full((1, 3), np.nan)])
+        med = np.nanmedian(np.where(valid[..., None], padded[np.minimum(nb, N)], np.nan), axis=1)  # (N, 3)
+        limit = factor * med
+        over = tot > limit * (1.0 + ENERGY_TOL)
+        if not over.any():
+            break
+        worst = np.maximum(worst, np.max(np.where(over, tot / np.maximum(med, 1e-30), 0.0), axis=0))
+        capped |= over
+        _scale_symmetric(F, np.sqrt(np.where(over, limit / np.maximum(tot, 1e-30), 1.0)))
+    return F, {"factor": float(factor), "radius_mm": float(radius_mm),
+               "columns_capped": [int(x) for x in capped.sum(axis=0)],
+               "worst_over_neighbourhood": [float(x) for x in worst]}
+
+
+__all__ = ["ResidualOptions", "conserve_energy", "cap_local_excess", "column_totals", "ResidualResult", "estimate", "form", "accumulate", "bandwidths", "transfer_weights", "spot_spacing_mm"]

@@ -53,6 +53,7 @@ from .exit_factor import spot_columns
 from .holefill import FillOptions
 from .prior import BeamHits, Prior, spot_prior
 from .residual import ResidualOptions, estimate
+from .shape_prior import at_spots
 from .spot_samples import distinct_spots
 
 TRUST_GRID = (0.0, 0.25, 0.5, 0.75, 1.0)  # the trusts tried (0: prior alone, 1: full residual)
@@ -69,13 +70,14 @@ class Trust:
 
 
 def prediction_errors(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, q: np.ndarray,
-                      held: np.ndarray, grid=TRUST_GRID, cache: dict | None = None) -> dict:
+                      held: np.ndarray, grid=TRUST_GRID, cache: dict | None = None,
+                      kappa: np.ndarray | None = None) -> dict:
     """The errors of predicting the ``held (n_spots,)`` spots' samples by ``P_spot q~^lam`` for each ``lam`` of
     ``grid``, per colour: ``"spot"`` ``(len(grid), 3)`` the weighted squared error over the samples,
     ``"light"`` the same of their sums over a view's withheld spots (the frames lit together: a broad
     light, as relit images see it), and ``"spot_energy"``, ``"light_energy"`` ``(3,)`` the weighted sums of
     the squared measurements. ``q (N, N, 3)`` the residual on ``mesh`` (the samples' mesh); ``cache``: spot
-    priors by distinct spot."""
+    priors by distinct spot; ``kappa``: the shape factor (:mod:`.shape_prior`), multiplying the prior."""
     spot_of, first = distinct_spots(spots)
     cache = {} if cache is None else cache
     C = spot_columns(mesh.faces, spots, None, mesh.n_vertices)  # (s, N): entry at the spot's barycentrics
@@ -90,7 +92,9 @@ def prediction_errors(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: 
         c, ids = blk.color, blk.spots[sel]
         need = [u for u in np.unique(spot_of[ids]) if u not in cache]
         if need:
-            cache.update(zip(need, spot_prior(prior, mesh, beams, first[need]).astype(np.float32)))
+            Pn = spot_prior(prior, mesh, beams, first[need]).astype(np.float32)
+            Pn *= at_spots(kappa, mesh.faces, spots["face"][first[need]], spots["bary"][first[need]])
+            cache.update(zip(need, Pn))
         Ps = np.stack([cache[u][blk.rows, c] for u in spot_of[ids]]).astype(np.float64)  # (a, n)
         if c not in qT:
             qT[c] = np.ascontiguousarray(np.asarray(q[:, :, c], np.float32).T)  # [k, r]
@@ -124,7 +128,8 @@ def _refine(grid: np.ndarray, e: np.ndarray) -> float:
 
 def choose_trust(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior,
                  options: ResidualOptions | None = None, fill: FillOptions | None = None, folds: int = TRUST_FOLDS,
-                 grid=TRUST_GRID, seed: int = TRUST_SEED, criterion: str = "spot") -> Trust:
+                 grid=TRUST_GRID, seed: int = TRUST_SEED, criterion: str = "spot",
+                 kappa: np.ndarray | None = None) -> Trust:
     """The residual's trust per colour by K-fold cross-validation over the distinct spots (module docstring).
     ``mesh`` is the samples' (transport) mesh; returns lam = 1 when there are too few spots to split."""
     if criterion not in ("spot", "light"):
@@ -140,8 +145,9 @@ def choose_trust(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior
     cache: dict = {}
     for f in range(folds):
         held = fold_of[spot_of] == f
-        rr = estimate(mesh, samples, spots, beams, prior, options, fill, spot_weight=(~held).astype(np.float64))
-        for k, v in prediction_errors(mesh, samples, spots, beams, prior, rr.q, held, grid, cache).items():
+        rr = estimate(mesh, samples, spots, beams, prior, options, fill, spot_weight=(~held).astype(np.float64),
+                      kappa=kappa)
+        for k, v in prediction_errors(mesh, samples, spots, beams, prior, rr.q, held, grid, cache, kappa).items():
             tot[k] = tot.get(k, 0.0) + v
     rel = {k: np.sqrt(tot[k] / np.maximum(tot[k + "_energy"], 1e-300)[None, :]) for k in ("spot", "light")}
     err, energy = tot[criterion], tot[criterion + "_energy"]
