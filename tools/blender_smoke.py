@@ -50,6 +50,7 @@ def build_pebble(work: Path, atlas_size: int = 128) -> Path:
     a copy of it)."""
     import trimesh
 
+    from disco_core.process.local_term import LocalOptions
     from disco_core.process.pipeline import ProcessOptions, process_capture
     from disco_core.simulate.rig import simulate_capture
     from disco_core.simulate.scene import load_scene
@@ -65,7 +66,9 @@ def build_pebble(work: Path, atlas_size: int = 128) -> Path:
     for p in (work / "capture", work / "capture.truth", work / "pebble.disco"):
         shutil.rmtree(p, ignore_errors=True)
     simulate_capture(load_scene(work / "scene.toml"), work / "capture")
-    process_capture(work / "capture", work / "pebble.disco", ProcessOptions(atlas_size=atlas_size))
+    # with the paper's detail texture (off by default), so the node's T_rho image is exercised too
+    process_capture(work / "capture", work / "pebble.disco",
+                    ProcessOptions(atlas_size=atlas_size, local=LocalOptions(detail_strength=0.5)))
     return work / "pebble.disco"
 
 

@@ -25,7 +25,8 @@ as the local samples):
   (measured on the pebble: relit mean ratio 0.94 instead of 1.0). Weighted mean of the corrected log ratios,
   weights ``cos_view * cos_i * min(predicted SNR, DETAIL_SNR_CAP)``; one sample's log ratio is clipped at
   ``2 ln(detail_clamp)``.
-- ``strength`` (``LocalOptions.detail_strength``, default 0.5): the mean log ratio is scaled by it. The ratio
+- ``strength`` (``LocalOptions.detail_strength``; default 0, no detail texture — chosen on the tuning scenes,
+  docs/tuning.md; 0.5 before): the mean log ratio is scaled by it. The ratio
   measured from the far field (4-15 mm) overstates heterogeneity of the scattering coefficients — a vein's
   different sigma_tr acts exponentially over the samples' distance, while smooth light sees it through the
   ~2 mm of the albedo — and carries the mesh's residual interpolation error. Measured (``docs/processing.md``):

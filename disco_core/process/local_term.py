@@ -84,7 +84,9 @@ class LocalOptions:
     detail_min_snr: float = 10.0  # ... and this many noise sigmas above 0
     detail_clamp: float = 4.0  # T_rho in [1 / clamp, clamp]
     detail_max_frames: int = 400  # T_rho from at most this many frames per view and colour (evenly spread)
-    detail_strength: float = 0.5  # T_rho = (measured ratio)^strength before normalisation (docs/processing.md)
+    detail_strength: float = 0.0  # T_rho = (measured ratio)^strength before normalisation; 0 (default): no
+    #   detail texture — neutral on the diffusion tuning scenes, worse on the Monte Carlo tuning figure (tuning.md);
+    #   0.5 was the default before (docs/processing.md)
     kernel_pooling: str = "global"  # "texel": every texel its own interpolated fit (paper §7.2); "global": one
     #   robust kernel shape (the median of the measured texels' parameters) everywhere, C still per texel —
     #   measured better on the demo rig under all four held-out lights (docs/local-term.md)

@@ -200,7 +200,8 @@ def _process(capture, out, options: ProcessOptions, progress, engine) -> dict:
                                 strict_stretch=bool(options.atlas_strict_stretch))
             stages["atlas"] = time.perf_counter() - t
             t = time.perf_counter()
-            lres = estimate_local(ds, atlas, gt.spots, F, options.local, options.detail,
+            lres = estimate_local(ds, atlas, gt.spots, F, options.local,
+                                  options.detail and options.local.detail_strength > 0,
                                   progress=(lambda i, n: progress("local", i, n)) if progress else None,
                                   checkpoint=(work / "local_partial.pkl", lfp + _atlas_digest(atlas))
                                   if options.resume else None)

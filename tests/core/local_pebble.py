@@ -13,6 +13,8 @@ import numpy as np
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 ATLAS_SIZE = 256
+#: the detail texture at the strength it was developed with (the default, 0, makes none)
+DETAIL_STRENGTH = 0.5
 _CACHE: dict = {}
 
 
@@ -24,6 +26,7 @@ def pebble_local(tmp_path_factory) -> dict:
 
     from disco_core.cli import main
     from disco_core.model.bundle import load_bundle
+    from disco_core.process.local_term import LocalOptions
     from disco_core.process.pipeline import ProcessOptions, process_capture
     from disco_core.simulate.scene import load_scene
 
@@ -31,7 +34,8 @@ def pebble_local(tmp_path_factory) -> dict:
     trimesh.creation.icosphere(subdivisions=3, radius=12.0).export(d / "pebble.ply")
     shutil.copy(DATA / "pebble_scene.toml", d / "scene.toml")
     assert main(["--quiet", "simulate", str(d / "scene.toml"), "--out", str(d / "capture")]) == 0
-    stats = process_capture(d / "capture", d / "pebble.disco", ProcessOptions(atlas_size=ATLAS_SIZE))
+    opts = ProcessOptions(atlas_size=ATLAS_SIZE, local=LocalOptions(detail_strength=DETAIL_STRENGTH))
+    stats = process_capture(d / "capture", d / "pebble.disco", opts)
     _CACHE.update(dir=d, capture=d / "capture", bundle=d / "pebble.disco", scene=load_scene(d / "scene.toml"),
                   model=load_bundle(d / "pebble.disco"), stats=stats)
     return _CACHE

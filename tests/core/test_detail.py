@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from local_pebble import gouraud, pebble_local
+from local_pebble import DETAIL_STRENGTH, gouraud, pebble_local
 
 from disco_core.geometry.atlas import sample_atlas
 from disco_core.process.detail import DetailAccumulator, finish_detail
@@ -28,10 +28,9 @@ def test_painted_patch_shows_darker(pebble):
     ch, x, f, b = _texels(m)
     tau_t = field.params(x).tau
     truth = tau_t / gouraud(m.mesh, f, b, field.params(m.mesh.vertices).tau)
-    from disco_core.process.local_term import LocalOptions
 
     # the measured ratio, before the default strength scaled its logarithm
-    T = np.exp(np.log(m.T_rho.reshape(-1, 3)[ch].astype(np.float64)) / LocalOptions().detail_strength)
+    T = np.exp(np.log(m.T_rho.reshape(-1, 3)[ch].astype(np.float64)) / DETAIL_STRENGTH)
     near = np.linalg.norm(x - field.patches[0].center, axis=1) < 7.0
     for c in range(3):
         dark = near & (truth[:, c] < 0.7)
