@@ -53,6 +53,9 @@ SWEEP = {
     "exit factor": ["--exit-factor"],
     "residual trust cv": ["--residual-trust", "cv"],
     "prior alone (trust 0)": ["--residual-trust", "0"],
+    "half-space prior": ["--shape-prior", "off"],
+    "no local energy cap": ["--local-energy", "off"],
+    "detail texture 0.5": ["--detail-strength", "0.5"],
     "transfer reach 1.5": ["--transfer-reach", "1.5"],
     "transfer reach 3": ["--transfer-reach", "3"],
 }
