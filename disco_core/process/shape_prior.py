@@ -47,8 +47,13 @@ from ..geometry.raycast import first_hits
 from ..optics.dipole import dipole_rd
 from ..optics.fresnel import diffuse_fresnel_reflectance
 
-#: about this many interior voxels: the grid spacing is (volume / MAX_VOXELS)^(1/3)
+#: about this many interior voxels: the grid spacing is (volume / MAX_VOXELS)^(1/3) ...
 MAX_VOXELS = 40_000
+#: ... and fewer on a large transport mesh: voxels x vertices (the solve's right-hand sides) at most this,
+#: so that the cost stays that of a 1300-vertex transport mesh on 40,000 voxels (a dense scan's 2930
+#: vertices get ~17,700 voxels)
+VOXEL_SOURCE_BUDGET = 5.2e7
+MIN_VOXELS = 5_000
 #: a colour whose diffusion length is under this many grid spacings keeps the half-space dipole (factor 1)
 MIN_VOXELS_PER_DIFFUSION_LENGTH = 2.0
 #: the shape factor is 1 within this many grid spacings of the diagonal, fully the solve's beyond twice that
@@ -309,7 +314,8 @@ def shape_factor(mesh: Mesh, sigma_s_prime, sigma_a, eta: float, max_voxels: int
     volume = float(abs(mesh.trimesh.volume))
     # one grid for every colour, from the volume alone: two scans of one mesh get the same grid (the
     # shape factor then moves smoothly with the fitted material, not with the grid's own error)
-    h_grid = float(np.round((max(volume, 1e-9) / max_voxels) ** (1.0 / 3.0), 4))
+    n_vox = max(MIN_VOXELS, min(int(max_voxels), int(VOXEL_SOURCE_BUDGET / max(K, 1))))
+    h_grid = float(np.round((max(volume, 1e-9) / n_vox) ** (1.0 / 3.0), 4))
     diff = mesh.vertices[:, None, :] - mesh.vertices[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
     del diff
