@@ -50,6 +50,12 @@ class Material:
         return Material(np.array(m["sigma_s_prime"], float), np.array(m["sigma_a"], float), eta, key)
 
 
+def boundary_a(eta: float = ETA_DEFAULT) -> float:
+    """The boundary term ``A = (1 + F_dr) / (1 - F_dr)`` of Jensen et al. 2001 (extrapolation distance 2AD)."""
+    fdr = diffuse_fresnel_reflectance(eta)
+    return (1.0 + fdr) / (1.0 - fdr)
+
+
 def dipole_constants(sigma_s_prime, sigma_a, eta: float = ETA_DEFAULT):
     """Return ``(alpha', sigma_tr, z_r, z_v)`` broadcast over the inputs (mm^-1, mm)."""
     ss = np.asarray(sigma_s_prime, dtype=np.float64)
@@ -57,8 +63,7 @@ def dipole_constants(sigma_s_prime, sigma_a, eta: float = ETA_DEFAULT):
     st = ss + sa
     alpha = ss / st
     s_tr = np.sqrt(3.0 * sa * st)
-    fdr = diffuse_fresnel_reflectance(eta)
-    A = (1.0 + fdr) / (1.0 - fdr)
+    A = boundary_a(eta)
     z_r = 1.0 / st
     z_v = z_r * (1.0 + 4.0 * A / 3.0)
     return alpha, s_tr, z_r, z_v

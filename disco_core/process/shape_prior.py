@@ -44,8 +44,7 @@ import scipy.sparse.linalg as spla
 
 from ..geometry.mesh import Mesh
 from ..geometry.raycast import first_hits
-from ..optics.dipole import dipole_rd
-from ..optics.fresnel import diffuse_fresnel_reflectance
+from ..optics.dipole import boundary_a, dipole_rd
 
 #: about this many interior voxels: the grid spacing is (volume / MAX_VOXELS)^(1/3) ...
 MAX_VOXELS = 40_000
@@ -308,8 +307,7 @@ def shape_factor(mesh: Mesh, sigma_s_prime, sigma_a, eta: float, max_voxels: int
     st = ss + sa
     D = 1.0 / (3.0 * st)
     s_tr = np.sqrt(3.0 * sa * st)
-    fdr = diffuse_fresnel_reflectance(eta)
-    z_b = 2.0 * (1.0 + fdr) / (1.0 - fdr) * D
+    z_b = 2.0 * boundary_a(eta) * D
     z_r = 1.0 / st
     volume = float(abs(mesh.trimesh.volume))
     # one grid for every colour, from the volume alone: two scans of one mesh get the same grid (the
