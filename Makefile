@@ -59,9 +59,11 @@ test: $(VENV_BPY)/.installed $(VENV_BPY42)/.installed $(VENV_BPY53)/.installed
 	DISCO_REQUIRE_BPY=1 $(VENV_BPY42)/bin/python -m pytest -q -p no:cacheprovider tests/blender
 	DISCO_REQUIRE_BPY=1 $(VENV_BPY53)/bin/python -m pytest -q -p no:cacheprovider tests/blender
 
-# the core suite on numpy 2.x as well (the CLI and library run on either)
+# the core suite on numpy 2.x as well (the CLI and library run on either); the long end-to-end runs
+# (marked slow: repeated processing of one capture) run on numpy 1.26 in `make test`, and every module they
+# call is also exercised here by the shorter tests
 test-numpy2: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider tests/core
+	$(PY) -m pytest -q -p no:cacheprovider -m "not slow" tests/core
 
 # 22,500 fuzzed inputs (2,500 per type: capture manifest, model.json, light, camera, scene, rig and plan files, EXR
 # frames, meshes) and

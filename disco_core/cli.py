@@ -148,6 +148,7 @@ def _cmd_process(a) -> int:
     if a.exit_factor:
         opts.global_term.exit_factor = True
     opts.global_term.shape_prior = a.shape_prior == "on"
+    opts.global_term.shape_prior_voxels = a.shape_prior_voxels
     opts.global_term.local_energy_factor = None if a.local_energy == "off" else _local_energy_value(a.local_energy)
     opts.global_term.residual_trust = None if a.residual_trust == "cv" else _trust_value(a.residual_trust)
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
@@ -328,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--shape-prior", choices=["on", "off"], default="on",
                    help="residual estimator: the prior in the object's own shape, a diffusion solve in the scanned "
                         "volume times the dipole (on, default); off: the half-space dipole alone")
+    s.add_argument("--shape-prior-voxels", type=int, default=20_000, metavar="N",
+                   help="the shape prior's grid: about N voxels in the volume (default 20000; its time grows as "
+                        "N squared, the error of the grid's steps falls: docs/processing.md)")
     s.add_argument("--residual-trust", default="1", metavar="{cv,0..1}",
                    help="residual estimator: the exponent of the measured residual over the fitted material; "
                         "1 (default): the residual as estimated; cv: chosen per colour by predicting withheld "

@@ -34,7 +34,7 @@ from .prior_fit import fit_prior
 from .residual import (LOCAL_ENERGY_FACTOR, LOCAL_ENERGY_RADIUS, ResidualOptions, cap_local_excess,
                        conserve_energy, estimate, form)
 from .residual_trust import apply_trust, choose_trust
-from .shape_prior import shape_factor
+from .shape_prior import MAX_VOXELS, MIN_VOXELS, shape_factor
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
 from .spot_samples import SpotSamples
 from .transport import choose_transport
@@ -68,6 +68,8 @@ class GlobalOptions:
     # neighbours' median (:func:`.residual.cap_local_excess`); None: only the global energy limit
     shape_prior: bool = True  # the prior in the object's own shape (:mod:`.shape_prior`): the dipole times a
     # diffusion solve's shape factor; False: the half-space dipole alone, as before
+    shape_prior_voxels: int = MAX_VOXELS  # the solve's grid: about this many voxels in the volume (the cost
+    # grows as its square, the far-light error of the boundary's steps falls; :mod:`.shape_prior`)
 
     def check(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -82,6 +84,9 @@ class GlobalOptions:
         if self.residual_trust is not None and not (0.0 <= float(self.residual_trust) <= 1.0):
             raise InputError(f"residual_trust = {self.residual_trust}", "ProcessOptions",
                              "give a number in [0, 1] (1: the residual as estimated) or leave it to the cross-validation")
+        if not (isinstance(self.shape_prior_voxels, (int, np.integer)) and MIN_VOXELS <= self.shape_prior_voxels <= 10**6):
+            raise InputError(f"shape_prior_voxels = {self.shape_prior_voxels}", "ProcessOptions",
+                             f"give a whole number of voxels in [{MIN_VOXELS}, 1000000] (default {MAX_VOXELS})")
         self.residual.check()
 
 
@@ -199,7 +204,8 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         kappa, shape_stats = None, None
         if options.shape_prior:
             t = time.perf_counter()
-            sf = shape_factor(tmesh, pf.prior.sigma_s_prime, pf.prior.sigma_a, pf.prior.eta)
+            sf = shape_factor(tmesh, pf.prior.sigma_s_prime, pf.prior.sigma_a, pf.prior.eta,
+                              max_voxels=options.shape_prior_voxels)
             kappa, shape_stats = sf.kappa, sf.stats
             stages["shape_prior"] = time.perf_counter() - t
         t = time.perf_counter()

@@ -27,15 +27,22 @@ Finite volumes: interior voxel faces conduct ``D h``; a face towards the outside
 ``D h^2 |n_a| / (t_n + z_b)`` (``t_n`` the normal distance from the voxel centre to the surface, ``n_a`` the
 surface normal's component along the face — a tilted surface's steps then leak as the surface does);
 absorption ``sigma_a h^3``. One grid for every colour, its spacing from the volume alone (about
-``MAX_VOXELS`` interior voxels), so that two scans of one mesh share it; a colour whose diffusion length
-is under two spacings keeps the dipole (factor 1), and so do vertices in parts under two voxels thick.
+``MAX_VOXELS`` interior voxels), so that two scans of one mesh share it: what the grid must resolve is the
+shape, not the diffusion length. Measured on the tests' pebble (radius ~12 mm, diffusion lengths 2.5-6.9
+mm), the median far-light gain of the red colour was 1.154 / 1.158 / 1.178 / 1.184 / 1.245 at 57k / 33k /
+20k / 12k / 7k voxels, the same in every colour: the boundary's steps, not the diffusion length, set the
+error. A colour whose diffusion length is under two spacings keeps the dipole (factor 1), and so do
+vertices in parts under two voxels thick. The cost: one sparse LU per colour (a symmetric minimum-degree
+ordering) and one solve per transport vertex; about 20 s for the pebble's 642 vertices on 20k voxels.
 Sources and read-outs are trilinear over the interior voxels at depth
 ``z_r`` (clamped to half the local thickness). Near the diagonal (within ``KAPPA_NEAR_H`` voxels) the
 factor is blended to 1, where the solve resolves nothing the dipole does not.
 """
 from __future__ import annotations
 
+import hashlib
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,10 +54,10 @@ from ..geometry.raycast import first_hits
 from ..optics.dipole import boundary_a, dipole_rd
 
 #: about this many interior voxels: the grid spacing is (volume / MAX_VOXELS)^(1/3) ...
-MAX_VOXELS = 40_000
+MAX_VOXELS = 20_000
 #: ... and fewer on a large transport mesh: voxels x vertices (the solve's right-hand sides) at most this,
 #: so that the cost stays that of a 1300-vertex transport mesh on 40,000 voxels (a dense scan's 2930
-#: vertices get ~17,700 voxels)
+#: vertices get ~17,700 voxels, under 2600 vertices get MAX_VOXELS)
 VOXEL_SOURCE_BUDGET = 5.2e7
 MIN_VOXELS = 5_000
 #: a colour whose diffusion length is under this many grid spacings keeps the half-space dipole (factor 1)
@@ -237,17 +244,21 @@ def pcg(A: sp.spmatrix, b: np.ndarray, rtol: float = 1e-7, max_iter: int = 5000)
     return x
 
 
-def green(A: sp.csc_matrix, S: sp.csr_matrix, block: int = 256) -> np.ndarray:
+def green(A: sp.csc_matrix, S: sp.csr_matrix, block: int = 32) -> np.ndarray:
     """``S^T A^-1 S (m, m)``: the solve between every pair of the stencils ``S (n, m)`` (one sparse LU, then
-    ``block`` right-hand sides at a time: ``n x block`` doubles held, never ``n x m``)."""
-    lu = spla.splu(A)
+    ``block`` right-hand sides at a time: ``n x block`` values held, never ``n x m``). In single precision:
+    measured 1.6x faster than double on 20,000 voxels, and within 5e-5 of it (the factor's tolerances are
+    percent)."""
+    # A is symmetric positive definite: a symmetric ordering and no pivoting (half the fill of COLAMD's)
+    lu = spla.splu(A.astype(np.float32), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                   options={"SymmetricMode": True})
     m = S.shape[1]
     St = S.T.tocsr()
     Sc = S.tocsc()
     out = np.empty((m, m))
     for c0 in range(0, m, block):
         c1 = min(m, c0 + block)
-        out[:, c0:c1] = St @ lu.solve(np.asarray(Sc[:, c0:c1].todense()))
+        out[:, c0:c1] = St @ lu.solve(np.asfortranarray(Sc[:, c0:c1].toarray(), np.float32)).astype(np.float64)
     return out
 
 
@@ -298,20 +309,49 @@ class ShapeFactor:
     stats: dict
 
 
+#: the last shape factors computed in this process, kept while their kappa totals at most this many bytes
+CACHE_BYTES = 256 * 2**20
+_CACHE: OrderedDict[str, ShapeFactor] = OrderedDict()
+
+
+def _cache_key(mesh: Mesh, ss: np.ndarray, sa: np.ndarray, eta: float, max_voxels: int) -> str:
+    h = hashlib.sha1()
+    for a in (mesh.vertices, mesh.faces, ss, sa, np.array([eta, max_voxels], float)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 def shape_factor(mesh: Mesh, sigma_s_prime, sigma_a, eta: float, max_voxels: int = MAX_VOXELS) -> ShapeFactor:
     """The shape factor (module docstring) of ``mesh`` (the transport mesh) for a homogeneous material
-    ``sigma_s_prime, sigma_a (3,)`` mm^-1 of relative index ``eta``."""
+    ``sigma_s_prime, sigma_a (3,)`` mm^-1 of relative index ``eta``. A pure function of its inputs: the
+    last results (up to :data:`CACHE_BYTES`) are kept, so that processing one scan again with other
+    options (a sweep, an ablation, a resumed bundle) solves once; their ``kappa`` is read-only and their
+    ``stats["cached"]`` is True."""
+    ss, sa = np.asarray(sigma_s_prime, float), np.asarray(sigma_a, float)
+    key = _cache_key(mesh, ss, sa, float(eta), int(max_voxels))
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        hit = _CACHE[key]
+        return ShapeFactor(hit.kappa, {**hit.stats, "cached": True})
+    sf = _shape_factor(mesh, ss, sa, float(eta), int(max_voxels))
+    sf.kappa.flags.writeable = False
+    if sf.kappa.nbytes <= CACHE_BYTES:
+        _CACHE[key] = sf
+        while sum(v.kappa.nbytes for v in _CACHE.values()) > CACHE_BYTES:
+            _CACHE.popitem(last=False)
+    return sf
+
+
+def _shape_factor(mesh: Mesh, ss: np.ndarray, sa: np.ndarray, eta: float, max_voxels: int) -> ShapeFactor:
+    """:func:`shape_factor` without the cache."""
     t0 = time.perf_counter()
     K = mesh.n_vertices
-    ss, sa = np.asarray(sigma_s_prime, float), np.asarray(sigma_a, float)
     st = ss + sa
     D = 1.0 / (3.0 * st)
     s_tr = np.sqrt(3.0 * sa * st)
     z_b = 2.0 * boundary_a(eta) * D
     z_r = 1.0 / st
     volume = float(abs(mesh.trimesh.volume))
-    # one grid for every colour, from the volume alone: two scans of one mesh get the same grid (the
-    # shape factor then moves smoothly with the fitted material, not with the grid's own error)
     n_vox = max(MIN_VOXELS, min(int(max_voxels), int(VOXEL_SOURCE_BUDGET / max(K, 1))))
     h_grid = float(np.round((max(volume, 1e-9) / n_vox) ** (1.0 / 3.0), 4))
     diff = mesh.vertices[:, None, :] - mesh.vertices[None, :, :]
@@ -319,7 +359,7 @@ def shape_factor(mesh: Mesh, sigma_s_prime, sigma_a, eta: float, max_voxels: int
     del diff
     kappa = np.ones((K, K, 3), np.float32)
     stats = {"voxels": [], "h_mm": [], "far_light_gain_median": [], "far_light_gain_p05_p95": [], "clipped_fraction": [],
-             "unresolved_fraction": [], "skipped": [], "seconds": 0.0}
+             "unresolved_fraction": [], "skipped": [], "seconds": 0.0, "cached": False}
     vol = None
     for c in range(3):
         L = 1.0 / max(s_tr[c], 1e-9)

@@ -24,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-#: the processing options of the test (closure off: it re-renders frames for minutes and writes no model)
-PROCESS_ARGS = ["--closure-frames", "0"]
+#: the processing options of the test (closure off: it re-renders frames for minutes and writes no model;
+#: the shape prior on its coarsest grid: every stage still runs and checkpoints, in a fifth of its time)
+PROCESS_ARGS = ["--closure-frames", "0", "--shape-prior-voxels", "5000"]
 
 
 def _process(capture: Path, out: Path, extra=()) -> subprocess.Popen:

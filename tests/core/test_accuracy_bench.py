@@ -77,6 +77,7 @@ def test_spread_views_covers_angles_then_cameras():
     assert spread_views(views, 99) == list(range(8))
 
 
+@pytest.mark.slow
 def test_capture_subset_reads_the_same_frames(bench, tmp_path):
     from disco_core.capture.dataset import CaptureDataset
     from disco_core.validate import validate_path
@@ -113,6 +114,7 @@ def test_sweep_varies_one_dimension_at_a_time():
     assert pts[-1] == dataclasses.replace(pts[0], value="again")  # the base measured again, last
 
 
+@pytest.mark.slow
 def test_bench_writes_table_plot_and_json_with_finite_numbers(bench):
     d, scene, res = bench
     rows = res["rows"]
@@ -136,6 +138,7 @@ def test_bench_writes_table_plot_and_json_with_finite_numbers(bench):
     assert any(r["pareto_process"] for r in rows)
 
 
+@pytest.mark.slow
 def test_bench_scores_against_ground_truth(bench):
     _, _, res = bench
     by = {r["dimension"]: r for r in res["rows"]}

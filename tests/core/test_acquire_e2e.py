@@ -1,4 +1,4 @@
-"""End to end on simulated hardware (issue #4): device simulators over ptys -> `disco acquire` (with faults)
+"""End to end on simulated hardware: device simulators over ptys -> `disco acquire` (with faults)
 -> `disco calibrate pose --update` -> `disco process` -> relight (`disco evaluate`, against the ground truth
 under held-out lights). And the uncalibrated capture (the plan's poses, which are the truth here) against
 the virtual rig's direct `disco simulate` of the same plan: the same frames must give the same F."""
@@ -72,6 +72,7 @@ def e2e(tmp_path_factory):
     return d, faults
 
 
+@pytest.mark.slow
 def test_acquired_frames_equal_the_virtual_rigs(e2e):
     d, faults = e2e
     assert sum(faults.values()) >= 2                                  # the acquisition really met faults
@@ -95,6 +96,7 @@ def test_acquired_frames_equal_the_virtual_rigs(e2e):
         {k: v for k, v in ms.items() if k != "provenance"}
 
 
+@pytest.mark.slow
 def test_same_frames_give_the_same_F(e2e):
     d, _ = e2e
     a, s = load_bundle(d / "acq.disco"), load_bundle(d / "sim.disco")
@@ -106,6 +108,7 @@ def test_same_frames_give_the_same_F(e2e):
     assert np.median(np.abs(Fa[pos] - Fs[pos]) / Fs[pos]) < 1e-4
 
 
+@pytest.mark.slow
 def test_calibrated_capture_processes_and_relights_sanely(e2e):
     d, _ = e2e
     a, c = CaptureDataset(d / "acq"), CaptureDataset(d / "cal")

@@ -1,4 +1,4 @@
-"""The soak test (issue #4, "Done means"): a complete simulated scan through pyserial over ptys against the
+"""The soak test: a complete simulated scan through pyserial over ptys against the
 device simulators, 20 runs with device faults and host crashes at random points, each resumed until
 complete — every resumed dataset identical to a fault-free run's (disco_core.rig.soak defines what is
 compared). ``make soak`` runs the long version."""

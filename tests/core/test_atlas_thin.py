@@ -137,6 +137,7 @@ def test_strict_stretch_raises_naming_the_fix(small_figure):
 
 # ------------------------------------------------------------------------------------------ end to end
 
+@pytest.mark.slow
 def test_disco_process_completes_on_the_figure_and_warns(small_figure, tmp_path, monkeypatch, capsys):
     """The whole pipeline on an atlas of thin parts with split charts: a bound out of reach (1.1, forced
     into the pipeline's build_atlas) must not stop it, and the CLI says so."""
@@ -149,7 +150,8 @@ def test_disco_process_completes_on_the_figure_and_warns(small_figure, tmp_path,
     monkeypatch.setattr(atlas_mod, "build_atlas", partial(atlas_mod.build_atlas, max_stretch=1.1))
     capsys.readouterr()
     out = tmp_path / "figure.disco"
-    assert main(["--quiet", "process", str(tmp_path / "capture"), "--out", str(out), "--atlas-size", "256"]) == 0
+    assert main(["--quiet", "process", str(tmp_path / "capture"), "--out", str(out), "--atlas-size", "256",
+                 "--detail-strength", "0.5"]) == 0  # the detail texture lives on the split charts too
     assert "warning: texture stretch" in capsys.readouterr().err
     st = json.loads((out / "model.json").read_text())["statistics"]["atlas"]
     assert st["stretch_ok"] is False and st["split_faces"] > 0 and "coarser" in st["stretch_warning"]

@@ -1,4 +1,4 @@
-"""Laser drift (issue #4; paper §9.1): the virtual rig's reference-tile revisits, the drift estimate against
+"""Laser drift (paper §9.1): the virtual rig's reference-tile revisits, the drift estimate against
 the true drift curves of the capture's truth folder, the white balance from the same frames, and the
 correction in resampling: F's colour against the drift-free capture's F."""
 from __future__ import annotations
@@ -130,6 +130,7 @@ def test_on_object_references_correct_within_each_segment_only():
         white_balance_from_reference(refs, [10, 10, 10])
 
 
+@pytest.mark.slow
 def test_the_local_pass_applies_the_correction_too(caps, tmp_path):
     """The spot table carries each frame's drift gain, and the kernels and T_rho (the second pass reads the
     frames again) follow F: the corrected capture's kernel colours are the drift-free capture's."""
@@ -151,7 +152,7 @@ def test_the_local_pass_applies_the_correction_too(caps, tmp_path):
 
     models = {}
     for name, c in (("nodrift", caps["nodrift"]), ("drift", caps["drift"]), ("corrected", cap)):
-        opts = ProcessOptions(atlas_size=128, local=LocalOptions(kernel_size=5))
+        opts = ProcessOptions(atlas_size=128, local=LocalOptions(kernel_size=5, detail_strength=0.5))
         process_capture(c, tmp_path / f"{name}.disco", opts)
         models[name] = load_bundle(tmp_path / f"{name}.disco")
 

@@ -62,6 +62,7 @@ def test_cluster_resampling_equals_local(capture, cluster):
     assert a.stats["frames_accepted"] == b.stats["frames_accepted"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("estimator", ["residual", "paper"])
 def test_cluster_processing_gives_the_local_model(capture, cluster, tmp_path, estimator):
     def run(name, cl):
@@ -85,6 +86,7 @@ def test_cluster_processing_gives_the_local_model(capture, cluster, tmp_path, es
         assert np.median(np.abs(F0 - F1)[F0 > 0] / F0[F0 > 0]) < 1e-5
 
 
+@pytest.mark.slow
 def test_cli_local_workers_and_clear_errors(capture, tmp_path, capsys):
     assert main(["--quiet", "process", str(capture), "--out", str(tmp_path / "m.disco"), "--workers", "2",
                  "--kernel-size", "0", "--no-detail", "--closure-frames", "0"]) == 0

@@ -15,6 +15,7 @@ def capture(tmp_path_factory):
     return simulate_pebble(tmp_path_factory.mktemp("localresume"))
 
 
+@pytest.mark.slow
 def test_a_pass_killed_after_a_view_resumes_to_the_same_model(capture, tmp_path):
     opts = ProcessOptions(closure_frames=0)
     process_capture(capture, tmp_path / "whole.disco", opts)

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from local_pebble import beam_blurred_truth, gouraud, pebble_local
+from local_pebble import DETAIL_STRENGTH, beam_blurred_truth, gouraud, pebble_local
 
 from disco_core.model.kernels import (FLAG_INTERPOLATED, FLAG_MEASURED, FLAG_UNSEEN, C_CLAMP, falloff)
 
@@ -160,6 +160,7 @@ def test_no_spots_gives_default_kernels(pebble):
     assert np.allclose(out.T_rho.reshape(-1, 3)[ch], 1.0)
 
 
+@pytest.mark.slow
 def test_resume_skips_the_passes_and_global_only_is_the_backbone(pebble, tmp_path, monkeypatch):
     """A run killed while writing its bundle leaves a checkpoint of both passes, which is resumed (no
     resampling, no prior fit, no second pass); kernel_size=0 without T_rho resumes the same global term into
@@ -172,7 +173,7 @@ def test_resume_skips_the_passes_and_global_only_is_the_backbone(pebble, tmp_pat
     from disco_core.process.pipeline import ProcessOptions, process_capture
 
     m = pebble["model"]
-    runs = {"full": ProcessOptions(atlas_size=256), "global": ProcessOptions(local=LocalOptions(kernel_size=0), detail=False)}
+    runs = {"full": ProcessOptions(atlas_size=256, local=LocalOptions(detail_strength=DETAIL_STRENGTH)), "global": ProcessOptions(local=LocalOptions(kernel_size=0), detail=False)}
 
     def killed(*a, **k):
         raise KeyboardInterrupt("killed while writing the bundle")

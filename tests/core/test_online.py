@@ -39,6 +39,7 @@ def _same_model(a: Path, b: Path) -> None:
     assert np.array_equal(ma.kernel_params, mb.kernel_params) and np.array_equal(ma.T_rho, mb.T_rho)
 
 
+@pytest.mark.slow
 def test_online_model_equals_offline_processing(online, capsys):
     _same_model(online / "online.disco", online / "offline.disco")
     assert not (online / "online.disco.work").exists()  # the online checkpoint goes with the work folder
@@ -46,6 +47,7 @@ def test_online_model_equals_offline_processing(online, capsys):
     assert len(frames) == 600  # --keep-frames
 
 
+@pytest.mark.slow
 def test_interrupted_acquisition_resumes_to_the_same_model(online, tmp_path, capsys):
     plan = load_plan(online / "plan.toml")
     out, bundle = tmp_path / "acq", tmp_path / "resumed.disco"
@@ -88,6 +90,7 @@ def test_interrupted_acquisition_resumes_to_the_same_model(online, tmp_path, cap
     assert "discarded" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_discarded_frames_are_recorded(online, tmp_path):
     cap = tmp_path / "cap"
     shutil.copytree(online / "acq", cap)

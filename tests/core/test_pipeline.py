@@ -73,6 +73,7 @@ def test_bundle_is_valid_and_finite(pebble, capsys):
     assert "frames" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_process_resumes_from_checkpoint(pebble, tmp_path, monkeypatch):
     """A run killed after the global term resumes from its checkpoint: no resampling, fit or fill again,
     and the same F as an uninterrupted run."""
@@ -118,6 +119,7 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, capsys):
     assert "capture folder not found" in err and str(tmp_path / "nothing") in err
 
 
+@pytest.mark.slow
 def test_compact_F_through_process_and_evaluate(pebble, tmp_path):
     """``disco process --f-dtype compact`` writes the H-matrix F, ``disco validate`` and ``disco evaluate``
     read it, and the relit errors stay those of the dense model (the compact F's own error is ~1e-3)."""
@@ -137,6 +139,7 @@ def test_compact_F_through_process_and_evaluate(pebble, tmp_path):
         assert abs(comp[f"relight.{light}.mean_ratio"] / dense[f"relight.{light}.mean_ratio"] - 1) < 0.005
 
 
+@pytest.mark.slow
 def test_F_formed_on_disk_is_the_F_formed_in_memory(pebble, tmp_path, monkeypatch):
     """A large F is formed into a memory map in the work folder (a bounded working set); the model is the
     same as when it is formed in memory."""

@@ -202,6 +202,7 @@ def test_spot_coverage_report(realistic):
     assert len(format_spot_coverage(r)) == 3
 
 
+@pytest.mark.slow
 def test_processing_runs_without_the_truth(realistic, tmp_path):
     """``process_capture`` runs on the realistic capture with the truth folder out of reach."""
     from disco_core.model.bundle import load_bundle

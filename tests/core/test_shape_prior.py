@@ -105,6 +105,17 @@ def test_a_thin_slab_lets_through_what_a_half_space_sends_back(slabs):
     assert np.allclose(sf.kappa, sf.kappa.transpose(1, 0, 2))  # reciprocity
 
 
+def test_the_same_inputs_solve_once_and_the_result_is_read_only(slabs):
+    _, mesh, _ = slabs["thin"]
+    first = shape_factor(mesh, SS, SA, ETA, max_voxels=5_000)
+    again = shape_factor(make_mesh(mesh.vertices.copy(), mesh.faces.copy()), SS, SA, ETA, max_voxels=5_000)
+    assert first.stats["cached"] is False and again.stats["cached"] is True and again.kappa is first.kappa
+    with pytest.raises(ValueError):
+        again.kappa[0, 0, 0] = 2.0  # a shared result cannot be changed by one of its users
+    other = shape_factor(mesh, SS, SA * 1.5, ETA, max_voxels=5_000)  # another material: solved again
+    assert other.stats["cached"] is False and not np.array_equal(other.kappa, first.kappa)
+
+
 def test_two_separate_bodies_exchange_no_light():
     a = trimesh.creation.box((10.0, 10.0, 10.0))
     b = a.copy()
