@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 #: the processing options of the test (closure off: it re-renders frames for minutes and writes no model;
-#: the shape prior on its coarsest grid: every stage still runs and checkpoints, in a fifth of its time)
+#: the shape prior on its coarsest grid: every stage still runs and checkpoints; the grid's accuracy is not
+#: what this test checks)
 PROCESS_ARGS = ["--closure-frames", "0", "--shape-prior-voxels", "5000"]
 
 
