@@ -149,6 +149,7 @@ def _cmd_process(a) -> int:
         opts.global_term.exit_factor = True
     opts.global_term.shape_prior = a.shape_prior == "on"
     opts.global_term.shape_prior_voxels = a.shape_prior_voxels
+    opts.global_term.prior_fit = a.prior_fit
     opts.global_term.local_energy_factor = None if a.local_energy == "off" else _local_energy_value(a.local_energy)
     opts.global_term.residual_trust = None if a.residual_trust == "cv" else _trust_value(a.residual_trust)
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
@@ -329,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--shape-prior", choices=["on", "off"], default="on",
                    help="residual estimator: the prior in the object's own shape, a diffusion solve in the scanned "
                         "volume times the dipole (on, default); off: the half-space dipole alone")
+    s.add_argument("--prior-fit", choices=["energy", "log"], default="energy",
+                   help="residual estimator: fit the prior to the scan's radial profile, each distance weighted "
+                        "by its share of the light (energy, default), or to every sample's log alike (log, the "
+                        "earlier fit: it buys the near peak with the far light; docs/processing.md)")
     s.add_argument("--shape-prior-voxels", type=int, default=20_000, metavar="N",
                    help="the shape prior's grid: about N voxels in the volume (default 20000; its time grows as "
                         "N squared, the error of the grid's steps falls: docs/processing.md)")

@@ -30,7 +30,7 @@ from ..geometry.raycast import first_hits
 from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .mass import delump_rows
 from .prior import Prior, beam_hits
-from .prior_fit import fit_prior
+from .prior_fit import OBJECTIVES, fit_prior
 from .residual import (LOCAL_ENERGY_FACTOR, LOCAL_ENERGY_RADIUS, ResidualOptions, cap_local_excess,
                        conserve_energy, estimate, form)
 from .residual_trust import apply_trust, choose_trust
@@ -68,6 +68,8 @@ class GlobalOptions:
     # neighbours' median (:func:`.residual.cap_local_excess`); None: only the global energy limit
     shape_prior: bool = True  # the prior in the object's own shape (:mod:`.shape_prior`): the dipole times a
     # diffusion solve's shape factor; False: the half-space dipole alone, as before
+    prior_fit: str = "energy"  # the prior's fit (:data:`.prior_fit.OBJECTIVES`): the scan's radial profile weighted by
+    # light (default) or every sample's log alike ("log", the earlier fit; it lost the far light, docs/processing.md)
     shape_prior_voxels: int = MAX_VOXELS  # the solve's grid: about this many voxels in the volume (the cost
     # grows as its square, the far-light error of the boundary's steps falls; :mod:`.shape_prior`)
 
@@ -84,6 +86,8 @@ class GlobalOptions:
         if self.residual_trust is not None and not (0.0 <= float(self.residual_trust) <= 1.0):
             raise InputError(f"residual_trust = {self.residual_trust}", "ProcessOptions",
                              "give a number in [0, 1] (1: the residual as estimated) or leave it to the cross-validation")
+        if self.prior_fit not in OBJECTIVES:
+            raise InputError(f"prior_fit = {self.prior_fit!r}", "ProcessOptions", f"use one of {OBJECTIVES}")
         if not (isinstance(self.shape_prior_voxels, (int, np.integer)) and MIN_VOXELS <= self.shape_prior_voxels <= 10**6):
             raise InputError(f"shape_prior_voxels = {self.shape_prior_voxels}", "ProcessOptions",
                              f"give a whole number of voxels in [{MIN_VOXELS}, 1000000] (default {MAX_VOXELS})")
@@ -199,7 +203,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         views = {v.index: v for v in ds.views}
         origins = np.array([views[int(v)].projector.position for v in spots["view"]])
         beams = beam_hits(tmesh, spots["point"], spots["face"], spots["bary"], origins, beam_r)
-        pf = fit_prior(tmesh, store, spots, beams, eta)
+        pf = fit_prior(tmesh, store, spots, beams, eta, objective=options.prior_fit)
         stages["prior_fit"] = time.perf_counter() - t
         kappa, shape_stats = None, None
         if options.shape_prior:

@@ -54,6 +54,7 @@ SWEEP = {
     "residual trust cv": ["--residual-trust", "cv"],
     "prior alone (trust 0)": ["--residual-trust", "0"],
     "half-space prior": ["--shape-prior", "off"],
+    "per-sample prior fit": ["--prior-fit", "log"],
     "no local energy cap": ["--local-energy", "off"],
     "detail texture 0.5": ["--detail-strength", "0.5"],
     "transfer reach 1.5": ["--transfer-reach", "1.5"],

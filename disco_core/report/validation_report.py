@@ -146,7 +146,11 @@ def write_report(results, docs: Path, out: Path, sweep: bool = False) -> Path:
             lines.append(f"- F: {g.get('summary', '')}; spot spacing {_F(tr.get('spot_spacing_mm'), 2)} mm, scan "
                          f"{tr.get('mesh_vertices')} vertices (median edge {_F(tr.get('mesh_median_edge_mm'), 2)} mm)")
         if pr:
-            lines.append(f"- prior fit: log-residual RMS {' / '.join(_F(x, 2) for x in pr.get('log_rms', []))}"
+            prof = [p.get("log_rms") for p in pr.get("profile", [])]
+            lines.append(f"- prior fit ({pr.get('objective', 'log')}): log-residual RMS of the samples "
+                         f"{' / '.join(_F(x, 2) for x in pr.get('log_rms', []))}"
+                         + (f", of the radial profile (light-weighted) {' / '.join(_F(x, 3) for x in prof)}" if prof else "")
+                         + f", diffusion length {' / '.join(_F(x, 2) for x in pr.get('diffusion_length_mm', []))} mm"
                          + (f"; warnings: {'; '.join(pr['warnings'])}" if pr.get("warnings") else ""))
         lines.append(f"- processing {r.process['seconds']:.0f} s, peak memory {_F(r.process['peak_mb'], 0)} MB; "
                      f"simulation {r.simulate['seconds']:.0f} s")

@@ -101,17 +101,58 @@ def _samples(d):
     return ds, store, sp, beam_hits(ds.mesh, sp["point"], sp["face"], sp["bary"], origins, beam), eta
 
 
-def test_prior_fit_recovers_a_homogeneous_material(homogeneous):
-    """A homogeneous capture of the same pebble: the fitted diffusion lengths within 10 % of the truth's."""
+@pytest.mark.parametrize("objective", ["energy", "log"])
+def test_prior_fit_recovers_a_homogeneous_material(homogeneous, objective):
+    """A homogeneous capture of the same pebble: the fitted diffusion lengths within 10 % of the truth's,
+    by either objective."""
     from disco_core.optics.dipole import Material
     from disco_core.process.prior_fit import fit_prior
 
     ds, store, sp, beams, eta = _samples(homogeneous)
-    fit = fit_prior(ds.mesh, store, sp, beams, eta)
+    fit = fit_prior(ds.mesh, store, sp, beams, eta, objective=objective)
     m = Material.named("marble")
     truth_len = 1.0 / np.sqrt(3 * m.sigma_a * (m.sigma_a + m.sigma_s_prime))
     assert np.all(np.abs(fit.prior.diffusion_length_mm / truth_len - 1) < 0.1), fit.stats()
     assert np.all(fit.log_rms < 0.3) and not fit.warnings
+    assert fit.stats()["objective"] == objective and len(fit.profile) == 3
+
+
+def test_profile_fit_holds_the_light_of_a_profile_that_is_no_dipole(homogeneous):
+    """Samples of a profile no dipole takes: half the light of a 2 mm diffusion length, half of a 7 mm one
+    (long paths, as a vein or a body's interior adds them), through the beam's centre ray alone (the fit
+    uses all seven). The profile fit must hold the light the samples carry over its distance bins — within
+    10 %, and at most half the per-sample log fit's error in it — and fit the profile closer in the
+    light-weighted log error. Measured: total light 0.93 against 0.76, log error 0.20 against 0.30."""
+    from disco_core.optics.dipole import dipole_rd
+    from disco_core.process.prior_fit import coefficients, fit_prior, pair_weights, radial_grid
+    from disco_core.process.spot_samples import SpotSamples
+
+    ds, store, sp, beams, eta = _samples(homogeneous)
+    mesh = ds.mesh
+    grid = radial_grid(60.0)
+
+    def sigmas(length, one_minus_albedo):
+        return coefficients(np.log(one_minus_albedo), np.log(length))
+
+    mix = 0.5 * dipole_rd(grid, *sigmas(2.0, 0.02), eta) + 0.5 * dipole_rd(grid, *sigmas(7.0, 0.002), eta)
+    fake = SpotSamples()
+    for b in store.blocks:
+        W = pair_weights(mesh, beams, np.repeat(b.spots, b.rows.size), np.tile(b.rows, b.spots.size), grid,
+                         centre_only=True)
+        fake.blocks.append(type(b)(b.view, b.color, b.spots, b.rows, b.conf,
+                                   (W @ mix).reshape(b.values.shape).astype(np.float32), b.mask, b.sigma_row,
+                                   b.spot_factor))
+    fits = {o: fit_prior(mesh, fake, sp, beams, eta, objective=o) for o in ("energy", "log")}
+
+    def light(p):  # measured / fitted light over the profile's bins (the weights are the measured shares)
+        w, ratio = np.asarray(p["weight"]), np.asarray(p["measured_over_fit"])
+        return float(np.sum(w) / np.sum(w / ratio))
+
+    for pe, pl in zip(fits["energy"].profile, fits["log"].profile):
+        assert pe["bins_mm"] == pl["bins_mm"] and len(pe["weight"]) >= 6
+        assert abs(light(pe) - 1) < 0.1 and abs(light(pe) - 1) < 0.5 * abs(light(pl) - 1), (pe, pl)
+        assert pe["log_rms"] < pl["log_rms"], (pe, pl)
+    assert np.all(np.isfinite(fits["energy"].prior.diffusion_length_mm)) and not fits["energy"].warnings
 
 
 def test_residual_trust_follows_what_withheld_spots_say(sparse, homogeneous):
