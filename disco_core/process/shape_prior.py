@@ -31,12 +31,21 @@ absorption ``sigma_a h^3``. One grid for every colour, its spacing from the volu
 shape, not the diffusion length. Measured on the tests' pebble (radius ~12 mm, diffusion lengths 2.5-6.9
 mm), the median far-light gain of the red colour was 1.154 / 1.158 / 1.178 / 1.184 / 1.245 at 57k / 33k /
 20k / 12k / 7k voxels, the same in every colour: the boundary's steps, not the diffusion length, set the
-error. A colour whose diffusion length is under two spacings keeps the dipole (factor 1), and so do
+error. A colour whose diffusion length is under one spacing keeps the dipole (factor 1), and so do
 vertices in parts under two voxels thick. The cost: one sparse LU per colour (a symmetric minimum-degree
 ordering) and one solve per transport vertex; about 20 s for the pebble's 642 vertices on 20k voxels.
 Sources and read-outs are trilinear over the interior voxels at depth
 ``z_r`` (clamped to half the local thickness). Near the diagonal (within ``KAPPA_NEAR_H`` voxels) the
 factor is blended to 1, where the solve resolves nothing the dipole does not.
+
+How much of a finite body's light the factor carries, against the Monte Carlo truth (pencil beams at 40
+vertices of the tuning figure, its skin alone, η 1.35; a column's total diffuse reflectance): the body
+returns 1.32 / 1.33 / 1.25 times the half-space's (R/G/B; its legs and neck let out what a half-space
+absorbs). The prior with the factor blended to 1 within two spacings and no factor for a colour under two
+spacings of diffusion length carried 1.15 / 1.11 / 1.00 of it (0.86 / 0.84 / 0.80 of the truth's totals);
+within one spacing, down to one spacing of diffusion length, 1.20 / 1.16 / 1.13 (0.90 / 0.89 / 0.91) — the
+defaults; no blend at all on 40,000 voxels, 0.92 / 0.91 / 0.91. The rest is the diffusion approximation's
+own (2-4 transport mean free paths across a leg).
 """
 from __future__ import annotations
 
@@ -60,10 +69,12 @@ MAX_VOXELS = 20_000
 #: vertices get ~17,700 voxels, under 2600 vertices get MAX_VOXELS)
 VOXEL_SOURCE_BUDGET = 5.2e7
 MIN_VOXELS = 5_000
-#: a colour whose diffusion length is under this many grid spacings keeps the half-space dipole (factor 1)
-MIN_VOXELS_PER_DIFFUSION_LENGTH = 2.0
+#: a colour whose diffusion length is under this many grid spacings keeps the half-space dipole (factor 1;
+#: 2 lost a quarter of a body's light in blue on the tuning figure, the module docstring)
+MIN_VOXELS_PER_DIFFUSION_LENGTH = 1.0
 #: the shape factor is 1 within this many grid spacings of the diagonal, fully the solve's beyond twice that
-KAPPA_NEAR_H = 2.0
+#: (2 lost 5 % of a body's light in red on the tuning figure)
+KAPPA_NEAR_H = 1.0
 #: ... except where the solve finds the pair unconnected (a factor under this: across a gap of air)
 KAPPA_DISCONNECTED = 0.05
 #: the flat reference reaches this many diffusion lengths (plus the near zone); beyond, kappa is held

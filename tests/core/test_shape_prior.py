@@ -151,3 +151,49 @@ def test_a_column_far_above_its_neighbours_is_capped_symmetrically():
     far = d[7] > 16.0  # columns away from the capped one are untouched
     assert np.allclose(after[far], before[far], rtol=1e-3)
     assert np.all(np.isfinite(F))
+
+
+def test_a_limb_returns_the_light_the_monte_carlo_truth_says():
+    """Against the independent truth: a capsule 8 mm across (a leg) in a red skin (diffusion length 4.8 mm,
+    η 1.35). Pencil beams enter at ten vertices along its side; the Monte Carlo walk (no diffusion anywhere)
+    says how much of each comes out, as a total diffuse reflectance (Fresnel divided out at both ends, as F
+    holds it). A limb thinner than the diffusion length lets out far more than a half-space, which
+    absorbs what diffuses away from the surface: the half-space dipole on the same mesh must fall short, and
+    the prior in the limb's own shape must carry it, within 12 % (on a grid of 6,000 voxels, for time).
+    Measured: the truth 1.39x the half-space dipole, the shape prior 0.91x the truth."""
+    from disco_core.optics.fresnel import fresnel_reflectance, fresnel_transmittance
+    from disco_core.process.prior import Prior, vertex_prior
+    from disco_core.simulate.montecarlo.boundary import MeshBoundary
+    from disco_core.simulate.montecarlo.medium import Medium
+    from disco_core.simulate.montecarlo.sources import RaySource
+    from disco_core.simulate.montecarlo.walk import Hooks, walk
+
+    ss, sa, eta = np.array([1.09] * 3), np.array([0.013] * 3), 1.35
+    cap = trimesh.creation.capsule(height=24.0, radius=4.0, count=[16, 16])
+    tm = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(cap.vertices, cap.faces, max_edge=3.0))
+    mesh = make_mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+    normals = np.asarray(tm.vertex_normals)
+    side = np.flatnonzero((np.abs(mesh.vertices[:, 2]) < 6.0) & (np.abs(normals[:, 2]) < 0.2))
+    src = side[np.linspace(0, side.size - 1, 10).astype(int)]
+    n_per = 3000
+    origin, direction = mesh.vertices[src] + 2.0 * normals[src], -normals[src]
+
+    def sample(n, rng, state={"i": 0}):
+        i = np.arange(state["i"], min(state["i"] + n, src.size * n_per))
+        state["i"] += i.size
+        return origin[i // n_per], direction[i // n_per], np.full(i.size, 1.0 / n_per), i // n_per
+
+    medium = Medium(float(ss[0]), float(sa[0]), 0.0, eta, 0)
+    boundary = MeshBoundary(mesh)
+    stats = walk(RaySource(sample, src.size * n_per, boundary, medium), medium, boundary,
+                 np.random.default_rng(3), Hooks(), src.size)
+    th = np.linspace(0.0, np.pi / 2, 2001)
+    f_dr_ext = float(np.sum(fresnel_reflectance(np.cos(th), eta) * np.sin(2 * th)) * (th[1] - th[0]))
+    truth = stats.escaped / (float(fresnel_transmittance(np.array([1.0]), eta)[0]) * (1.0 - f_dr_ext))
+    P = vertex_prior(Prior(ss, sa, eta), mesh, src)[..., 0]  # (10, N)
+    kappa = np.asarray(shape_factor(mesh, ss, sa, eta, max_voxels=6000).kappa)[src, :, 0]
+    half = P @ mesh.vertex_areas
+    shaped = (P * kappa) @ mesh.vertex_areas
+    assert np.median(truth / half) > 1.3, (truth, half)
+    assert abs(np.median(shaped / truth) - 1.0) < 0.12, (shaped, truth)
+    assert np.all(np.isfinite(shaped)) and stats.leaked == 0
