@@ -184,7 +184,34 @@ def evaluate_scene(scene: dict, folder: Path, bundle: Path, out: Path, log) -> d
         pts = predicted_spot_points(ds, model.mesh)
         m["spot_grid_contrast"] = spot_grid_contrast(model, ratio, mask, camera_from_spec(sc.camera_for(UNIFORM_LIGHT)),
                                                      pts, nearest_spacing_mm(pts))
+    if sc.truth == "montecarlo":
+        m.update(column_light_ratio(model, sc))
     return m
+
+
+#: vertices of the truth mesh whose columns are checked against the Monte Carlo truth, photons per colour
+COLUMN_LIGHT_POINTS, COLUMN_LIGHT_PHOTONS = 40, 4000
+
+
+def column_light_ratio(model, scene, n_points: int = COLUMN_LIGHT_POINTS, photons: int = COLUMN_LIGHT_PHOTONS,
+                       seed: int = 0) -> dict:
+    """The model's column totals ``sum_r F[r, k] A_r`` over the Monte Carlo truth's at ``n_points``
+    vertices of the truth mesh (the model's nearest vertex; :mod:`..simulate.montecarlo.column_light`):
+    ``{"columns.light_ratio_median": [r, g, b], "columns.light_ratio_iqr": [[p25 ...], [p75 ...]],
+    "columns.truth_total_median": [...], "columns.points": n}``."""
+    from scipy.spatial import cKDTree
+
+    from ..simulate.montecarlo.column_light import scene_column_light
+
+    truth = scene_column_light(scene, n_points, photons, seed)
+    _, k = cKDTree(model.mesh.vertices).query(truth["points"])
+    A = model.mesh.vertex_areas.astype(np.float64)
+    mine = np.stack([A @ np.asarray(model.F_column(int(j)), np.float64) for j in k])
+    ratio = mine / np.maximum(truth["total"], 1e-12)
+    return {"columns.light_ratio_median": np.median(ratio, axis=0).round(4).tolist(),
+            "columns.light_ratio_iqr": np.percentile(ratio, [25, 75], axis=0).round(4).tolist(),
+            "columns.truth_total_median": np.median(truth["total"], axis=0).round(4).tolist(),
+            "columns.points": int(len(k))}
 
 
 def process_scene(folder: Path, label: str, args: list[str], log) -> tuple[Path, dict]:

@@ -133,7 +133,11 @@ def write_report(results, docs: Path, out: Path, sweep: bool = False) -> Path:
              "noise floor (Monte Carlo: RMS of its standard error over RMS of the truth; the diffusion truth is a "
              "quadrature, ~0.5 %). The Monte Carlo truth's noise adds to every render's error in quadrature, so "
              "the last column compares model and dipole with it removed (sqrt(rmse² − noise²)); the checks use "
-             "that ratio and show both. The spot-grid contrast is defined in the module's docstring.", ""]
+             "that ratio and show both. The spot-grid contrast is defined in the module's docstring. On the Monte "
+             "Carlo scenes the light of F's columns is checked at its source too: at 40 vertices of the truth mesh a "
+             "pencil beam of the truth engine gives the column's total diffuse reflectance "
+             "(`simulate/montecarlo/column_light.py`), against the total of the model's column at the nearest "
+             "vertex — under a broad light every column counts by its total.", ""]
     for r in results if not sweep else [x for x in results if x.label == "default"]:
         g = (r.stats.get("global") or {})
         tr = g.get("transport") or {}
@@ -142,6 +146,13 @@ def write_report(results, docs: Path, out: Path, sweep: bool = False) -> Path:
         lines.append(f"- closure: {closure_text(r.stats)}")
         sg = r.metrics.get("spot_grid_contrast")
         lines.append(f"- spot-grid contrast under `{UNIFORM_LIGHT}`: {_F(sg)}")
+        cl = r.metrics.get("columns.light_ratio_median")
+        if cl:
+            lo, hi = r.metrics.get("columns.light_ratio_iqr", [[None] * 3, [None] * 3])
+            lines.append(f"- light of F's columns (total diffuse reflectance) over the Monte Carlo truth's, at "
+                         f"{r.metrics.get('columns.points')} vertices: median {' / '.join(_F(x, 3) for x in cl)} "
+                         f"(IQR {', '.join(f'{_F(a, 2)}-{_F(b, 2)}' for a, b in zip(lo, hi))}; the truth's totals "
+                         f"{' / '.join(_F(x, 3) for x in r.metrics.get('columns.truth_total_median', []))})")
         if tr:
             lines.append(f"- F: {g.get('summary', '')}; spot spacing {_F(tr.get('spot_spacing_mm'), 2)} mm, scan "
                          f"{tr.get('mesh_vertices')} vertices (median edge {_F(tr.get('mesh_median_edge_mm'), 2)} mm)")
