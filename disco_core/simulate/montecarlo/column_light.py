@@ -11,8 +11,8 @@ leaves or is absorbed (:func:`.walk.walk`):
 
 ``F_t(0)`` the transmittance at normal incidence (the walk enters the beam weighted by it) and
 ``F_dr,ext`` the cosine-weighted hemispherical reflectance of the boundary seen from outside (the
-exitance a radiance ``F_t(θ_o) R_d / π`` carries). Checked on a half-space against the dipole
-(``tests/core/test_montecarlo_column_light.py``). It shares no code with ``disco_core.render`` or
+exitance a radiance ``F_t(θ_o) R_d / π`` carries). Checked on an index-matched half-space against the
+published 0.41495 and on a refractive one against the dipole (``tests/core/test_montecarlo_column_light.py``). It shares no code with ``disco_core.render`` or
 ``disco_core.optics`` (Fresnel is this package's own).
 """
 from __future__ import annotations
