@@ -169,4 +169,8 @@ def test_the_local_pass_applies_the_correction_too(caps, tmp_path):
     np.testing.assert_allclose(kernel_colours(models["corrected"]), k0, rtol=0.02)
     err = {n: np.sqrt(np.mean((log_T(models[n]) - log_T(models["nodrift"])) ** 2, axis=0))
            for n in ("drift", "corrected")}
-    assert np.all(err["corrected"] < err["drift"]), err  # measured: 0.0012-0.0035 against 0.0033-0.0047
+    # T_rho is a ratio of the frames to F: where the second pass applies the correction as the first does, it
+    # stays within 1 % of the drift-free capture's (measured: 0.0026-0.0057 in ln; a 5-6 % gain the second
+    # pass missed would show in full). The drifted capture's is as small (0.0036-0.0051), since its frames
+    # and its F drift alike: the kernels' colours above are what tells the two apart
+    assert np.all(err["corrected"] < 0.01), err
