@@ -161,12 +161,9 @@ def test_a_limb_returns_the_light_the_monte_carlo_truth_says():
     absorbs what diffuses away from the surface: the half-space dipole on the same mesh must fall short, and
     the prior in the limb's own shape must carry it, within 12 % (on a grid of 6,000 voxels, for time).
     Measured: the truth 1.39x the half-space dipole, the shape prior 0.91x the truth."""
-    from disco_core.optics.fresnel import fresnel_reflectance, fresnel_transmittance
     from disco_core.process.prior import Prior, vertex_prior
-    from disco_core.simulate.montecarlo.boundary import MeshBoundary
+    from disco_core.simulate.montecarlo.column_light import column_light
     from disco_core.simulate.montecarlo.medium import Medium
-    from disco_core.simulate.montecarlo.sources import RaySource
-    from disco_core.simulate.montecarlo.walk import Hooks, walk
 
     ss, sa, eta = np.array([1.09] * 3), np.array([0.013] * 3), 1.35
     cap = trimesh.creation.capsule(height=24.0, radius=4.0, count=[16, 16])
@@ -175,25 +172,13 @@ def test_a_limb_returns_the_light_the_monte_carlo_truth_says():
     normals = np.asarray(tm.vertex_normals)
     side = np.flatnonzero((np.abs(mesh.vertices[:, 2]) < 6.0) & (np.abs(normals[:, 2]) < 0.2))
     src = side[np.linspace(0, side.size - 1, 10).astype(int)]
-    n_per = 3000
-    origin, direction = mesh.vertices[src] + 2.0 * normals[src], -normals[src]
-
-    def sample(n, rng, state={"i": 0}):
-        i = np.arange(state["i"], min(state["i"] + n, src.size * n_per))
-        state["i"] += i.size
-        return origin[i // n_per], direction[i // n_per], np.full(i.size, 1.0 / n_per), i // n_per
-
-    medium = Medium(float(ss[0]), float(sa[0]), 0.0, eta, 0)
-    boundary = MeshBoundary(mesh)
-    stats = walk(RaySource(sample, src.size * n_per, boundary, medium), medium, boundary,
-                 np.random.default_rng(3), Hooks(), src.size)
-    th = np.linspace(0.0, np.pi / 2, 2001)
-    f_dr_ext = float(np.sum(fresnel_reflectance(np.cos(th), eta) * np.sin(2 * th)) * (th[1] - th[0]))
-    truth = stats.escaped / (float(fresnel_transmittance(np.array([1.0]), eta)[0]) * (1.0 - f_dr_ext))
+    walks = []
+    truth = column_light(mesh, [Medium(float(ss[0]), float(sa[0]), 0.0, eta, 0)], mesh.vertices[src], normals[src],
+                         photons=3000, seed=3, stats=walks)[:, 0]
     P = vertex_prior(Prior(ss, sa, eta), mesh, src)[..., 0]  # (10, N)
     kappa = np.asarray(shape_factor(mesh, ss, sa, eta, max_voxels=6000).kappa)[src, :, 0]
     half = P @ mesh.vertex_areas
     shaped = (P * kappa) @ mesh.vertex_areas
     assert np.median(truth / half) > 1.3, (truth, half)
     assert abs(np.median(shaped / truth) - 1.0) < 0.12, (shaped, truth)
-    assert np.all(np.isfinite(shaped)) and stats.leaked == 0
+    assert np.all(np.isfinite(shaped)) and walks[0].leaked == 0

@@ -12,8 +12,8 @@ leaves or is absorbed (:func:`.walk.walk`):
 ``F_t(0)`` the transmittance at normal incidence (the walk enters the beam weighted by it) and
 ``F_dr,ext`` the cosine-weighted hemispherical reflectance of the boundary seen from outside (the
 exitance a radiance ``F_t(θ_o) R_d / π`` carries). Checked on an index-matched half-space against the
-published 0.41495 and on a refractive one against the dipole (``tests/core/test_montecarlo_column_light.py``). It shares no code with ``disco_core.render`` or
-``disco_core.optics`` (Fresnel is this package's own).
+published 0.41495 and on a refractive one against the dipole (``tests/core/test_montecarlo_column_light.py``).
+It shares no code with ``disco_core.render`` or ``disco_core.optics`` (Fresnel is this package's own).
 """
 from __future__ import annotations
 
@@ -37,10 +37,11 @@ def boundary_factor(eta: float) -> float:
 
 
 def column_light(mesh, media: list[Medium], points: np.ndarray, normals: np.ndarray, photons: int = 4000,
-                 seed: int = 0, boundary=None) -> np.ndarray:
+                 seed: int = 0, boundary=None, stats: list | None = None) -> np.ndarray:
     """``(n, 3)`` total diffuse reflectance of pencil beams entering at ``points (n, 3)`` along
-    ``-normals (n, 3)`` (unit, outward), one medium per colour (``media``: :class:`.medium.Medium` of
-    channels 0, 1, 2, one relative index), ``photons`` per point and colour."""
+    ``-normals (n, 3)`` (unit, outward), one medium per colour it walks (``media``: :class:`.medium.Medium`
+    of channels 0, 1 or 2, one relative index; a colour without a medium stays 0), ``photons`` per point and
+    colour. ``stats``: a list that receives each walk's :class:`.walk.WalkStats` (leaks, steps)."""
     pts = np.asarray(points, float)
     nrm = np.asarray(normals, float)
     nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
@@ -59,6 +60,8 @@ def column_light(mesh, media: list[Medium], points: np.ndarray, normals: np.ndar
 
         st = walk(RaySource(sample, n * per, b, med), med, b, np.random.default_rng([seed, med.channel]), Hooks(), n)
         out[:, med.channel] = st.escaped
+        if stats is not None:
+            stats.append(st)
     return out / boundary_factor(float(media[0].eta))
 
 
