@@ -115,6 +115,17 @@ def _trust_value(text: str) -> float:
     return x
 
 
+def _shape_bound_value(text: str) -> float:
+    """``--shape-bound``: a ratio >= 1, or inf."""
+    try:
+        x = float(text)
+    except ValueError:
+        x = float("nan")
+    if not (x >= 1.0):
+        raise InputError(f"--shape-bound {text}", "disco process", "give inf or a ratio >= 1 (1: the vertex pair's)")
+    return x
+
+
 def _cmd_process(a) -> int:
     from .process.pipeline import ProcessOptions, process_capture
 
@@ -150,6 +161,7 @@ def _cmd_process(a) -> int:
     opts.global_term.shape_prior = a.shape_prior == "on"
     opts.global_term.shape_prior_voxels = a.shape_prior_voxels
     opts.global_term.prior_fit = a.prior_fit
+    opts.global_term.residual.shape_bound = _shape_bound_value(a.shape_bound)
     opts.global_term.local_energy_factor = None if a.local_energy == "off" else _local_energy_value(a.local_energy)
     opts.global_term.residual_trust = None if a.residual_trust == "cv" else _trust_value(a.residual_trust)
     stats = process_capture(a.capture, a.out, opts, progress=_Progress(a.quiet))
@@ -334,6 +346,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="residual estimator: fit the prior to the scan's radial profile, each distance weighted "
                         "by its share of the light (energy, default), or to every sample's log alike (log, the "
                         "earlier fit: it buys the near peak with the far light; docs/processing.md)")
+    s.add_argument("--shape-bound", default="inf", metavar="{inf,RATIO}",
+                   help="residual estimator: the shape factor that divides the measured light is the spot's own, "
+                        "held within RATIO of the one at the vertex pair F multiplies (inf, default: unbounded; "
+                        "1: the vertex pair's alone; docs/processing.md)")
     s.add_argument("--shape-prior-voxels", type=int, default=20_000, metavar="N",
                    help="the shape prior's grid: about N voxels in the volume (default 20000; its time grows as "
                         "N squared, the error of the grid's steps falls: docs/processing.md)")

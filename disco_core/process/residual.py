@@ -68,6 +68,9 @@ LOCAL_ENERGY_RADIUS = 2.0
 #: ... the neighbourhood: at most this many nearest vertices
 _LOCAL_ENERGY_NEIGHBOURS = 48
 
+#: :attr:`ResidualOptions.shape_bound` by default
+SHAPE_BOUND = float("inf")
+
 #: rows per block when forming F = P_vertex x q
 _ROW_BLOCK = 128
 
@@ -83,6 +86,14 @@ class ResidualOptions:
     min_normal_cos: float = 0.5  # ... and only where the vertex normal agrees with the spot's
     detect_sigma: float = DETECT_SIGMA  # censoring threshold (noise sigmas of the mean)
     min_prior_snr: float = 1.0  # an entry steers the fill only where the prior predicts this many noise sigmas
+    #: how far the shape factor at the spot may depart from the one at the vertex pair (a ratio >= 1). The
+    #: measured light is divided by ``P_spot x kappa_spot`` (kappa from the spot's own face: it carries the
+    #: shape's change between spot and vertex) and F multiplies ``P_vertex x kappa[r, k]``; where the two
+    #: kappas part by orders of magnitude (a narrow gap the voxel solve resolves at one and not at the other)
+    #: that turned noise-level light into F entries hundreds of times the prior. The ratio of sums' divisor is
+    #: held within this factor of ``kappa[r, k] x sum P_spot``. 1: the vertex pair's shape factor alone (a
+    #: measured entry is then the spots' light moved by the dipole); inf: the spot's as it is
+    shape_bound: float = SHAPE_BOUND
 
     def check(self) -> None:
         if self.bandwidth_mm is not None and not (self.bandwidth_mm > 0 and np.isfinite(self.bandwidth_mm)):
@@ -91,6 +102,9 @@ class ResidualOptions:
             raise InputError(f"neighbours = {self.neighbours}", "ResidualOptions", "give a whole number >= 1")
         if not (self.reach > 0 and np.isfinite(self.reach)):
             raise InputError(f"reach = {self.reach}", "ResidualOptions", "give a number of bandwidths > 0")
+        if not (float(self.shape_bound) >= 1.0):
+            raise InputError(f"shape_bound = {self.shape_bound}", "ResidualOptions",
+                             "give a ratio >= 1 (1: the vertex pair's shape factor; inf: the spot's unbounded)")
 
 
 def spot_spacing_mm(points: np.ndarray) -> float:
@@ -159,7 +173,8 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
     samples, of the prior's predictions for them and of their noise sigmas, ``[r, k]`` = row r, column k
     (the residual is ``num / den``) — and statistics. ``spot_weight (n_spots,)`` multiplies each spot's
     weight (0: left out, as the cross-validation of :mod:`.residual_trust` does). ``kappa (N, N, 3)``: the
-    shape factor of :mod:`.shape_prior`; the prior is then ``spot_prior x kappa``."""
+    shape factor of :mod:`.shape_prior`; the prior is then ``spot_prior x kappa``, kappa taken at the spot's
+    face and held within ``options.shape_bound`` of kappa at the vertex pair ``[r, k]``."""
     N = mesh.n_vertices
     num = np.zeros((N, N, 3), np.float32)
     den = np.zeros((N, N, 3), np.float32)
@@ -171,6 +186,9 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
     T = transfer_weights(mesh, spots["point"], nrm, conf, h, options.reach, options.min_normal_cos)
     T.eliminate_zeros()
     st = {"prior_seconds": 0.0, "transfer_seconds": 0.0, "samples": 0}
+    bound = float(options.shape_bound)
+    kappa_at_spot = kappa is not None and bound > 1.0  # the divisor from the spot's shape factor
+    plain = np.zeros((N, N, 3), np.float32) if kappa_at_spot and np.isfinite(bound) else None  # ... and without it
     views = sorted({b.view for b in samples.blocks})
     # one prior evaluation per distinct spot (cameras at one turntable angle see the same spots): all rows
     spot_of, first = distinct_spots(spots)
@@ -188,9 +206,11 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
         new = [u for u in need if u not in cache]
         if new:
             Pn = spot_prior(prior, mesh, beams, first[new]).astype(np.float32)  # (len(new), N, 3)
-            Pn *= at_spots(kappa, mesh.faces, spots["face"][first[new]], spots["bary"][first[new]])
-            cache.update(zip(new, Pn))
-        P = np.stack([cache[u] for u in spot_of[vs]])[:, rows]  # (len(vs), n, 3)
+            Kn = at_spots(kappa, mesh.faces, spots["face"][first[new]], spots["bary"][first[new]]) \
+                if kappa_at_spot else np.ones((len(new), 1, 1), np.float32)
+            cache.update(zip(new, zip(Pn * Kn, Pn)))
+        P = np.stack([cache[u][0] for u in spot_of[vs]])[:, rows]  # (len(vs), n, 3)
+        P0 = None if plain is None else np.stack([cache[u][1] for u in spot_of[vs]])[:, rows]
         st["prior_seconds"] += time.perf_counter() - t0
         t1 = time.perf_counter()
         for b in blocks:
@@ -204,7 +224,8 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
             bs = b.spots if every else b.spots[keep]
             vals = b.values if every else b.values[keep]
             sig = b.sigma() if every else b.sigma()[keep]
-            Pc = np.maximum(P[np.searchsorted(vs, bs), :, c], np.float32(1e-30))
+            iv = np.searchsorted(vs, bs)
+            Pc = np.maximum(P[iv, :, c], np.float32(1e-30))
             m = np.ones(vals.shape, np.float32) if b.mask is None else (b.mask if every else b.mask[keep]).astype(np.float32)
             w_rows = b.conf[None, :] * m  # (a, n)
             Tb = T[bs]  # (a, N) sparse
@@ -215,9 +236,17 @@ def accumulate(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior, 
             ix = np.ix_(rows, cols)  # ratio of sums: measured over predicted, weight x confidence
             num[ix + (c,)] += np.asarray(Tc @ (vals * w_rows)).T
             den[ix + (c,)] += np.asarray(Tc @ (Pc * w_rows)).T
+            if plain is not None:
+                plain[ix + (c,)] += np.asarray(Tc @ (np.maximum(P0[iv, :, c], np.float32(1e-30)) * w_rows)).T
             nsg[ix + (c,)] += np.asarray(Tc @ (sig * w_rows)).T
             st["samples"] += int(m.sum())
         st["transfer_seconds"] += time.perf_counter() - t1
+    if kappa is not None and not kappa_at_spot:  # the prior of entry [r, k] is P_spot x kappa[r, k]
+        den *= kappa
+    elif plain is not None:  # P_spot x kappa_spot, held within the bound of P_spot x kappa[r, k]
+        plain *= kappa
+        np.clip(den, plain / np.float32(bound), plain * np.float32(bound), out=den)
+        del plain
     return num, den, nsg, st
 
 

@@ -249,3 +249,49 @@ def test_transport_decimation_never_fails_on_a_sliver(monkeypatch):
     t = transport.decimate(user, 100)
     check_mesh(t.vertices, t.faces)
     assert t.n_faces == len(ico.faces) and t.n_vertices == len(ico.vertices)
+
+
+def test_a_measured_entry_is_the_spots_light_whatever_the_shape_factor_says(homogeneous):
+    """Divided by the shape factor of the vertex pair F multiplies it by again (``shape_bound=1``), a measured
+    entry of F is the spots' light moved by the dipole alone: the same under a shape factor that jumps
+    30-fold between neighbouring vertices (a narrow gap the voxel solve sees at one vertex and not at the
+    next) as under none. Divided by the shape factor at the spot's face (``inf``), the jump between the
+    spot and the vertex multiplies the entry; a bound of 2 holds it within 2x."""
+    from disco_core.process.prior import vertex_prior
+    from disco_core.process.prior_fit import fit_prior
+    from disco_core.process.residual import ResidualOptions, estimate
+
+    ds, store, sp, beams, eta = _samples(homogeneous)
+    mesh = ds.mesh
+    prior = fit_prior(mesh, store, sp, beams, eta).prior
+    rng = np.random.default_rng(3)
+    g = np.exp(rng.uniform(-1.7, 1.7, (mesh.n_vertices, 3))).astype(np.float32)  # per vertex, 0.18-5.5
+    kappa = g[:, None, :] * g[None, :, :]  # symmetric, rough from one vertex to the next
+    P = vertex_prior(prior, mesh, np.arange(mesh.n_vertices))
+    plain = estimate(mesh, store, sp, beams, prior)
+    F0 = P * plain.q
+    ratio = {}
+    for where, bound in (("vertex", 1.0), ("spot", float("inf")), ("bound", 2.0)):
+        rr = estimate(mesh, store, sp, beams, prior, ResidualOptions(shape_bound=bound), kappa=kappa)
+        both = plain.known & rr.known
+        both &= ~np.eye(mesh.n_vertices, dtype=bool)
+        assert both.sum() > 1000 and np.all(np.isfinite(rr.q))
+        ratio[where] = (P * rr.q * kappa)[both] / F0[both]
+    # the fill blends the few entries measured one way only with their filled mirror (measured: 99 % of
+    # the entries within 1 %, the spot's shape factor 0.10-6.3x at its 1st and 99th percentiles)
+    dev = np.abs(ratio["vertex"] - 1)
+    assert np.median(dev) < 1e-3 and np.percentile(dev, 99) < 0.02, np.percentile(dev, [50, 99, 100])
+    assert np.percentile(np.abs(np.log(ratio["spot"])), 99) > 1.0  # what the spot's shape factor does to the same light
+    assert np.percentile(np.abs(np.log(ratio["bound"])), 99) < np.log(2.0) + 0.02  # ... held within its bound
+
+
+def test_shape_bound_is_checked():
+    from disco_core.cli import _shape_bound_value
+    from disco_core.errors import InputError
+    from disco_core.process.residual import ResidualOptions
+
+    with pytest.raises(InputError, match="shape_bound"):
+        ResidualOptions(shape_bound=0.5).check()
+    with pytest.raises(InputError, match="--shape-bound"):
+        _shape_bound_value("wide")
+    assert _shape_bound_value("inf") == float("inf") and _shape_bound_value("3") == 3.0
