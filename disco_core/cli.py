@@ -160,6 +160,7 @@ def _cmd_process(a) -> int:
         opts.global_term.exit_factor = True
     opts.global_term.shape_prior = a.shape_prior == "on"
     opts.global_term.shape_prior_voxels = a.shape_prior_voxels
+    opts.global_term.radial_profile = a.radial_profile == "on"
     opts.global_term.prior_fit = a.prior_fit
     opts.global_term.residual.shape_bound = _shape_bound_value(a.shape_bound)
     opts.global_term.local_energy_factor = None if a.local_energy == "off" else _local_energy_value(a.local_energy)
@@ -346,10 +347,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="residual estimator: fit the prior to the scan's radial profile, each distance weighted "
                         "by its share of the light (energy, default), or to every sample's log alike (log, the "
                         "earlier fit: it buys the near peak with the far light; docs/processing.md)")
-    s.add_argument("--shape-bound", default="inf", metavar="{inf,RATIO}",
+    s.add_argument("--radial-profile", choices=["on", "off"], default="on",
+                   help="residual estimator: the prior times the scan's own radial profile over it, a factor of "
+                        "the distance per colour measured from the spots (on, default), so that entries no camera "
+                        "saw keep the profile's light; off: the dipole in the shape alone (docs/processing.md)")
+    s.add_argument("--shape-bound", default="2", metavar="{inf,RATIO}",
                    help="residual estimator: the shape factor that divides the measured light is the spot's own, "
-                        "held within RATIO of the one at the vertex pair F multiplies (inf, default: unbounded; "
-                        "1: the vertex pair's alone; docs/processing.md)")
+                        "held within RATIO of the one at the vertex pair F multiplies (default 2; inf: unbounded, "
+                        "as before; 1: the vertex pair's alone; docs/processing.md)")
     s.add_argument("--shape-prior-voxels", type=int, default=20_000, metavar="N",
                    help="the shape prior's grid: about N voxels in the volume (default 20000; its time grows as "
                         "N squared, the error of the grid's steps falls: docs/processing.md)")

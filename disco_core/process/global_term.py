@@ -34,6 +34,7 @@ from .prior_fit import OBJECTIVES, fit_prior
 from .residual import (LOCAL_ENERGY_FACTOR, LOCAL_ENERGY_RADIUS, ResidualOptions, cap_local_excess,
                        conserve_energy, estimate, form)
 from .residual_trust import apply_trust, choose_trust
+from .radial_profile import apply_profile, measure_profile
 from .shape_prior import MAX_VOXELS, MIN_VOXELS, shape_factor
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
 from .spot_samples import SpotSamples
@@ -70,6 +71,8 @@ class GlobalOptions:
     # diffusion solve's shape factor; False: the half-space dipole alone, as before
     prior_fit: str = "energy"  # the prior's fit (:data:`.prior_fit.OBJECTIVES`): the scan's radial profile weighted by
     # light (default) or every sample's log alike ("log", the earlier fit; it lost the far light, docs/processing.md)
+    radial_profile: bool = True  # the prior times the scan's own radial profile over it (:mod:`.radial_profile`):
+    # False: dipole x shape factor alone, as before
     shape_prior_voxels: int = MAX_VOXELS  # the solve's grid: about this many voxels in the volume (the cost
     # grows as its square, the far-light error of the boundary's steps falls; :mod:`.shape_prior`)
 
@@ -212,6 +215,13 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
                               max_voxels=options.shape_prior_voxels)
             kappa, shape_stats = sf.kappa, sf.stats
             stages["shape_prior"] = time.perf_counter() - t
+        radial = None
+        if options.radial_profile:
+            t = time.perf_counter()
+            prof = measure_profile(tmesh, store, spots, beams, pf.prior, kappa)
+            kappa = apply_profile(None if kappa is None else kappa.copy(), tmesh, prof)  # (the solve's cache is read-only)
+            radial = prof.stats()
+            stages["radial_profile"] = time.perf_counter() - t
         t = time.perf_counter()
         rr = estimate(tmesh, store, spots, beams, pf.prior, options.residual, fill,
                       progress=(lambda i, n: progress("fill", i, n)) if progress else None, kappa=kappa)
@@ -222,7 +232,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         else:
             trust = {"lam": [float(options.residual_trust)] * 3, "fixed": True}
         apply_trust(rr.q, np.asarray(trust["lam"], float))
-        if kappa is not None:  # the residual was taken against dipole x kappa: F carries both
+        if kappa is not None:  # the residual was taken against dipole x kappa (x the radial profile): F carries both
             rr.q *= kappa
             del kappa
         stages["residual_trust"] = time.perf_counter() - t
@@ -234,7 +244,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
                               engine)
             stages["exit_factor"] = time.perf_counter() - t
         del store
-        meta = {"prior": pf.stats(), "shape_prior": shape_stats, "transport": tr.info, "residual": rr.stats, "residual_trust": trust,
+        meta = {"prior": pf.stats(), "shape_prior": shape_stats, "radial_profile": radial, "transport": tr.info, "residual": rr.stats, "residual_trust": trust,
                 "resample": res.stats,
                 "exit_factor": None if ef is None else ef.stats}
         arrays = {"q": rr.q, "diag_cols": rr.columns, "diag_before": rr.columns_before, "diag_known": rr.columns_known, "known": rr.known, "reached": rr.reached, "row_confidence": res.row_confidence,

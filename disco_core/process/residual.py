@@ -68,8 +68,8 @@ LOCAL_ENERGY_RADIUS = 2.0
 #: ... the neighbourhood: at most this many nearest vertices
 _LOCAL_ENERGY_NEIGHBOURS = 48
 
-#: :attr:`ResidualOptions.shape_bound` by default
-SHAPE_BOUND = float("inf")
+#: :attr:`ResidualOptions.shape_bound` by default (chosen on the tuning scenes, docs/tuning.md)
+SHAPE_BOUND = 2.0
 
 #: rows per block when forming F = P_vertex x q
 _ROW_BLOCK = 128

@@ -295,3 +295,52 @@ def test_shape_bound_is_checked():
     with pytest.raises(InputError, match="--shape-bound"):
         _shape_bound_value("wide")
     assert _shape_bound_value("inf") == float("inf") and _shape_bound_value("3") == 3.0
+
+
+def test_the_radial_profile_carries_the_light_the_fit_cannot(homogeneous):
+    """The samples of the two-length profile above (no dipole): the fitted dipole times the measured radial
+    profile (:mod:`disco_core.process.radial_profile`) predicts the samples' light in every distance bin
+    it measured within 10 % and their total within 3 %, where the fit alone misses bins by more (measured:
+    under 2 % against 12 %); on the homogeneous
+    capture itself (a dipole truth) the profile stays within 15 % of 1."""
+    from disco_core.optics.dipole import dipole_rd
+    from disco_core.process.prior_fit import coefficients, fit_prior, pair_weights, radial_grid
+    from disco_core.process.radial_profile import apply_profile, measure_profile
+    from disco_core.process.spot_samples import SpotSamples
+
+    ds, store, sp, beams, eta = _samples(homogeneous)
+    mesh = ds.mesh
+    fit = fit_prior(mesh, store, sp, beams, eta)
+    own = measure_profile(mesh, store, sp, beams, fit.prior, None)
+    for c in range(3):
+        assert len(own.factor[c]) >= 5 and np.all(np.abs(np.asarray(own.factor[c]) - 1) < 0.15), own.stats()
+
+    grid = radial_grid(60.0)
+    sig = lambda length, one_minus_albedo: coefficients(np.log(one_minus_albedo), np.log(length))
+    mix = 0.5 * dipole_rd(grid, *sig(2.0, 0.02), eta) + 0.5 * dipole_rd(grid, *sig(7.0, 0.002), eta)
+    fake = SpotSamples()
+    for b in store.blocks:
+        W = pair_weights(mesh, beams, np.repeat(b.spots, b.rows.size), np.tile(b.rows, b.spots.size), grid)
+        fake.blocks.append(type(b)(b.view, b.color, b.spots, b.rows, b.conf,
+                                   (W @ mix).reshape(b.values.shape).astype(np.float32), b.mask, b.sigma_row,
+                                   b.spot_factor))
+    fit = fit_prior(mesh, fake, sp, beams, eta)
+    prof = measure_profile(mesh, fake, sp, beams, fit.prior, None)
+    kappa = apply_profile(None, mesh, prof)
+    assert kappa.shape == (mesh.n_vertices, mesh.n_vertices, 3) and np.allclose(kappa, kappa.transpose(1, 0, 2))
+    b = next(b for b in fake.blocks if b.color == 0)
+    S, R = np.repeat(b.spots, b.rows.size), np.tile(b.rows, b.spots.size)
+    y = b.values.ravel().astype(float)
+    P = pair_weights(mesh, beams, S, R, grid) @ dipole_rd(grid, fit.prior.sigma_s_prime[0], fit.prior.sigma_a[0], eta)
+    d = np.linalg.norm(mesh.vertices[R] - sp["point"][S], axis=1)
+    Pc = P * prof(d, 0)
+    edges = np.geomspace(0.5, max(prof.distance_mm[0]), 8)  # (beyond its last bin the profile is held constant)
+    bins = np.digitize(d, edges)
+    before, after = [], []
+    for k in range(1, len(edges)):
+        i = bins == k
+        if y[i].sum() > 1e-3 * y.sum():
+            before.append(y[i].sum() / P[i].sum()), after.append(y[i].sum() / Pc[i].sum())
+    before, after = np.abs(np.log(before)), np.abs(np.log(after))
+    assert len(after) >= 5 and after.max() < np.log(1.1) and after.max() < before.max(), (before, after)
+    assert abs(y.sum() / Pc.sum() - 1) < 0.03, y.sum() / Pc.sum()
