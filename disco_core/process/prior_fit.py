@@ -205,6 +205,17 @@ def _fit_profile(W, grid, y, bin_of, weight, eta, x0, fit: bool = True) -> tuple
     return sol.x, np.exp(-sol.fun / np.maximum(sw, 1e-12))
 
 
+def gather_samples(blocks, X: np.ndarray, spots: dict):
+    """Every sample of ``blocks`` (one colour's :class:`.spot_samples.SampleBlock`): ``(spot, row, value,
+    sigma, usable mask, distance from the spot's point to the row's vertex in mm)``, each ``(n,)``."""
+    S = np.concatenate([np.repeat(b.spots, b.rows.size) for b in blocks])
+    Rw = np.concatenate([np.tile(b.rows, b.spots.size) for b in blocks])
+    Y = np.concatenate([b.values.ravel() for b in blocks]).astype(np.float64)
+    Sg = np.concatenate([b.sigma().ravel() for b in blocks]).astype(np.float64)
+    M = np.concatenate([np.ones(b.values.size, bool) if b.mask is None else b.mask.ravel() for b in blocks])
+    return S, Rw, Y, Sg, M, np.linalg.norm(X[Rw] - spots["point"][S], axis=1)
+
+
 def fit_prior(mesh: Mesh, samples, spots: dict, beams: BeamHits, eta: float, seed: int = 0,
               objective: str = "energy") -> PriorFit:
     """Fit the homogeneous prior to the spot samples (``SpotSamples``; ``spots``: the spot table, whose
@@ -224,13 +235,7 @@ def fit_prior(mesh: Mesh, samples, spots: dict, beams: BeamHits, eta: float, see
         if not blocks:
             raise ProcessingError(f"no accepted laser frames in colour {'rgb'[c]}", "the capture",
                                   "check the capture's frames and the spot detection")
-        # gather (spot, row, value, sigma, distance) of every sample, then subsample
-        S = np.concatenate([np.repeat(b.spots, b.rows.size) for b in blocks])
-        Rw = np.concatenate([np.tile(b.rows, b.spots.size) for b in blocks])
-        Y = np.concatenate([b.values.ravel() for b in blocks]).astype(np.float64)
-        Sg = np.concatenate([b.sigma().ravel() for b in blocks]).astype(np.float64)
-        M = np.concatenate([np.ones(b.values.size, bool) if b.mask is None else b.mask.ravel() for b in blocks])
-        d = np.linalg.norm(X[Rw] - spots["point"][S], axis=1)
+        S, Rw, Y, Sg, M, d = gather_samples(blocks, X, spots)  # every sample, then subsample
         sel = _select(d, M & (Y > FIT_MIN_SNR * Sg), edge, rng)
         if sel.size < 20:
             raise ProcessingError(f"only {sel.size} samples above {FIT_MIN_SNR:g} sigma in colour {'rgb'[c]}",
@@ -274,4 +279,4 @@ def fit_prior(mesh: Mesh, samples, spots: dict, beams: BeamHits, eta: float, see
     return PriorFit(Prior(ss, sa, float(eta)), rms, counts, warns, time.perf_counter() - t0, objective, profile)
 
 
-__all__ = ["PriorFit", "fit_prior", "pair_weights", "radial_grid", "coefficients", "FIT_MIN_SNR", "OBJECTIVES"]
+__all__ = ["PriorFit", "fit_prior", "gather_samples", "pair_weights", "radial_grid", "coefficients", "FIT_MIN_SNR", "OBJECTIVES"]

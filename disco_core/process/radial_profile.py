@@ -30,7 +30,7 @@ import numpy as np
 from ..geometry.mesh import Mesh
 from ..optics.dipole import dipole_rd
 from .prior import BeamHits, Prior
-from .prior_fit import _profile_bins, pair_weights, radial_grid
+from .prior_fit import _profile_bins, gather_samples, pair_weights, radial_grid
 
 #: the correction's range: at most this factor either way
 MAX_FACTOR = 2.0
@@ -78,12 +78,7 @@ def measure_profile(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Pr
         if not blocks:
             dist.append(()), fac.append(())
             continue
-        S = np.concatenate([np.repeat(b.spots, b.rows.size) for b in blocks])
-        Rw = np.concatenate([np.tile(b.rows, b.spots.size) for b in blocks])
-        Y = np.concatenate([b.values.ravel() for b in blocks]).astype(np.float64)
-        Sg = np.concatenate([b.sigma().ravel() for b in blocks]).astype(np.float64)
-        M = np.concatenate([np.ones(b.values.size, bool) if b.mask is None else b.mask.ravel() for b in blocks])
-        d = np.linalg.norm(X[Rw] - spots["point"][S], axis=1)
+        S, Rw, Y, Sg, M, d = gather_samples(blocks, X, spots)
         pick, bin_of, _, _ = _profile_bins(d, Y, Sg, M, area[Rw], edge, np.random.default_rng((seed, 2, c)))
         if pick.size == 0:
             dist.append(()), fac.append(())
