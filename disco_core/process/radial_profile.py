@@ -2,13 +2,13 @@
 residual is filled against; §3.2: R_d's fall-off).
 
 The prior is the dipole (fitted to the scan, :mod:`.prior_fit`) times the shape factor κ of
-:mod:`.shape_prior`. Two parameters per colour cannot follow a profile that is no dipole: on the Monte
-Carlo tuning figure (a skin, η 1.35) the measured light stood at 0.91x the fit within 0.6 mm and at 1.12x
-at 3–8 mm. The residual restores that at every entry a spot measured, but the entries no camera saw —
-the far side of a limb, the body's flank, the columns between spots — are filled from the residual of
-their neighbourhood, and wherever the fill has little to go on it falls back on the prior. There the
-profile's excess was lost: against pencil beams of the Monte Carlo truth, the model's columns carried
-0.73–0.79 of the truth's red light 2–8 mm from the point of entry.
+:mod:`.shape_prior`. Two parameters per colour cannot follow a profile that is no dipole, and κ is a
+diffusion solve: on the Monte Carlo tuning figure (a skin, η 1.35) the scan's light stood at 0.85–0.90x
+dipole × κ up to 3 mm from the spot and at 1.1–1.7x at 6–15 mm in red (0.79–0.93 in green and blue). The
+residual restores that at every entry a spot measured, but the entries no camera saw — the far side of a
+limb, the body's flank, the columns between spots — are filled from the residual of their neighbourhood,
+and wherever the fill has little to go on it falls back on the prior: against pencil beams of the Monte
+Carlo truth, the model's columns carried 0.73–0.76 of the truth's red light 2–8 mm from the point of entry.
 
 So the prior is corrected by a factor of the distance alone, per colour, measured as the ratio of sums of
 the scan's samples over their prediction (κ included) per log-spaced distance bin — the bins of the
@@ -19,7 +19,10 @@ constant beyond — and clipped to ``[1 / MAX_FACTOR, MAX_FACTOR]``:
     κ'[r, k] = κ[r, k] · c(|x_r − x_k|)
 
 Every later step takes κ' as it took κ, so a measured entry keeps its measured light (the residual is
-taken against the corrected prior) and only what the fill supplies changes.
+taken against the corrected prior) and only what the fill supplies changes. It does not close the gap
+above: on that figure the columns carry 0.85 / 0.90 / 0.94 of the truth's light with it and 0.86 / 0.90 /
+0.95 without (with the shape bound of :mod:`.residual`); what it buys under the relit lights, a few
+percent, is in docs/tuning.md.
 """
 from __future__ import annotations
 
