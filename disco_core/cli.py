@@ -158,9 +158,11 @@ def _cmd_process(a) -> int:
         opts.global_term.edge_per_spacing = a.transport_edge
     if a.exit_factor:
         opts.global_term.exit_factor = True
-    opts.global_term.shape_prior = a.shape_prior == "on"
+    opts.global_term.shape_prior = a.shape_prior != "off"
+    opts.global_term.shape_prior_method = "montecarlo" if a.shape_prior == "montecarlo" else "diffusion"
+    opts.global_term.shape_prior_photons = a.shape_prior_photons
     opts.global_term.shape_prior_voxels = a.shape_prior_voxels
-    opts.global_term.radial_profile = a.radial_profile == "on"
+    opts.global_term.radial_profile = a.radial_profile
     opts.global_term.prior_fit = a.prior_fit
     opts.global_term.residual.shape_bound = _shape_bound_value(a.shape_bound)
     opts.global_term.local_energy_factor = None if a.local_energy == "off" else _local_energy_value(a.local_energy)
@@ -340,17 +342,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--local-energy", default="1.5", metavar="{off,FACTOR}",
                    help="residual estimator: a column of F may hold at most FACTOR times the median light of the "
                         "columns within two spot spacings (default 1.5); off: only the global energy limit")
-    s.add_argument("--shape-prior", choices=["on", "off"], default="on",
-                   help="residual estimator: the prior in the object's own shape, a diffusion solve in the scanned "
-                        "volume times the dipole (on, default); off: the half-space dipole alone")
+    s.add_argument("--shape-prior", choices=["on", "montecarlo", "off"], default="on",
+                   help="residual estimator: the prior in the object's own shape, the dipole times a shape factor "
+                        "from a diffusion solve in the scanned volume (on, default) or from photons traced through "
+                        "it (montecarlo: no diffusion approximation, slower); off: the half-space dipole alone")
+    s.add_argument("--shape-prior-photons", type=int, default=None, metavar="N",
+                   help="residual estimator, --shape-prior montecarlo: photons per transport vertex and colour "
+                        "(default 1000; the noise of the factor falls as 1/sqrt(N), the time grows as N)")
     s.add_argument("--prior-fit", choices=["energy", "log"], default="energy",
                    help="residual estimator: fit the prior to the scan's radial profile, each distance weighted "
                         "by its share of the light (energy, default), or to every sample's log alike (log, the "
                         "earlier fit: it buys the near peak with the far light; docs/processing.md)")
-    s.add_argument("--radial-profile", choices=["on", "off"], default="on",
+    s.add_argument("--radial-profile", choices=["vertex", "hat", "off"], default="vertex",
                    help="residual estimator: the prior times the scan's own radial profile over it, a factor of "
-                        "the distance per colour measured from the spots (on, default), so that entries no camera "
-                        "saw keep the profile's light; off: the dipole in the shape alone (docs/processing.md)")
+                        "the distance per colour measured from the spots, so that entries no camera saw keep the "
+                        "profile's light: vertex (default) each distance bin's ratio at the vertex pair's "
+                        "distance; hat: a factor of the kernel solved inside the samples' hat averages; off: the "
+                        "dipole in the shape alone (docs/processing.md)")
     s.add_argument("--shape-bound", default="2", metavar="{inf,RATIO}",
                    help="residual estimator: the shape factor that divides the measured light is the spot's own, "
                         "held within RATIO of the one at the vertex pair F multiplies (default 2; inf: unbounded, "

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,18 +29,19 @@ from ..geometry.mesh import Mesh, make_mesh
 from ..geometry.raycast import first_hits
 from .holefill import FillOptions, diagnostic_columns, fill_holes
 from .mass import delump_rows
-from .prior import Prior, beam_hits
+from .prior import Prior, RadialProfile, beam_hits
 from .prior_fit import OBJECTIVES, fit_prior
 from .residual import (LOCAL_ENERGY_FACTOR, LOCAL_ENERGY_RADIUS, ResidualOptions, cap_local_excess,
                        conserve_energy, estimate, form)
 from .residual_trust import apply_trust, choose_trust
-from .radial_profile import apply_profile, measure_profile
+from .radial_profile import MODES as PROFILE_MODES, apply_profile, measure_profile
 from .shape_prior import MAX_VOXELS, MIN_VOXELS, shape_factor
 from .resample import SPOT_FIELDS, ResampleOptions, Resampled, effective_optics, resample_capture
 from .spot_samples import SpotSamples
 from .transport import choose_transport
 
 ESTIMATORS = ("residual", "paper")
+SHAPE_METHODS = ("diffusion", "montecarlo")
 RESOLUTIONS = ("auto", "mesh")
 
 
@@ -71,8 +72,13 @@ class GlobalOptions:
     # diffusion solve's shape factor; False: the half-space dipole alone, as before
     prior_fit: str = "energy"  # the prior's fit (:data:`.prior_fit.OBJECTIVES`): the scan's radial profile weighted by
     # light (default) or every sample's log alike ("log", the earlier fit; it lost the far light, docs/processing.md)
-    radial_profile: bool = True  # the prior times the scan's own radial profile over it (:mod:`.radial_profile`):
-    # False: dipole x shape factor alone, as before
+    radial_profile: str = "vertex"  # the prior times the scan's own radial profile over it (:mod:`.radial_profile`,
+    # :data:`.radial_profile.MODES`): "vertex" a factor of the vertex pair's distance, "hat" a factor of the kernel
+    # solved inside the samples' hat averages (docs/tuning.md: not better on the Monte Carlo figure), "off"
+    # dipole x shape factor alone
+    shape_prior_method: str = "diffusion"  # the shape factor from a diffusion solve (:mod:`.shape_prior`) or from
+    # photons traced through the volume ("montecarlo", :mod:`.shape_mc`: no diffusion approximation, slower)
+    shape_prior_photons: int | None = None  # "montecarlo": photons per transport vertex and colour (None: default)
     shape_prior_voxels: int = MAX_VOXELS  # the solve's grid: about this many voxels in the volume (the cost
     # grows as its square, the far-light error of the boundary's steps falls; :mod:`.shape_prior`)
 
@@ -89,6 +95,15 @@ class GlobalOptions:
         if self.residual_trust is not None and not (0.0 <= float(self.residual_trust) <= 1.0):
             raise InputError(f"residual_trust = {self.residual_trust}", "ProcessOptions",
                              "give a number in [0, 1] (1: the residual as estimated) or leave it to the cross-validation")
+        if self.shape_prior_method not in SHAPE_METHODS:
+            raise InputError(f"shape_prior_method = {self.shape_prior_method!r}", "ProcessOptions",
+                             f"use one of {SHAPE_METHODS}")
+        if self.shape_prior_photons is not None and not (isinstance(self.shape_prior_photons, (int, np.integer))
+                                                         and 10 <= self.shape_prior_photons <= 10**6):
+            raise InputError(f"shape_prior_photons = {self.shape_prior_photons}", "ProcessOptions",
+                             "give a whole number of photons per vertex in [10, 1000000]")
+        if self.radial_profile not in PROFILE_MODES:
+            raise InputError(f"radial_profile = {self.radial_profile!r}", "ProcessOptions", f"use one of {PROFILE_MODES}")
         if self.prior_fit not in OBJECTIVES:
             raise InputError(f"prior_fit = {self.prior_fit!r}", "ProcessOptions", f"use one of {OBJECTIVES}")
         if not (isinstance(self.shape_prior_voxels, (int, np.integer)) and MIN_VOXELS <= self.shape_prior_voxels <= 10**6):
@@ -211,24 +226,32 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         kappa, shape_stats = None, None
         if options.shape_prior:
             t = time.perf_counter()
-            sf = shape_factor(tmesh, pf.prior.sigma_s_prime, pf.prior.sigma_a, pf.prior.eta,
-                              max_voxels=options.shape_prior_voxels)
+            if options.shape_prior_method == "montecarlo":
+                from .shape_mc import PHOTONS_PER_VERTEX, mc_shape_factor
+
+                sf = mc_shape_factor(tmesh, pf.prior, options.shape_prior_photons or PHOTONS_PER_VERTEX)
+            else:
+                sf = shape_factor(tmesh, pf.prior.sigma_s_prime, pf.prior.sigma_a, pf.prior.eta,
+                                  max_voxels=options.shape_prior_voxels)
             kappa, shape_stats = sf.kappa, sf.stats
             stages["shape_prior"] = time.perf_counter() - t
-        radial = None
-        if options.radial_profile:
+        radial, prior = None, pf.prior
+        if options.radial_profile != "off":
             t = time.perf_counter()
-            prof = measure_profile(tmesh, store, spots, beams, pf.prior, kappa)
-            kappa = apply_profile(None if kappa is None else kappa.copy(), tmesh, prof)  # (the solve's cache is read-only)
-            radial = prof.stats()
+            prof = measure_profile(tmesh, store, spots, beams, pf.prior, kappa, mode=options.radial_profile)
+            if options.radial_profile == "hat":  # inside the kernel: every hat average below sees it
+                prior = replace(pf.prior, profile=prof)
+            else:
+                kappa = apply_profile(None if kappa is None else kappa.copy(), tmesh, prof)  # (the solve's cache is read-only)
+            radial = {**prof.stats(), "mode": options.radial_profile}
             stages["radial_profile"] = time.perf_counter() - t
         t = time.perf_counter()
-        rr = estimate(tmesh, store, spots, beams, pf.prior, options.residual, fill,
+        rr = estimate(tmesh, store, spots, beams, prior, options.residual, fill,
                       progress=(lambda i, n: progress("fill", i, n)) if progress else None, kappa=kappa)
         stages["residual"] = time.perf_counter() - t
         t = time.perf_counter()
         if options.residual_trust is None:
-            trust = choose_trust(tmesh, store, spots, beams, pf.prior, options.residual, fill, kappa=kappa).stats
+            trust = choose_trust(tmesh, store, spots, beams, prior, options.residual, fill, kappa=kappa).stats
         else:
             trust = {"lam": [float(options.residual_trust)] * 3, "fixed": True}
         apply_trust(rr.q, np.asarray(trust["lam"], float))
@@ -240,7 +263,7 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
         ef = None
         if options.exit_factor:
             t = time.perf_counter()
-            ef = _exit_factor(ds, mesh, resample, tr, store, spots, beams, pf.prior, rr.q, P, beam_r, progress,
+            ef = _exit_factor(ds, mesh, resample, tr, store, spots, beams, prior, rr.q, P, beam_r, progress,
                               engine)
             stages["exit_factor"] = time.perf_counter() - t
         del store
@@ -263,8 +286,10 @@ def _residual(ds, mesh: Mesh, resample: ResampleOptions, fill: FillOptions, opti
     P = sp.csr_matrix((arrays["P_data"], arrays["P_indices"], arrays["P_indptr"]),
                       shape=(mesh.n_vertices, tmesh.n_vertices))
     same = bool(meta["transport"].get("decimated") is False)
+    radial = meta.get("radial_profile") or {}
     prior = Prior(np.asarray(meta["prior"]["sigma_s_prime"]), np.asarray(meta["prior"]["sigma_a"]),
-                  float(meta["prior"]["eta"]))
+                  float(meta["prior"]["eta"]),
+                  RadialProfile.from_stats(radial) if radial.get("mode") == "hat" else None)
     t = time.perf_counter()
     out = None
     if work is not None and 12 * mesh.n_vertices ** 2 > F_MEMORY_MAX_BYTES:  # F on disk: a bounded working set

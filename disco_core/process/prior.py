@@ -55,22 +55,77 @@ BEAM_RULE = ((0.0, 0.0, 0.5),) + tuple((1.0, j * np.pi / 3.0, 1.0 / 12.0) for j 
 _PAIR_BLOCK = 1 << 20
 
 
+#: a radial profile's correction is held within this factor either way (:class:`RadialProfile`)
+PROFILE_MAX_FACTOR = 2.0
+
+
+@dataclass(frozen=True)
+class RadialProfile:
+    """A correction of the dipole by a factor of the distance alone, per colour (:mod:`.radial_profile`):
+    nodes ``distance_mm`` and their ``factor`` (an empty colour: 1). Between nodes ``ln c`` is linear in
+    ``ln d`` or, ``smooth``, a monotone cubic (PCHIP) of it — what a factor inside the kernel needs, so that
+    the far expansion's derivatives of ``R c`` stay finite; held constant beyond the first and last node,
+    and clipped to ``[1 / PROFILE_MAX_FACTOR, PROFILE_MAX_FACTOR]``."""
+
+    distance_mm: tuple
+    factor: tuple
+    smooth: bool = False
+
+    def __call__(self, d: np.ndarray, c: int) -> np.ndarray:
+        """``c(d)`` for distances ``d`` (mm) in colour ``c``."""
+        x, f = np.asarray(self.distance_mm[c], float), np.asarray(self.factor[c], float)
+        d = np.asarray(d, float)
+        if x.size == 0:
+            return np.ones(d.shape)
+        lf = np.log(np.clip(f, 1.0 / PROFILE_MAX_FACTOR, PROFILE_MAX_FACTOR))
+        if x.size == 1:
+            return np.full(d.shape, float(np.exp(lf[0])))
+        lx = np.log(x)
+        t = np.log(np.maximum(d, 1e-6))
+        if not self.smooth:
+            return np.exp(np.interp(t, lx, lf))
+        from scipy.interpolate import PchipInterpolator
+
+        return np.exp(PchipInterpolator(lx, lf)(np.clip(t, lx[0], lx[-1])))
+
+    def key(self) -> tuple:
+        return (self.smooth,) + tuple(tuple(np.round(np.asarray(a, float), 9)) for a in (*self.distance_mm, *self.factor))
+
+    def stats(self) -> dict:
+        return {"distance_mm": [np.round(x, 3).tolist() for x in map(np.asarray, self.distance_mm)],
+                "factor": [np.round(f, 6).tolist() for f in map(np.asarray, self.factor)],
+                "max_factor": PROFILE_MAX_FACTOR, "smooth": self.smooth}
+
+    @staticmethod
+    def from_stats(st: dict) -> "RadialProfile":
+        return RadialProfile(tuple(tuple(x) for x in st["distance_mm"]), tuple(tuple(f) for f in st["factor"]),
+                             bool(st.get("smooth", False)))
+
+
 @dataclass(frozen=True)
 class Prior:
-    """A homogeneous dipole material, per channel R, G, B (mm^-1), and the relative index ``eta``."""
+    """A homogeneous dipole material, per channel R, G, B (mm^-1), and the relative index ``eta``;
+    ``profile``: the scan's radial profile over the dipole, multiplied into the kernel itself (so every hat
+    average of :func:`vertex_prior` and :func:`spot_prior` sees it point by point; None: the dipole)."""
 
     sigma_s_prime: np.ndarray
     sigma_a: np.ndarray
     eta: float
+    profile: RadialProfile | None = None
 
     def radial(self, d) -> np.ndarray:
-        """``R_d(d) (len(d), 3)`` mm^-2 for distances ``d (q,)`` mm (the closed form)."""
+        """``R_d(d) c(d) (len(d), 3)`` mm^-2 for distances ``d (q,)`` mm (the dipole's closed form, times the
+        profile when there is one)."""
         d = np.asarray(d, np.float64).reshape(-1, 1)
-        return dipole_rd(d, self.sigma_s_prime[None, :], self.sigma_a[None, :], self.eta)
+        out = dipole_rd(d, self.sigma_s_prime[None, :], self.sigma_a[None, :], self.eta)
+        if self.profile is not None:
+            out = out * np.stack([self.profile(d[:, 0], c) for c in range(3)], axis=1)
+        return out
 
     def table(self) -> "RadialTable":
         """The kernel and its 2D Laplacian tabulated for fast look-ups (built once per prior)."""
-        key = (tuple(np.round(self.sigma_s_prime, 12)), tuple(np.round(self.sigma_a, 12)), float(self.eta))
+        key = (tuple(np.round(self.sigma_s_prime, 12)), tuple(np.round(self.sigma_a, 12)), float(self.eta),
+               None if self.profile is None else self.profile.key())
         t = _TABLES.get(key)
         if t is None:
             t = _TABLES[key] = RadialTable.build(self)
@@ -508,5 +563,5 @@ def check_prior(prior: Prior, where: str = "prior") -> Prior:
     return prior
 
 
-__all__ = ["Prior", "FanMoments", "fan_moments", "hat_prior", "vertex_prior", "rows_from_points", "face_rule", "BeamHits", "beam_hits",
+__all__ = ["Prior", "RadialProfile", "PROFILE_MAX_FACTOR", "FanMoments", "fan_moments", "hat_prior", "vertex_prior", "rows_from_points", "face_rule", "BeamHits", "beam_hits",
            "spot_prior", "check_prior", "BEAM_RULE", "FAR_FAN_RADII"]

@@ -7,68 +7,58 @@ diffusion solve: on the Monte Carlo tuning figure (a skin, η 1.35) the scan's l
 dipole × κ up to 3 mm from the spot and at 1.1–1.7x at 6–15 mm in red (0.79–0.93 in green and blue). The
 residual restores that at every entry a spot measured, but the entries no camera saw — the far side of a
 limb, the body's flank, the columns between spots — are filled from the residual of their neighbourhood,
-and wherever the fill has little to go on it falls back on the prior: against pencil beams of the Monte
-Carlo truth, the model's columns carried 0.73–0.76 of the truth's red light 2–8 mm from the point of entry.
+and wherever the fill has little to go on it falls back on the prior.
 
-So the prior is corrected by a factor of the distance alone, per colour, measured as the ratio of sums of
-the scan's samples over their prediction (κ included) per log-spaced distance bin — the bins of the
-profile fit (:func:`.prior_fit._profile_bins`: all usable samples, bins above the noise), each bin's
-ratio at its light-weighted mean distance, linear in ``ln c`` against ``ln d`` between them and held
-constant beyond — and clipped to ``[1 / MAX_FACTOR, MAX_FACTOR]``:
+So the prior is corrected by a factor c of the distance alone, per colour, measured on the scan's samples
+in the log-spaced distance bins of the profile fit (:func:`.prior_fit._profile_bins`: all usable samples,
+bins above the noise), one node per bin at its light-weighted mean distance
+(:class:`.prior.RadialProfile`: ``ln c`` linear in ``ln d`` between nodes — a monotone cubic inside the
+kernel — held beyond, clipped to ``[1 / MAX_FACTOR, MAX_FACTOR]``). Two ways, :data:`MODES`:
 
-    κ'[r, k] = κ[r, k] · c(|x_r − x_k|)
+- ``"vertex"`` (default): each bin's ratio of sums itself, as a factor of the vertex pair's distance
+  outside the averages, ``κ'[r, k] = κ[r, k] c(|x_r − x_k|)``.
+- ``"hat"``: c is a factor of the *kernel*, ``R(d) -> R(d) c(d)`` inside every hat average
+  (:attr:`.prior.Prior.profile`), and its nodes are solved so that the hat-averaged predictions match the
+  samples' sums in every bin (least squares on the bins' log ratios, a weak penalty on the second
+  differences of ``ln c``). A sample is a hat average — over the transport mesh's hats, about a spot
+  spacing wide — and near the spot the light there comes mostly from the hat's near edge: on the Monte
+  Carlo tuning figure (hats 2.4 mm) pencil beams of the truth stood at 1.0–1.1x the dipole within 1.4 mm
+  and 1.15–1.65x at 1.4–12 mm, while the bins' ratios stayed within 0.85–1.23 (red, to 12 mm) — the rise was averaged
+  into the near field. Solving for c inside the averages undoes that — and finds the samples' own pointwise
+  ratio at 1.05 at 0.5 mm, 0.71–0.82 at 0.7–1.7 mm and 1.15–1.24 at 4–9 mm in red there: a spot is no
+  pencil beam. Relit, it was not better on that figure (docs/tuning.md), so it is an option.
 
-Every later step takes κ' as it took κ, so a measured entry keeps its measured light (the residual is
-taken against the corrected prior) and only what the fill supplies changes. It does not close the gap
-above: on that figure the columns carry 0.85 / 0.90 / 0.94 of the truth's light with it and 0.86 / 0.90 /
-0.95 without (with the shape bound of :mod:`.residual`); what it buys under the relit lights, a few
-percent, is in docs/tuning.md.
+Either way every later step takes the corrected prior as it took the prior, so a measured entry keeps its
+measured light (the residual is taken against the corrected prior) and only what the fill supplies
+changes. What each buys under the relit lights is in docs/tuning.md.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+import scipy.sparse as sp
 
 from ..geometry.mesh import Mesh
 from ..optics.dipole import dipole_rd
-from .prior import BeamHits, Prior
+from .prior import PROFILE_MAX_FACTOR, BeamHits, Prior, RadialProfile
 from .prior_fit import _profile_bins, gather_samples, pair_weights, radial_grid
 
 #: the correction's range: at most this factor either way
-MAX_FACTOR = 2.0
-
-
-@dataclass(frozen=True)
-class RadialProfile:
-    """Per colour: the bins' light-weighted mean distances ``distance_mm`` and their measured / predicted
-    ratios ``factor`` (empty: no correction in that colour)."""
-
-    distance_mm: tuple
-    factor: tuple
-
-    def __call__(self, d: np.ndarray, c: int) -> np.ndarray:
-        """``c(d)`` for distances ``d`` (mm) in colour ``c`` (1 where that colour has no bins)."""
-        x, f = np.asarray(self.distance_mm[c], float), np.asarray(self.factor[c], float)
-        d = np.asarray(d, float)
-        if x.size == 0:
-            return np.ones(d.shape)
-        lf = np.log(np.clip(f, 1.0 / MAX_FACTOR, MAX_FACTOR))
-        if x.size == 1:
-            return np.full(d.shape, float(np.exp(lf[0])))
-        return np.exp(np.interp(np.log(np.maximum(d, 1e-6)), np.log(x), lf))
-
-    def stats(self) -> dict:
-        return {"distance_mm": [np.round(x, 3).tolist() for x in map(np.asarray, self.distance_mm)],
-                "factor": [np.round(f, 4).tolist() for f in map(np.asarray, self.factor)],
-                "max_factor": MAX_FACTOR}
+MAX_FACTOR = PROFILE_MAX_FACTOR
+#: the ways of applying it (module docstring)
+MODES = ("hat", "vertex", "off")
+#: the deconvolution's penalty on the second differences of ln c (per node, against the bins' unit-weight
+#: log ratios): weak, it only steadies nodes the bins hardly see
+SMOOTHING = 0.05
 
 
 def measure_profile(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Prior,
-                    kappa: np.ndarray | None, seed: int = 0) -> RadialProfile:
+                    kappa: np.ndarray | None, seed: int = 0, mode: str = "vertex") -> RadialProfile:
     """The scan's measured light over ``dipole x kappa`` (``kappa (N, N, 3)`` on ``mesh``, None: the dipole
-    alone) per distance bin and colour (module docstring). ``spots``: the spot table whose rows index
-    ``beams``."""
+    alone) per distance bin and colour (module docstring); ``mode`` ``"hat"``: the kernel's factor solved
+    inside the hat averages (for :attr:`.prior.Prior.profile`), ``"vertex"``: the bins' ratios of sums.
+    ``spots``: the spot table whose rows index ``beams``."""
+    from scipy.optimize import least_squares
+
     X = mesh.vertices
     edge = float(np.median(mesh.edge_lengths))
     grid = radial_grid(float(np.linalg.norm(np.ptp(X, axis=0))) + 4.0 * float(mesh.edge_lengths.max()) + 2.0)
@@ -87,17 +77,30 @@ def measure_profile(mesh: Mesh, samples, spots: dict, beams: BeamHits, prior: Pr
             dist.append(()), fac.append(())
             continue
         s, r = S[pick], Rw[pick]
-        P = pair_weights(mesh, beams, s, r, grid) @ dipole_rd(grid, prior.sigma_s_prime[c], prior.sigma_a[c], prior.eta)
-        if kappa is not None:
-            P = P * np.einsum("mj,mj->m", bary[s], kappa[r[:, None], faces[s], c].astype(np.float64))
+        W = pair_weights(mesh, beams, s, r, grid)
+        R = dipole_rd(grid, prior.sigma_s_prime[c], prior.sigma_a[c], prior.eta)
+        k = 1.0 if kappa is None else np.einsum("mj,mj->m", bary[s], kappa[r[:, None], faces[s], c].astype(np.float64))
         y = Y[pick]
         nb = int(bin_of.max()) + 1
         sy = np.bincount(bin_of, y, nb)
         ok = sy > 0
-        ratio = sy / np.maximum(np.bincount(bin_of, P, nb), 1e-300)
-        at = np.bincount(bin_of, y * d[pick], nb) / np.maximum(sy, 1e-300)
-        dist.append(tuple(at[ok])), fac.append(tuple(ratio[ok]))
-    return RadialProfile(tuple(dist), tuple(fac))
+        ratio = sy / np.maximum(np.bincount(bin_of, (W @ R) * k, nb), 1e-300)
+        at = (np.bincount(bin_of, y * d[pick], nb) / np.maximum(sy, 1e-300))[ok]
+        ratio = ratio[ok]
+        if mode == "hat" and at.size >= 2:
+            Bsum = sp.csr_matrix((np.ones(len(bin_of)), (bin_of, np.arange(len(bin_of)))), shape=(nb, len(bin_of)))[ok]
+            ly = np.log(sy[ok])
+            lim = np.log(MAX_FACTOR)
+
+            def resid(u, at=at, W=W, R=R, k=k, Bsum=Bsum, ly=ly):
+                cg = RadialProfile((tuple(at),), (tuple(np.exp(u)),), smooth=True)(grid, 0)
+                pred = Bsum @ ((W @ (R * cg)) * k)
+                return np.r_[np.log(np.maximum(pred, 1e-300)) - ly, SMOOTHING * np.diff(u, 2)]
+
+            u0 = np.clip(np.log(ratio), -lim + 1e-6, lim - 1e-6)
+            ratio = np.exp(least_squares(resid, u0, bounds=(-lim, lim), x_scale=0.1).x)
+        dist.append(tuple(at)), fac.append(tuple(ratio))
+    return RadialProfile(tuple(dist), tuple(fac), smooth=mode == "hat")
 
 
 def apply_profile(kappa: np.ndarray | None, mesh: Mesh, profile: RadialProfile) -> np.ndarray:
@@ -113,4 +116,4 @@ def apply_profile(kappa: np.ndarray | None, mesh: Mesh, profile: RadialProfile) 
     return out
 
 
-__all__ = ["RadialProfile", "measure_profile", "apply_profile", "MAX_FACTOR"]
+__all__ = ["RadialProfile", "measure_profile", "apply_profile", "MAX_FACTOR", "MODES"]

@@ -297,6 +297,43 @@ def test_shape_bound_is_checked():
     assert _shape_bound_value("inf") == float("inf") and _shape_bound_value("3") == 3.0
 
 
+def _dipole_scan(d, mode):
+    """The homogeneous capture's samples (a dipole truth), after checking that its radial profile in
+    ``mode`` stays within 15 % of 1: ``(mesh, samples, spots, beams, eta)``."""
+    from disco_core.process.prior_fit import fit_prior
+    from disco_core.process.radial_profile import measure_profile
+
+    ds, store, sp, beams, eta = _samples(d)
+    fit = fit_prior(ds.mesh, store, sp, beams, eta)
+    own = measure_profile(ds.mesh, store, sp, beams, fit.prior, None, mode=mode)
+    for c in range(3):
+        assert len(own.factor[c]) >= 5 and np.all(np.abs(np.asarray(own.factor[c]) - 1) < 0.15), own.stats()
+    return ds.mesh, store, sp, beams, eta
+
+
+def _two_lengths(eta):
+    """A pointwise profile no dipole takes: half a short (2 mm), half a long (7 mm) diffusion length."""
+    from disco_core.optics.dipole import dipole_rd
+    from disco_core.process.prior_fit import coefficients
+
+    sig = lambda length, one_minus_albedo: coefficients(np.log(one_minus_albedo), np.log(length))
+    return lambda r: 0.5 * dipole_rd(r, *sig(2.0, 0.02), eta) + 0.5 * dipole_rd(r, *sig(7.0, 0.002), eta)
+
+
+def _profile_samples(mesh, store, beams, grid, profile):
+    """``store``'s samples replaced by what ``profile`` predicts for each, through its beam into its hat."""
+    from disco_core.process.prior_fit import pair_weights
+    from disco_core.process.spot_samples import SpotSamples
+
+    fake = SpotSamples()
+    for b in store.blocks:
+        W = pair_weights(mesh, beams, np.repeat(b.spots, b.rows.size), np.tile(b.rows, b.spots.size), grid)
+        fake.blocks.append(type(b)(b.view, b.color, b.spots, b.rows, b.conf,
+                                   (W @ profile(grid)).reshape(b.values.shape).astype(np.float32), b.mask,
+                                   b.sigma_row, b.spot_factor))
+    return fake
+
+
 def test_the_radial_profile_carries_the_light_the_fit_cannot(homogeneous):
     """The samples of the two-length profile above (no dipole): the fitted dipole times the measured radial
     profile (:mod:`disco_core.process.radial_profile`) predicts the samples' light in every distance bin
@@ -304,28 +341,15 @@ def test_the_radial_profile_carries_the_light_the_fit_cannot(homogeneous):
     under 2 % against 12 %); on the homogeneous
     capture itself (a dipole truth) the profile stays within 15 % of 1."""
     from disco_core.optics.dipole import dipole_rd
-    from disco_core.process.prior_fit import coefficients, fit_prior, pair_weights, radial_grid
+    from disco_core.process.prior_fit import fit_prior, pair_weights, radial_grid
     from disco_core.process.radial_profile import apply_profile, measure_profile
-    from disco_core.process.spot_samples import SpotSamples
 
-    ds, store, sp, beams, eta = _samples(homogeneous)
-    mesh = ds.mesh
-    fit = fit_prior(mesh, store, sp, beams, eta)
-    own = measure_profile(mesh, store, sp, beams, fit.prior, None)
-    for c in range(3):
-        assert len(own.factor[c]) >= 5 and np.all(np.abs(np.asarray(own.factor[c]) - 1) < 0.15), own.stats()
+    mesh, store, sp, beams, eta = _dipole_scan(homogeneous, "vertex")
 
     grid = radial_grid(60.0)
-    sig = lambda length, one_minus_albedo: coefficients(np.log(one_minus_albedo), np.log(length))
-    mix = 0.5 * dipole_rd(grid, *sig(2.0, 0.02), eta) + 0.5 * dipole_rd(grid, *sig(7.0, 0.002), eta)
-    fake = SpotSamples()
-    for b in store.blocks:
-        W = pair_weights(mesh, beams, np.repeat(b.spots, b.rows.size), np.tile(b.rows, b.spots.size), grid)
-        fake.blocks.append(type(b)(b.view, b.color, b.spots, b.rows, b.conf,
-                                   (W @ mix).reshape(b.values.shape).astype(np.float32), b.mask, b.sigma_row,
-                                   b.spot_factor))
+    fake = _profile_samples(mesh, store, beams, grid, _two_lengths(eta))
     fit = fit_prior(mesh, fake, sp, beams, eta)
-    prof = measure_profile(mesh, fake, sp, beams, fit.prior, None)
+    prof = measure_profile(mesh, fake, sp, beams, fit.prior, None, mode="vertex")
     kappa = apply_profile(None, mesh, prof)
     assert kappa.shape == (mesh.n_vertices, mesh.n_vertices, 3) and np.allclose(kappa, kappa.transpose(1, 0, 2))
     b = next(b for b in fake.blocks if b.color == 0)
@@ -344,3 +368,75 @@ def test_the_radial_profile_carries_the_light_the_fit_cannot(homogeneous):
     before, after = np.abs(np.log(before)), np.abs(np.log(after))
     assert len(after) >= 5 and after.max() < np.log(1.1) and after.max() < before.max(), (before, after)
     assert abs(y.sum() / Pc.sum() - 1) < 0.03, y.sum() / Pc.sum()
+
+
+def test_the_radial_profile_inside_the_hats_recovers_the_point_profile(homogeneous):
+    """Samples are hat averages; a profile whose ratio to the dipole changes within a hat's width is
+    averaged into its near field. The ``"hat"`` profile (a factor of the kernel, solved inside the averages)
+    recovers the pointwise ratio of the two-length truth above to the fitted dipole at its interior nodes
+    within 3 % and predicts every bin's light within 3 %; the bins' ratios themselves (``"vertex"``) stand
+    further from the pointwise truth (measured on the pebble, whose hats are small: under 1 % against 5 %;
+    the first and last node, beyond which the factor is held, 4 % and 6 %). On the homogeneous capture (a
+    dipole truth) it stays within 15 % of 1."""
+    from dataclasses import replace
+
+    from disco_core.optics.dipole import dipole_rd
+    from disco_core.process.prior import vertex_prior
+    from disco_core.process.prior_fit import fit_prior, pair_weights, radial_grid
+    from disco_core.process.radial_profile import measure_profile
+
+    mesh, store, sp, beams, eta = _dipole_scan(homogeneous, "hat")
+
+    grid = radial_grid(60.0)
+    truth = _two_lengths(eta)
+    fake = _profile_samples(mesh, store, beams, grid, truth)
+    fit = fit_prior(mesh, fake, sp, beams, eta)
+    hat = measure_profile(mesh, fake, sp, beams, fit.prior, None, mode="hat")
+    vertex = measure_profile(mesh, fake, sp, beams, fit.prior, None, mode="vertex")
+    x = np.asarray(hat.distance_mm[0])
+    point = truth(x) / dipole_rd(x, fit.prior.sigma_s_prime[0], fit.prior.sigma_a[0], eta)
+    err_hat = np.abs(np.log(np.asarray(hat.factor[0]) / point))
+    err_vertex = np.abs(np.log(np.asarray(vertex.factor[0]) / point))
+    inner = slice(1, -1)
+    assert len(x) >= 5 and err_hat[inner].max() < np.log(1.03), (err_hat, err_vertex)
+    assert err_hat[inner].max() < err_vertex[inner].max() and err_hat.max() < np.log(1.12), (err_hat, err_vertex)
+
+    # the prior with the profile inside: every bin's light
+    prior = replace(fit.prior, profile=hat)
+    b = next(b for b in fake.blocks if b.color == 0)
+    S, R = np.repeat(b.spots, b.rows.size), np.tile(b.rows, b.spots.size)
+    y = b.values.ravel().astype(float)
+    Pc = pair_weights(mesh, beams, S, R, grid) @ prior.radial(grid)[:, 0]
+    d = np.linalg.norm(mesh.vertices[R] - sp["point"][S], axis=1)
+    edges = np.geomspace(0.5, max(x), 8)
+    bins = np.digitize(d, edges)
+    dev = [abs(np.log(y[bins == k].sum() / Pc[bins == k].sum())) for k in range(1, len(edges))
+           if y[bins == k].sum() > 1e-3 * y.sum()]
+    assert len(dev) >= 5 and max(dev) < np.log(1.03), dev
+    # the vertex prior takes it too (the far expansion's derivatives of R c stay finite)
+    V = vertex_prior(prior, mesh, np.arange(4))
+    assert np.all(np.isfinite(V)) and np.all(V > 0)
+
+
+def test_the_profile_and_shape_options_are_checked_and_parsed():
+    """The options of the profile and the shape factor: bad values are refused by name, the CLI's choices
+    reach :class:`~disco_core.process.global_term.GlobalOptions`, and a profile inside the kernel survives
+    the checkpoint's statistics (smooth interpolation and all)."""
+    from disco_core.cli import build_parser
+    from disco_core.errors import InputError
+    from disco_core.process.global_term import GlobalOptions
+    from disco_core.process.prior import RadialProfile
+
+    for bad in ({"radial_profile": "on"}, {"shape_prior_method": "photons"}, {"shape_prior_photons": 5}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            GlobalOptions(**bad).check()
+    GlobalOptions(radial_profile="hat", shape_prior_method="montecarlo", shape_prior_photons=200).check()
+    a = build_parser().parse_args(["process", "c", "--out", "o", "--radial-profile", "hat", "--shape-prior",
+                                   "montecarlo", "--shape-prior-photons", "300"])
+    assert (a.radial_profile, a.shape_prior, a.shape_prior_photons) == ("hat", "montecarlo", 300)
+    assert build_parser().parse_args(["process", "c", "--out", "o"]).radial_profile == "vertex"
+    prof = RadialProfile(((0.5, 2.0, 6.0),) * 3, ((0.9, 1.2, 1.5),) * 3, smooth=True)
+    again = RadialProfile.from_stats(prof.stats())
+    d = np.linspace(0.1, 20.0, 50)
+    assert again.smooth and np.allclose(again(d, 1), prof(d, 1), rtol=1e-6)
+    assert np.allclose(RadialProfile(prof.distance_mm, prof.factor)(d, 0)[[0, -1]], [0.9, 1.5])  # held beyond

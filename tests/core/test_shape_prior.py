@@ -161,20 +161,11 @@ def test_a_limb_returns_the_light_the_monte_carlo_truth_says():
     absorbs what diffuses away from the surface: the half-space dipole on the same mesh must fall short, and
     the prior in the limb's own shape must carry it, within 12 % (on a grid of 6,000 voxels, for time).
     Measured: the truth 1.39x the half-space dipole, the shape prior 0.91x the truth."""
-    from disco_core.process.prior import Prior, vertex_prior
-    from disco_core.simulate.montecarlo.column_light import column_light
-    from disco_core.simulate.montecarlo.medium import Medium
+    from limb_truth import ETA as eta, SA as sa, SS as ss, limb_truth
 
-    ss, sa, eta = np.array([1.09] * 3), np.array([0.013] * 3), 1.35
-    cap = trimesh.creation.capsule(height=24.0, radius=4.0, count=[16, 16])
-    tm = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(cap.vertices, cap.faces, max_edge=3.0))
-    mesh = make_mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
-    normals = np.asarray(tm.vertex_normals)
-    side = np.flatnonzero((np.abs(mesh.vertices[:, 2]) < 6.0) & (np.abs(normals[:, 2]) < 0.2))
-    src = side[np.linspace(0, side.size - 1, 10).astype(int)]
-    walks = []
-    truth = column_light(mesh, [Medium(float(ss[0]), float(sa[0]), 0.0, eta, 0)], mesh.vertices[src], normals[src],
-                         photons=3000, seed=3, stats=walks)[:, 0]
+    from disco_core.process.prior import Prior, vertex_prior
+
+    mesh, src, truth, walks = limb_truth()
     P = vertex_prior(Prior(ss, sa, eta), mesh, src)[..., 0]  # (10, N)
     kappa = np.asarray(shape_factor(mesh, ss, sa, eta, max_voxels=6000).kappa)[src, :, 0]
     half = P @ mesh.vertex_areas
