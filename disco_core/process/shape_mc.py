@@ -36,7 +36,8 @@ ratio is taken is the noise's remedy: a pair's estimate rests on the photons of 
 seven hats, and one no photon reached takes its neighbours'. Far pairs (beyond :data:`NEAR_EDGES` median
 edges) whose whole neighbourhood no photon connected keep :data:`~.shape_prior.KAPPA_MIN`; the factor is
 clipped to ``[KAPPA_MIN, KAPPA_MAX]`` like the solve's. The statistics report the far light's gain per
-column (median, 5th and 95th percentiles), the unconnected pairs, the photons and the time.
+column (median, 5th and 95th percentiles), the unconnected pairs, the weight lost through holes of the mesh
+(0 on a closed scan), the photons and the time.
 
 The walker shares no code with the truth engine of :mod:`disco_core.simulate` (its own loop, the model's
 Fresnel and ray casting), so validating against that engine stays a test of the method, not of shared
@@ -90,8 +91,9 @@ def _isotropic(n: int, rng) -> np.ndarray:
 
 
 def _step(p: _Photons, t_hit: np.ndarray, normal: np.ndarray, sigma_t: float, albedo: float, eta: float, rng):
-    """One event for every photon: ``(leaves (n,) bool, exit weights (n,))``; ``p`` is updated in place.
-    ``t_hit`` the distance to the boundary along ``p.dir`` (inf: none), ``normal`` the outward normal there."""
+    """One event for every photon: ``(leaves (n,) bool, lost weight)``, ``p`` updated in place (a leaving
+    photon stands at its exit point). ``t_hit`` the distance to the boundary along ``p.dir`` (inf: none),
+    ``normal`` the outward normal there."""
     n = len(p.w)
     s = rng.exponential(1.0 / sigma_t, n)
     scatter = s < t_hit
@@ -112,12 +114,13 @@ def _step(p: _Photons, t_hit: np.ndarray, normal: np.ndarray, sigma_t: float, al
     p.pos[r] = hit[reflect] - _EPS * nj[reflect]
     p.pos[j[~reflect]] = hit[~reflect]
     lost = ~scatter & ~np.isfinite(t_hit)  # no boundary ahead: outside the volume (a leak of the mesh)
+    lost_weight = float(p.w[lost].sum())
     p.w[lost] = 0.0
     small = p.w < ROULETTE_WEIGHT
     survive = rng.random(n) < ROULETTE_SURVIVAL
     p.w[small & ~survive & ~leaves] = 0.0
     p.w[small & survive & ~leaves] /= ROULETTE_SURVIVAL
-    return leaves
+    return leaves, lost_weight
 
 
 def flat_profile(sigma_s_prime: float, sigma_a: float, eta: float, photons: int = FLAT_PHOTONS, seed: int = 0,
@@ -139,7 +142,7 @@ def flat_profile(sigma_s_prime: float, sigma_a: float, eta: float, photons: int 
             break
         dz = p.dir[:, 2]
         t = np.where(dz > 0, -p.pos[:, 2] / np.maximum(dz, 1e-300), np.inf)
-        leaves = _step(p, t, np.broadcast_to(up, p.pos.shape), st, sigma_s_prime / st, eta, rng)
+        leaves, _ = _step(p, t, np.broadcast_to(up, p.pos.shape), st, sigma_s_prime / st, eta, rng)
         rho = np.hypot(p.pos[leaves, 0], p.pos[leaves, 1])
         b = np.searchsorted(edges, rho, side="right") - 1
         ok = (b >= 0) & (b < len(acc))
@@ -152,15 +155,17 @@ def flat_profile(sigma_s_prime: float, sigma_a: float, eta: float, photons: int 
 
 
 def walk_mesh(mesh: Mesh, sigma_s_prime: float, sigma_a: float, eta: float, photons_per_vertex: int,
-              seed: int = 0) -> np.ndarray:
-    """``G (K, K) float64``: light out through each vertex's hat (rows) per photon entering along the inward
-    normal at each vertex (columns), per mm² of the hat (module docstring), before symmetrising."""
+              seed: int = 0) -> tuple[np.ndarray, float]:
+    """``(G (K, K) float64, leaked)``: light out through each vertex's hat (rows) per photon entering along
+    the inward normal at each vertex (columns), per mm² of the hat (module docstring), before symmetrising;
+    and the fraction of the photons' weight lost through holes of the mesh (a ray that met no boundary)."""
     K = mesh.n_vertices
     rng = np.random.default_rng(seed)
     st = sigma_s_prime + sigma_a
     albedo = sigma_s_prime / st
     nrm = mesh.vertex_normals
     G = np.zeros(K * K)
+    leaked = 0.0
     src_all = np.repeat(np.arange(K), photons_per_vertex)
     fn = mesh.face_normals
     for b0 in range(0, len(src_all), BATCH):
@@ -172,14 +177,16 @@ def walk_mesh(mesh: Mesh, sigma_s_prime: float, sigma_a: float, eta: float, phot
             hit, face, point, bary = first_hits(mesh, p.pos, p.dir)
             t = np.where(hit, np.linalg.norm(point - p.pos, axis=1), np.inf)
             normal = fn[np.maximum(face, 0)]
-            leaves = _step(p, t, normal, st, albedo, eta, rng)
+            leaves, lost = _step(p, t, normal, st, albedo, eta, rng)
+            leaked += lost
             if leaves.any():
                 f = mesh.faces[face[leaves]]
                 wv = bary[leaves] * p.w[leaves, None]
                 np.add.at(G, (f * K + p.src[leaves, None]).ravel(), wv.ravel())
             keep = ~leaves & (p.w > 0)
             p = _Photons(p.pos[keep], p.dir[keep], p.w[keep], p.src[keep])
-    return G.reshape(K, K) / (mesh.vertex_areas[:, None] * photons_per_vertex)
+    areas = np.maximum(mesh.vertex_areas, 1e-12)  # (a vertex of no area receives nothing: 0, not inf)
+    return G.reshape(K, K) / (areas[:, None] * photons_per_vertex), leaked / max(len(src_all), 1)
 
 
 def _point_pairs(mesh: Mesh):
@@ -245,7 +252,7 @@ def mc_shape_factor(mesh: Mesh, prior: Prior, photons_per_vertex: int = PHOTONS_
     dist = np.linalg.norm(X[:, None, :] - X[None, :, :], axis=2)
     stats = {"method": "montecarlo", "photons_per_vertex": int(photons_per_vertex), "flat_photons": FLAT_PHOTONS,
              "flat_total_reflectance": [], "far_light_gain_median": [], "far_light_gain_p05_p95": [],
-             "unconnected_fraction": [], "seconds_flat": 0.0, "seconds_colour": []}
+             "unconnected_fraction": [], "leaked_fraction": [], "seconds_flat": 0.0, "seconds_colour": []}
     profiles = []
     for c in range(3):
         ss, sa = float(prior.sigma_s_prime[c]), float(prior.sigma_a[c])
@@ -261,7 +268,8 @@ def mc_shape_factor(mesh: Mesh, prior: Prior, photons_per_vertex: int = PHOTONS_
     for c in range(3):
         t1 = time.perf_counter()
         ss, sa = profiles[c][2][:2]
-        G = walk_mesh(mesh, ss, sa, prior.eta, photons_per_vertex, seed=seed + 31 * c + 1)
+        G, leaked = walk_mesh(mesh, ss, sa, prior.eta, photons_per_vertex, seed=seed + 31 * c + 1)
+        stats["leaked_fraction"].append(leaked)
         # a ratio of sums over both ends' one-rings, so that a pair no photon reached takes its neighbours'
         # (the factor varies over a limb's width, not from vertex to vertex)
         num = S @ (S @ (0.5 * (G + G.T))).T

@@ -36,6 +36,7 @@ def test_the_walk_in_a_limb_carries_the_light_the_truth_engine_says():
     assert abs(np.median(shaped / truth) - 1.0) < 0.08, (shaped / truth, sf.stats)
     assert np.allclose(sf.kappa, sf.kappa.transpose(1, 0, 2)) and np.all(np.isfinite(sf.kappa))
     assert sf.stats["far_light_gain_median"][0] > 1.1  # the limb returns more than a half-space
+    assert max(sf.stats["leaked_fraction"]) < 1e-3, sf.stats["leaked_fraction"]  # a closed mesh loses ~no photon
 
 
 def test_a_thick_slab_keeps_the_half_space():
