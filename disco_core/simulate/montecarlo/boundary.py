@@ -99,6 +99,11 @@ class SlabBoundary:
         """Which exit points could have a second solution on a neighbouring facet (never: one plane)."""
         return np.zeros(len(face), bool)
 
+    def facets_near(self, p: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(row (m,), facet (m,))``: the facets within ``r (n,)`` of the points ``p (n, 3)`` (none: the
+        fixed-point search is exact on planes)."""
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+
 
 class MeshBoundary:
     """A closed triangle mesh (see the module docstring). ``mesh.faces`` index its vertices (mm)."""
@@ -140,6 +145,7 @@ class MeshBoundary:
         self._d = (d00, d01, d11)
         self._nbr = None
         self._sdf = None
+        self._cent_tree = None
         # heights of each facet over its three edges (distance of a point to the facet's border)
         edges = np.stack([tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2], tri[:, 1] - tri[:, 0]], axis=1)
         area2 = 2.0 * np.asarray(mesh.face_areas, np.float64)
@@ -206,6 +212,25 @@ class MeshBoundary:
         d_edge = np.min(b * self._heights[face], axis=1)
         reach = 3.0 * l_i * self._dihedral[face] / np.maximum(cos_i, 1e-3)
         return d_edge <= reach + 1e-9 * self.scale_mm
+
+    def facets_near(self, p: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(row (m,), facet (m,))``: for each point of ``p (n, 3)`` every facet with a point within ``r (n,)``
+        mm of it (a k-d tree of the facets' centroids, searched out to ``r`` plus the largest circumradius)."""
+        from scipy.spatial import cKDTree
+
+        if self._cent_tree is None:
+            cen = (self._a + (self._e1 + self._e2) / 3.0)
+            rad = np.linalg.norm(self.vertices[self.faces] - cen[:, None, :], axis=2).max()
+            self._cent_tree = (cKDTree(cen), float(rad))
+        tree, rad = self._cent_tree
+        p = np.asarray(p, float)
+        if len(p) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        lists = tree.query_ball_point(p, np.asarray(r, float) + rad)
+        counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        if counts.sum() == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.repeat(np.arange(len(p)), counts), np.concatenate([np.asarray(x, np.int64) for x in lists if x])
 
     def neighbours(self, face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(row (m,), neighbour (m,))``: for each of ``face (n,)`` the other facets sharing a vertex."""

@@ -290,6 +290,54 @@ def bvh_cast(nodes, info, tris, prim, stack, ox, oy, oz, dx, dy, dz, tmax, any_h
 
 
 @njit(cache=True)
+def _ball_box(nodes, i, px, py, pz, r):
+    """Whether node ``i``'s box comes within ``r`` of the point ``p`` (centred frame)."""
+    ex = max(nodes[i, 0] - px, 0.0, px - nodes[i, 3])
+    ey = max(nodes[i, 1] - py, 0.0, py - nodes[i, 4])
+    ez = max(nodes[i, 2] - pz, 0.0, pz - nodes[i, 5])
+    return ex * ex + ey * ey + ez * ez <= r * r
+
+
+@njit(cache=True)
+def bvh_ball(nodes, info, prim, stack, px, py, pz, r, out):  # pragma: no cover - compiled
+    """The mesh faces of the leaves whose boxes come within ``r`` of ``p`` (centred frame), written to ``out``;
+    returns how many (at most ``len(out)``; a superset of the faces within ``r``). ``stack (STACK,)``: scratch."""
+    n = 0
+    if not _ball_box(nodes, 0, px, py, pz, r):
+        return 0
+    sp = 0
+    node = 0
+    while True:
+        cnt = info[node, 2]
+        if cnt > 0:
+            s0 = info[node, 1]
+            for i in range(s0, s0 + cnt):
+                if n < len(out):
+                    out[n] = prim[i]
+                    n += 1
+        else:
+            c = info[node, 0]
+            a = _ball_box(nodes, c, px, py, pz, r)
+            b = _ball_box(nodes, c + 1, px, py, pz, r)
+            if a and b:
+                if sp < STACK:
+                    stack[sp] = c + 1
+                    sp += 1
+                node = c
+                continue
+            if a:
+                node = c
+                continue
+            if b:
+                node = c + 1
+                continue
+        if sp == 0:
+            return n
+        sp -= 1
+        node = stack[sp]
+
+
+@njit(cache=True)
 def bvh_cast_many(bvh_nodes, info, tris, prim, o, d, tmax):  # pragma: no cover - compiled
     """Closest hits of many rays (tests): ``(t (n,), face (n,))``."""
     n = len(o)

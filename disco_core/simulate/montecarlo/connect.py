@@ -9,8 +9,14 @@ distance of their feet, ``y`` lies on the segment of the feet where ``D = h_c ta
 monotonically (5 steps to 1e-13 typically; :func:`plane_refraction`). The facet is found as in Walter, Zhao, Novák, Bala 2009 ("Single scattering in refractive
 media with triangle mesh boundaries"), here by a fixed-point search: solve on a facet, cast the ray
 ``x -> y``, take the facet it hits, repeat; then the facet's vertex one-ring is tested too, because near
-an edge a point can have a solution on each of two facets (a convex edge's overlap wedge) — each
-solution whose ray from ``x`` reaches its facet first contributes.
+an edge a point can have a solution on each of two facets (a convex edge's overlap wedge); and then every
+facet within ``CONNECT_BALL_FACTOR`` straight-path lengths (at least ``CONNECT_BALL_MIN_MM``) of where the
+straight path ``x -> c`` leaves the object. Each solution whose ray from ``x`` reaches its facet first
+contributes. Without that last search the fixed point missed 6–9 % of the connections' weight inside the
+thin-limbed validation figure: a refraction point on the plane's extension *inside* the object (the ray
+to it hits nothing), a cycle between two facets whose solutions lie in each other's part of the plane, a
+second solution a few facets away on a curved part (``tests/core/test_montecarlo_connect.py`` solves on
+every facet to check).
 
 The contribution of a solution, per unit power scattered at ``x``, is the irradiance it delivers at
 ``c`` (perpendicular to the ray), ``p(d_in . t) T(x, y) F_t(y) tau(y) G``, with the phase function
@@ -34,7 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constants import BARY_SLACK, CONNECT_DEPTH_MFP, CONNECT_ITERATIONS, REFRACT_NEWTON_STEPS, SURFACE_EPS_MM
+from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MIN_MM, CONNECT_DEPTH_MFP, CONNECT_ITERATIONS,
+                        REFRACT_NEWTON_STEPS, SURFACE_EPS_MM)
 from .medium import Medium
 from .optics import fresnel_dielectric, hg_phase, refract
 
@@ -123,6 +130,7 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
     d0 = c - x
     d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
     h = boundary.intersect(x, d0)
+    straight_hit, straight_t = h.hit, h.t
     live = np.flatnonzero(h.hit)
     f = h.face[live]
     last = np.full(n, -1, np.int64)
@@ -136,7 +144,10 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
         u = y - x[live]
         L = np.linalg.norm(u, axis=1)
         u /= np.maximum(L, 1e-300)[:, None]
-        h2 = boundary.intersect(x[live], u, L + 10 * SURFACE_EPS_MM)
+        # unlimited: the ray meets f's plane only at y, so reaching f first verifies y; where y lies on the
+        # plane's extension inside the object (a concave part, a thin limb) the facet it does reach is the
+        # next guess (a cast limited to |y - x| found nothing there and lost the path)
+        h2 = boundary.intersect(x[live], u)
         same = h2.face == f
         rows_out.append(live[same])
         faces_out.append(f[same])
@@ -170,6 +181,29 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
                     u /= np.maximum(L, 1e-300)[:, None]
                     h3 = boundary.intersect(x[rr], u, L + 10 * SURFACE_EPS_MM)
                     v = h3.face == nb
+                    rows_out.append(rr[v])
+                    faces_out.append(nb[v])
+                    y_out.append(y[v])
+    if neighbours:
+        # every facet near the straight path's exit (module docstring): the fixed point and the one-ring miss
+        # refraction points a few facets away (a cycle between two facets, a second solution on a curved part)
+        sr = np.flatnonzero(straight_hit)
+        if sr.size:
+            p = x[sr] + straight_t[sr, None] * d0[sr]
+            r_idx, nb = boundary.facets_near(p, np.maximum(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * straight_t[sr]))
+            rr = sr[r_idx]
+            if rr.size:
+                p0, nf = boundary.facet_planes(nb)
+                facing = (np.einsum("ij,ij->i", x[rr] - p0, nf) < 0) & (np.einsum("ij,ij->i", c[rr] - p0, nf) > 0)
+                rr, nb = rr[facing], nb[facing]
+                y, ok, _ = _solve_on(boundary, medium, x[rr], c[rr], nb)
+                ok &= boundary.in_facet(nb, y, BARY_SLACK)
+                rr, nb, y = rr[ok], nb[ok], y[ok]
+                if rr.size:
+                    u = y - x[rr]
+                    L = np.linalg.norm(u, axis=1)
+                    u /= np.maximum(L, 1e-300)[:, None]
+                    v = boundary.intersect(x[rr], u, L + 10 * SURFACE_EPS_MM).face == nb
                     rows_out.append(rr[v])
                     faces_out.append(nb[v])
                     y_out.append(y[v])
@@ -257,6 +291,7 @@ def connect_directional(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarra
 
     rows, faces, ys = [], [], []
     h = boundary.intersect(x, -L)
+    straight_hit, straight_t = h.hit, h.t
     live = np.flatnonzero(h.hit)
     f = h.face[live]
     last = np.full(n, -1, np.int64)
@@ -296,6 +331,25 @@ def connect_directional(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarra
                     rows.append(rr[v])
                     faces.append(nb[v])
                     ys.append(x[rr[v]] + h3.t[v, None] * u[v])
+        # every facet near the straight path's exit, as in find_exits
+        sr = np.flatnonzero(straight_hit)
+        if sr.size:
+            r_idx, nb = boundary.facets_near(x[sr] - straight_t[sr, None] * ell,
+                                             np.maximum(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * straight_t[sr]))
+            rr = sr[r_idx]
+            if rr.size:
+                u, nf, cos_o = inner(nb)
+                p0, _ = boundary.facet_planes(nb)
+                den = np.einsum("ij,ij->i", u, nf)
+                s = np.where(den > 0, np.einsum("ij,ij->i", p0 - x[rr], nf) / np.where(den > 0, den, 1.0), -1.0)
+                y = x[rr] + s[:, None] * u
+                ok = (cos_o > 0) & (s > 0) & boundary.in_facet(nb, y, BARY_SLACK)
+                rr, nb, u, s = rr[ok], nb[ok], u[ok], s[ok]
+                if rr.size:
+                    v = boundary.intersect(x[rr], u, s + 10 * SURFACE_EPS_MM).face == nb
+                    rows.append(rr[v])
+                    faces.append(nb[v])
+                    ys.append(x[rr[v]] + s[v, None] * u[v])
     if not rows:
         return Connections.empty()
     row, face, y = np.concatenate(rows), np.concatenate(faces), np.concatenate(ys)

@@ -39,6 +39,12 @@ CONNECT_DEPTH_MFP = 3.0
 CONNECT_PROBABILITY = 0.25
 #: refraction-path search: fixed-point iterations facet -> refraction point -> ray -> facet
 CONNECT_ITERATIONS = 6
+#: ... then every facet near the straight path's exit is solved too: those within this factor of the
+#: straight path's length (at least CONNECT_BALL_MIN_MM) of that exit. The fixed point and the one-ring alone
+#: missed 5 % of the connections' weight inside the thin-limbed figure (a refraction point on the plane's
+#: extension, a cycle between two facets, a second solution a few facets away; the connections' tests)
+CONNECT_BALL_FACTOR = 1.0
+CONNECT_BALL_MIN_MM = 1.5
 #: Newton-bisection steps of the planar refraction solve (quartic in one unknown; quadratic convergence)
 REFRACT_NEWTON_STEPS = 30
 #: a solved exit point counts as inside its facet with this barycentric slack (the neighbour test

@@ -34,14 +34,17 @@ import math
 
 import numpy as np
 
-from .bvh import STACK, bvh_cast
-from .constants import (BARY_SLACK, CONNECT_ITERATIONS, MAX_STEPS, REFRACT_NEWTON_STEPS,
+from .bvh import STACK, bvh_ball, bvh_cast
+from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MIN_MM, CONNECT_ITERATIONS, MAX_STEPS,
+                        REFRACT_NEWTON_STEPS,
                         RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
 from .kernel_scalar import _TWO_PI, fresnel, hg_phase, hg_sample, rand, rand_exp, refract, seed_stream
 from ...numba_support import njit
 
 #: most refraction solutions kept per connection (the iteration's facet and its one-ring)
 MAXSOL = 64
+#: most candidate facets of one connection's ball search (find_exits)
+BALL_FACETS = 16384
 
 # counters of a chunk (kernel -> WalkStats / hooks)
 C_STEPS, C_COLL, C_REAL, C_BHIT, C_CASTS, C_LEAK, C_TRUNC, C_RR, C_CONN, C_SOL = range(10)
@@ -251,8 +254,9 @@ def _solve_verify(gp, nodes, info, tris, prim, stk, fac, eta, xx, xy, xz, cx, cy
     ux, uy, uz = yx - xx, yy - xy, yz - xz
     L = math.sqrt(ux * ux + uy * uy + uz * uz)
     iL = 1.0 / max(L, 1e-300)
-    _, f2 = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, ux * iL, uy * iL, uz * iL, L + 10.0 * SURFACE_EPS_MM,
-                 False)
+    # unlimited where y may lie off the facet (connect.find_exits): the ray meets f's plane only at y
+    lim = L + 10.0 * SURFACE_EPS_MM if check_facet else np.inf
+    _, f2 = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, ux * iL, uy * iL, uz * iL, lim, False)
     return True, f2 == f, f2, yx, yy, yz
 
 
@@ -275,7 +279,9 @@ def find_exits(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, eta, xx, xy, xz,
     ``sol_f (MAXSOL,)``, ``sol_y (MAXSOL, 3)``."""
     dx, dy, dz = cx - xx, cy - xy, cz - xz
     L = math.sqrt(dx * dx + dy * dy + dz * dz)
-    _, f = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, dx / L, dy / L, dz / L, np.inf, False)
+    dx, dy, dz = dx / L, dy / L, dz / L
+    t0, f = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, dx, dy, dz, np.inf, False)
+    f0 = f
     ns = 0
     last = -1
     done = False
@@ -309,6 +315,23 @@ def find_exits(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, eta, xx, xy, xz,
                                                         cz, nb, True)
                 if ok and same:
                     ns = _add_solution(sol_f, sol_y, ns, nb, yx, yy, yz)
+    if neighbours and f0 >= 0 and gp[0] == 0.0:
+        # every facet near the straight path's exit (connect.find_exits): the ball's leaves, the second half of
+        # ``stk`` as the traversal's stack (the casts below use the first)
+        r = max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0)
+        cand = stk[2 * STACK:]
+        nc = bvh_ball(nodes, info, prim, stk[STACK:2 * STACK], xx + t0 * dx - gp[2], xy + t0 * dy - gp[3],
+                      xz + t0 * dz - gp[4], r, cand)
+        for j in range(nc):
+            g = cand[j]
+            if (xx - fac[g, 0]) * fac[g, 3] + (xy - fac[g, 1]) * fac[g, 4] + (xz - fac[g, 2]) * fac[g, 5] >= 0.0:
+                continue  # x in front of the facet's plane
+            if (cx - fac[g, 0]) * fac[g, 3] + (cy - fac[g, 1]) * fac[g, 4] + (cz - fac[g, 2]) * fac[g, 5] <= 0.0:
+                continue  # c behind it
+            ok, same, _, yx, yy, yz = _solve_verify(gp, nodes, info, tris, prim, stk, fac, eta, xx, xy, xz, cx, cy, cz,
+                                                    g, True)
+            if ok and same:
+                ns = _add_solution(sol_f, sol_y, ns, g, yx, yy, yz)
     return ns
 
 
@@ -376,7 +399,8 @@ def connect_directional(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, vei
     ns = 0
     last = -1
     done = False
-    _, f = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, -lx, -ly, -lz, np.inf, False)
+    t0, f = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, -lx, -ly, -lz, np.inf, False)
+    f0 = f
     if f >= 0:
         for _ in range(CONNECT_ITERATIONS):
             ux, uy, uz, cos_o = _inner(fac, eta, f, lx, ly, lz)
@@ -407,6 +431,24 @@ def connect_directional(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, vei
             t3, f3 = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, ux, uy, uz, np.inf, False)
             if f3 == nb:
                 ns = _add_solution(sol_f, sol_y, ns, nb, xx + t3 * ux, xy + t3 * uy, xz + t3 * uz)
+    if neighbours and f0 >= 0 and gp[0] == 0.0:  # every facet near the straight exit (find_exits)
+        cand = stk[2 * STACK:]
+        nc = bvh_ball(nodes, info, prim, stk[STACK:2 * STACK], xx - t0 * lx - gp[2], xy - t0 * ly - gp[3],
+                      xz - t0 * lz - gp[4], max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0), cand)
+        for j in range(nc):
+            nb = cand[j]
+            ux, uy, uz, cos_o = _inner(fac, eta, nb, lx, ly, lz)
+            den = ux * fac[nb, 3] + uy * fac[nb, 4] + uz * fac[nb, 5]
+            if not (cos_o > 0.0 and den > 0.0):
+                continue
+            s = ((fac[nb, 0] - xx) * fac[nb, 3] + (fac[nb, 1] - xy) * fac[nb, 4] + (fac[nb, 2] - xz) * fac[nb, 5]) / den
+            if not s > 0.0:
+                continue
+            if not in_facet(gp, fac, nb, xx + s * ux, xy + s * uy, xz + s * uz, BARY_SLACK):
+                continue
+            _, f3 = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, ux, uy, uz, s + 10.0 * SURFACE_EPS_MM, False)
+            if f3 == nb:
+                ns = _add_solution(sol_f, sol_y, ns, nb, xx + s * ux, xy + s * uy, xz + s * uz)
     nv = 0
     e = SURFACE_EPS_MM
     for s_ in range(ns):
@@ -633,7 +675,7 @@ def walk_chunk(gp, sdf, nodes, info, tris, prim, fac, nbp, nbi, mp, veins, patch
     batch index seed its stream. ``counters (n_chunks, N_COUNTERS)``; ``rec (n, 8)`` (or ``(0, 8)``):
     escape records ``(y, d_out, w, face)`` for interreflection (``w = 0``: none)."""
     st = np.empty(1, np.uint64)
-    stk = np.empty(STACK, np.int64)
+    stk = np.empty(2 * STACK + BALL_FACETS, np.int64)  # cast stack, ball stack, ball candidates
     sol_f = np.empty(MAXSOL, np.int64)
     sol_y = np.empty((MAXSOL, 3))
     sol_v = np.empty(MAXSOL)
