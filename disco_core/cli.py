@@ -140,6 +140,7 @@ def _cmd_process(a) -> int:
     opts.resample.hit_source = a.hit_source
     opts.resample.censor = not a.no_censor
     opts.resample.sampling = a.sampling
+    opts.resample.silhouette_px = int(a.silhouette_margin)
     opts.mass_correction = not a.no_mass_correction
     opts.atlas_size = a.atlas_size
     opts.atlas_strict_stretch = a.atlas_strict_stretch
@@ -301,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sampling", choices=["hat", "bilinear"], default="hat",
                    help="R_d samples at the vertices: hat-function projection of the pixels (default; conserves "
                         "the exitant flux) or the paper's bilinear look-up at the vertex")
+    s.add_argument("--silhouette-margin", type=int, default=0, metavar="PX",
+                   help="hat sampling: leave out the pixels within PX pixels of the silhouette or an occluding "
+                        "contour (partly covered, they read low; default 0: every object pixel)")
     s.add_argument("--no-mass-correction", action="store_true",
                    help="keep hat-sampled rows as fan averages (skip the consistent-mass step)")
     s.add_argument("--no-censor", action="store_true",

@@ -162,6 +162,8 @@ class ResampleOptions:
     detect_sigma: float = DETECT_SIGMA  # ... in units of the entry's noise (see censor_statistic)
     censor_statistic: str = "sample"  # "sample": the samples' mean sigma; "mean": the standard error of the mean
     sampling: str = "hat"  # "hat": hat-function projection of the pixels; "bilinear": point look-up (paper)
+    silhouette_px: int = 0  # hat sampling: pixels within this many pixels of the silhouette or an occluding
+    # contour are not used (partly covered: they hold part background or another surface, :func:`.sampling.hat_view`)
 
     def check_tolerance(self) -> float:
         """The tolerance (mm) of the check of the back-projected peak against the projector's hit."""
@@ -179,6 +181,9 @@ class ResampleOptions:
             raise InputError(f"hit_source {self.hit_source!r}", "ResampleOptions", "use 'peak' or 'projector'")
         if self.sampling not in ("hat", "bilinear"):
             raise InputError(f"sampling {self.sampling!r}", "ResampleOptions", "use 'hat' or 'bilinear'")
+        if not (isinstance(self.silhouette_px, (int, np.integer)) and 0 <= self.silhouette_px <= 8):
+            raise InputError(f"silhouette_px = {self.silhouette_px}", "ResampleOptions",
+                             "give a whole number of pixels in [0, 8] (0: every object pixel is used)")
         if self.censor_statistic not in ("sample", "mean"):
             raise InputError(f"censor_statistic {self.censor_statistic!r}", "ResampleOptions", "use 'sample' or 'mean'")
         if not (self.detect_sigma >= 0 and math.isfinite(self.detect_sigma)):
@@ -457,7 +462,7 @@ def resample_view(ds: CaptureDataset, view, mesh, options: ResampleOptions, stat
     t0 = time.perf_counter()
     pre = precompute_view(ds, view, mesh, eta, options, beam_radius_mm=setup.beam_r)
     if options.sampling == "hat":
-        pre = hat_view(pre, mesh, view.camera, eta, options.min_cos_view)
+        pre = hat_view(pre, mesh, view.camera, eta, options.min_cos_view, silhouette_px=int(options.silhouette_px))
     np.maximum(state.row_conf, pre.conf, out=state.row_conf)
     st.t["precompute_s"] += time.perf_counter() - t0
     state.views.append(int(view.index))

@@ -142,22 +142,70 @@ class HatProjection:
     coverage: np.ndarray
 
 
+#: two neighbouring pixels whose surface points lie farther apart than this many pixel footprints see
+#: different surfaces (an occluding contour; a continuous surface at the grazing limit of 80 deg: ~6)
+CONTOUR_PX = 8.0
+
+
+def contour_pixels(hit: np.ndarray, pt: np.ndarray, cam, margin: int) -> np.ndarray:
+    """``(H*W,) bool``: object pixels within ``margin`` pixels (4-neighbour steps) of the silhouette or of an
+    occluding contour (a neighbour on another surface, :data:`CONTOUR_PX`). ``hit (H*W,)``, ``pt (H*W, 3)``
+    from the camera's pixel rays. Such a pixel is partly covered — its footprint holds background or another
+    surface part — and reads low (a camera's mixed pixels; the Monte Carlo frames' box filter)."""
+    H, W = int(cam.height), int(cam.width)
+    out = np.zeros((H, W), bool)
+    if margin <= 0:
+        return out.ravel()
+    m = hit.reshape(H, W)
+    P = np.where(hit[:, None], pt, np.nan).reshape(H, W, 3)
+    dist = np.linalg.norm(P - np.asarray(cam.center, float), axis=2)
+    pix = dist / float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))  # footprint side (mm) at normal view
+    edge = np.zeros((H, W), bool)
+    for axis in (0, 1):
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis], b[axis] = slice(1, None), slice(None, -1)
+        a, b = tuple(a), tuple(b)
+        both = m[a] & m[b]
+        far = np.zeros_like(both)
+        far[both] = (np.linalg.norm(P[a][both] - P[b][both], axis=1)
+                     > CONTOUR_PX * np.minimum(pix[a][both], pix[b][both]))
+        step = (m[a] != m[b]) | far
+        edge[a] |= step & m[a]
+        edge[b] |= step & m[b]
+    edge[0, :] |= m[0, :]
+    edge[-1, :] |= m[-1, :]
+    edge[:, 0] |= m[:, 0]
+    edge[:, -1] |= m[:, -1]
+    for _ in range(margin - 1):  # grow inwards
+        g = edge.copy()
+        g[1:] |= edge[:-1]
+        g[:-1] |= edge[1:]
+        g[:, 1:] |= edge[:, :-1]
+        g[:, :-1] |= edge[:, 1:]
+        edge = g & m
+    return edge.ravel()
+
+
 def hat_view(pre: ViewPrecompute, mesh: Mesh, cam, eta: float, min_cos_view: float,
-             min_coverage: float = HAT_MIN_COVERAGE) -> ViewPrecompute:
+             min_coverage: float = HAT_MIN_COVERAGE, silhouette_px: int = 0) -> ViewPrecompute:
     """``pre`` with hat-function sampling: ``hat`` set, ``idx``/``usable``/``conf`` re-chosen.
 
     A vertex is sampled when it is visible and not grazing (as for the point look-up; the stencil check
     is not needed: every pixel goes to the vertices of the face it sees) and non-grazing pixels cover
     ``min_coverage`` of its hat integral ``A_r`` (``mesh.vertex_areas``). The stencil arrays are emptied.
+    ``silhouette_px > 0``: pixels that near the silhouette or an occluding contour are not used
+    (:func:`contour_pixels`).
     """
     W, H = int(cam.width), int(cam.height)
     N = mesh.n_vertices
     o, d = cam.all_pixel_rays()
     hit, face, pt, bary = first_hits(mesh, o, d)
+    rim = contour_pixels(hit, pt, cam, int(silhouette_px))
     p = np.flatnonzero(hit)
     nrm = interpolated_normals(mesh, face[p], bary[p])
     cos_o = np.clip(-np.einsum("ij,ij->i", d[p], nrm), 0.0, 1.0)
-    keep = cos_o >= min_cos_view
+    keep = (cos_o >= min_cos_view) & ~rim[p]
     p, cos_o, fp, bp = p[keep], cos_o[keep], face[p][keep], bary[p][keep]
     t = np.linalg.norm(pt[p] - cam.center, axis=1)
     cos_a = np.abs(d[p] @ np.asarray(cam.R, float)[2])  # to the optical axis

@@ -66,6 +66,8 @@ SWEEP = {
     "detail texture 0.5": ["--detail-strength", "0.5"],
     "transfer reach 1.5": ["--transfer-reach", "1.5"],
     "transfer reach 3": ["--transfer-reach", "3"],
+    "silhouette margin 1": ["--silhouette-margin", "1"],
+    "silhouette margin 2": ["--silhouette-margin", "2"],
 }
 
 

@@ -117,3 +117,45 @@ def test_hat_conserves_column_flux_and_agrees_far_from_the_spot(sphere, field, h
 def test_sampling_option_is_checked():
     with pytest.raises(InputError):
         ResampleOptions(sampling="nearest").check()
+
+
+def test_silhouette_and_contour_pixels_are_found():
+    """Two spheres, one in front of the other: ``contour_pixels`` flags exactly the object pixels with a
+    4-neighbour on the background or on the other sphere (margin 1), one more ring with margin 2, none with 0."""
+    import trimesh
+
+    from disco_core.geometry.frames import Camera, intrinsics, look_at
+    from disco_core.geometry.mesh import make_mesh
+    from disco_core.geometry.raycast import first_hits
+    from disco_core.process.sampling import contour_pixels
+
+    a = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    b = trimesh.creation.icosphere(subdivisions=3, radius=6.0)
+    v = np.vstack([a.vertices, b.vertices + [4.0, -25.0, 3.0]])
+    f = np.vstack([a.faces, b.faces + len(a.vertices)])
+    mesh = make_mesh(v, f, "two spheres")
+    R, t = look_at([0.0, -120.0, 0.0], [0.0, 0.0, 0.0])
+    cam = Camera(intrinsics(64, 64, 20.0), R, t, 64, 64)
+    o, d = cam.all_pixel_rays()
+    hit, face, pt, _ = first_hits(mesh, o, d)
+    label = np.where(hit, (face >= len(a.faces)).astype(int), -1).reshape(64, 64)
+    pad = np.pad(label, 1, constant_values=-1)
+    nb = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
+    expect = (label >= 0) & np.any(nb != label[None], axis=0)
+    assert (label == 0).sum() > 100 and (label == 1).sum() > 100 and expect.sum() > 20
+    assert not contour_pixels(hit, pt, cam, 0).any()
+    one = contour_pixels(hit, pt, cam, 1).reshape(64, 64)
+    assert np.array_equal(one, expect)
+    two = contour_pixels(hit, pt, cam, 2).reshape(64, 64)
+    grown = np.zeros_like(one)
+    grown[1:] |= one[:-1]
+    grown[:-1] |= one[1:]
+    grown[:, 1:] |= one[:, :-1]
+    grown[:, :-1] |= one[:, 1:]
+    assert np.array_equal(two, (one | grown) & (label >= 0))
+    with pytest.raises(InputError):
+        ResampleOptions(silhouette_px=-1).check()
+    from disco_core.cli import build_parser
+
+    assert build_parser().parse_args(["process", "c", "--out", "o", "--silhouette-margin", "2"]).silhouette_margin == 2
+    assert build_parser().parse_args(["process", "c", "--out", "o"]).silhouette_margin == 0
