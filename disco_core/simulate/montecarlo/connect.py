@@ -10,7 +10,8 @@ monotonically (5 steps to 1e-13 typically; :func:`plane_refraction`). The facet 
 media with triangle mesh boundaries"), here by a fixed-point search: solve on a facet, cast the ray
 ``x -> y``, take the facet it hits, repeat; then the facet's vertex one-ring is tested too, because near
 an edge a point can have a solution on each of two facets (a convex edge's overlap wedge); and then every
-facet within ``CONNECT_BALL_FACTOR`` straight-path lengths (at least ``CONNECT_BALL_MIN_MM``) of where the
+facet within ``CONNECT_BALL_FACTOR`` straight-path lengths (at least ``CONNECT_BALL_MIN_MM``, at most
+``CONNECT_BALL_MAX_MM``) of where the
 straight path ``x -> c`` leaves the object. Each solution whose ray from ``x`` reaches its facet first
 contributes. Without that last search the fixed point missed 6–9 % of the connections' weight inside the
 thin-limbed validation figure: a refraction point on the plane's extension *inside* the object (the ray
@@ -40,8 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MIN_MM, CONNECT_DEPTH_MFP, CONNECT_ITERATIONS,
-                        REFRACT_NEWTON_STEPS, SURFACE_EPS_MM)
+from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MAX_MM, CONNECT_BALL_MIN_MM, CONNECT_DEPTH_MFP,
+                        CONNECT_ITERATIONS, REFRACT_NEWTON_STEPS, SURFACE_EPS_MM)
 from .medium import Medium
 from .optics import fresnel_dielectric, hg_phase, refract
 
@@ -122,6 +123,11 @@ def _solve_on(boundary, medium, x, c, face):
     return y, ok, nf
 
 
+def _ball_radius(t_straight: np.ndarray) -> np.ndarray:
+    """Radius (mm) of the search around the straight path's exit, from that path's length (module docstring)."""
+    return np.clip(CONNECT_BALL_FACTOR * t_straight, CONNECT_BALL_MIN_MM, CONNECT_BALL_MAX_MM)
+
+
 def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbours: bool = True):
     """All refraction points of the paths ``x[k] -> c[k]`` (``(n, 3)`` each; ``x`` inside, ``c`` outside):
     ``(row (m,), face (m,), y (m, 3))``, each verified (the ray from ``x`` reaches its facet first)."""
@@ -190,7 +196,7 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
         sr = np.flatnonzero(straight_hit)
         if sr.size:
             p = x[sr] + straight_t[sr, None] * d0[sr]
-            r_idx, nb = boundary.facets_near(p, np.maximum(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * straight_t[sr]))
+            r_idx, nb = boundary.facets_near(p, _ball_radius(straight_t[sr]))
             rr = sr[r_idx]
             if rr.size:
                 p0, nf = boundary.facet_planes(nb)
@@ -335,7 +341,7 @@ def connect_directional(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarra
         sr = np.flatnonzero(straight_hit)
         if sr.size:
             r_idx, nb = boundary.facets_near(x[sr] - straight_t[sr, None] * ell,
-                                             np.maximum(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * straight_t[sr]))
+                                             _ball_radius(straight_t[sr]))
             rr = sr[r_idx]
             if rr.size:
                 u, nf, cos_o = inner(nb)

@@ -40,11 +40,15 @@ CONNECT_PROBABILITY = 0.25
 #: refraction-path search: fixed-point iterations facet -> refraction point -> ray -> facet
 CONNECT_ITERATIONS = 6
 #: ... then every facet near the straight path's exit is solved too: those within this factor of the
-#: straight path's length (at least CONNECT_BALL_MIN_MM) of that exit. The fixed point and the one-ring alone
-#: missed 5 % of the connections' weight inside the thin-limbed figure (a refraction point on the plane's
-#: extension, a cycle between two facets, a second solution a few facets away; the connections' tests)
+#: straight path's length (at least CONNECT_BALL_MIN_MM, at most CONNECT_BALL_MAX_MM) of that exit. The fixed
+#: point and the one-ring alone missed 6-9 % of the connections' weight inside the thin-limbed figure (a
+#: refraction point on the plane's extension, a cycle between two facets, a second solution a few facets
+#: away; tests/core/test_montecarlo_connect.py). The cap keeps a path through a whole body (weight below
+#: exp(-sigma_t x its length)) from testing thousands of facets; at 4 mm the figure's search finds all of
+#: a camera's weight and 99.9 % of a directional light's (whose inner path bends farther from the straight one)
 CONNECT_BALL_FACTOR = 1.0
 CONNECT_BALL_MIN_MM = 1.5
+CONNECT_BALL_MAX_MM = 4.0
 #: Newton-bisection steps of the planar refraction solve (quartic in one unknown; quadratic convergence)
 REFRACT_NEWTON_STEPS = 30
 #: a solved exit point counts as inside its facet with this barycentric slack (the neighbour test

@@ -35,7 +35,8 @@ import math
 import numpy as np
 
 from .bvh import STACK, bvh_ball, bvh_cast
-from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MIN_MM, CONNECT_ITERATIONS, MAX_STEPS,
+from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MAX_MM, CONNECT_BALL_MIN_MM, CONNECT_ITERATIONS,
+                        MAX_STEPS,
                         REFRACT_NEWTON_STEPS,
                         RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
 from .kernel_scalar import _TWO_PI, fresnel, hg_phase, hg_sample, rand, rand_exp, refract, seed_stream
@@ -318,7 +319,7 @@ def find_exits(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, eta, xx, xy, xz,
     if neighbours and f0 >= 0 and gp[0] == 0.0:
         # every facet near the straight path's exit (connect.find_exits): the ball's leaves, the second half of
         # ``stk`` as the traversal's stack (the casts below use the first)
-        r = max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0)
+        r = min(max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0), CONNECT_BALL_MAX_MM)
         cand = stk[2 * STACK:]
         nc = bvh_ball(nodes, info, prim, stk[STACK:2 * STACK], xx + t0 * dx - gp[2], xy + t0 * dy - gp[3],
                       xz + t0 * dz - gp[4], r, cand)
@@ -434,7 +435,7 @@ def connect_directional(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, vei
     if neighbours and f0 >= 0 and gp[0] == 0.0:  # every facet near the straight exit (find_exits)
         cand = stk[2 * STACK:]
         nc = bvh_ball(nodes, info, prim, stk[STACK:2 * STACK], xx - t0 * lx - gp[2], xy - t0 * ly - gp[3],
-                      xz - t0 * lz - gp[4], max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0), cand)
+                      xz - t0 * lz - gp[4], min(max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0), CONNECT_BALL_MAX_MM), cand)
         for j in range(nc):
             nb = cand[j]
             ux, uy, uz, cos_o = _inner(fac, eta, nb, lx, ly, lz)
