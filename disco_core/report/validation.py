@@ -133,11 +133,26 @@ def _run(args: list[str], log) -> dict:
     return {"seconds": time.perf_counter() - t, "peak_mb": peak, "peak_anon_mb": anon, "stdout": p.stdout}
 
 
+def _engine_version(scene: dict) -> int | None:
+    """The Monte Carlo truth engine's version for a scene whose truth is ``"montecarlo"`` (None otherwise)."""
+    from ..simulate.montecarlo.constants import ENGINE_VERSION
+
+    raw = tomllib.loads(Path(scene["path"]).read_text())
+    return ENGINE_VERSION if raw.get("truth") == "montecarlo" else None
+
+
 def simulate_cached(scene: dict, folder: Path, log) -> dict:
-    """The scene's capture in ``folder/capture`` (and ``capture.truth``), simulated once."""
+    """The scene's capture in ``folder/capture`` (and ``capture.truth``), simulated once — and again when a
+    Monte Carlo capture was made by another version of the truth engine (recorded as ``engine``)."""
     cap, done = folder / "capture", folder / "capture.done.json"
+    engine = _engine_version(scene)
     if done.is_file() and (cap / "manifest.json").is_file():
-        return json.loads(done.read_text())
+        info = json.loads(done.read_text())
+        if engine is None or info.get("engine", 1) == engine:
+            return info
+        if log:
+            log(f"  {scene['name']}: the capture is from version {info.get('engine', 1)} of the Monte Carlo truth "
+                f"engine, this is version {engine}: simulating it again")
     for p in (cap, Path(str(cap) + ".truth")):
         shutil.rmtree(p, ignore_errors=True)
     folder.mkdir(parents=True, exist_ok=True)
@@ -145,6 +160,8 @@ def simulate_cached(scene: dict, folder: Path, log) -> dict:
         log(f"  simulate {scene['name']} ...")
     r = _run(["simulate", str(scene["path"]), "--out", str(cap)], log)
     info = {"seconds": r["seconds"], "peak_mb": r["peak_mb"]}
+    if engine is not None:
+        info["engine"] = engine
     atomic_write_json(done, info)
     return info
 

@@ -75,3 +75,37 @@ def test_report_is_written_again_from_the_results(tmp_path):
     (docs / "tuning.md").write_text("by hand")
     assert report_from_results(out, docs, sweep=True).name == "tuning-sweep.md"
     assert (docs / "tuning.md").read_text() == "by hand"
+
+
+def test_a_capture_of_an_older_truth_engine_is_simulated_again(tmp_path, monkeypatch):
+    """A cached Monte Carlo capture without the current engine version is simulated again; a diffusion one and
+    a current one are kept."""
+    import json
+
+    import disco_core.report.validation as v
+    from disco_core.simulate.montecarlo.constants import ENGINE_VERSION
+
+    runs = []
+
+    def fake_run(args, log):
+        runs.append(args[1])
+        out = __import__("pathlib").Path(args[3])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "manifest.json").write_text("{}")
+        return {"seconds": 1.0, "peak_mb": 1.0}
+
+    monkeypatch.setattr(v, "_run", fake_run)
+    scenes = {s["name"]: s for s in v.scene_index()}
+    for name, engine, expect_run in (("tune_figure_mc", None, True), ("tune_figure_mc", ENGINE_VERSION, False),
+                                     ("tune_cow", None, False)):
+        folder = tmp_path / f"{name}_{engine}"
+        (folder / "capture").mkdir(parents=True)
+        (folder / "capture" / "manifest.json").write_text("{}")
+        done = {"seconds": 5.0, "peak_mb": 2.0} | ({} if engine is None else {"engine": engine})
+        (folder / "capture.done.json").write_text(json.dumps(done))
+        runs.clear()
+        info = v.simulate_cached(scenes[name], folder, None)
+        assert bool(runs) == expect_run, (name, engine)
+        if expect_run:
+            assert json.loads((folder / "capture.done.json").read_text())["engine"] == ENGINE_VERSION
+            assert info["engine"] == ENGINE_VERSION

@@ -76,3 +76,8 @@ FAST_ROUND_PHOTONS = 65536
 #: chunks per round, walked in parallel (each owns whole sources: no two threads write one tally); fixed,
 #: not the thread count, so that a seed gives the same result on any machine
 FAST_CHUNKS = 64
+
+#: the version of the truth engine's estimators: a cached validation capture simulated by another version is
+#: simulated again (``report.validation.simulate_cached``). 2: the connections' complete refraction-path
+#: search (connect.py); version 1 captures lack part of the light a few mm from where it entered on thin parts
+ENGINE_VERSION = 2
