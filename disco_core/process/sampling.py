@@ -194,7 +194,7 @@ def hat_view(pre: ViewPrecompute, mesh: Mesh, cam, eta: float, min_cos_view: flo
     A vertex is sampled when it is visible and not grazing (as for the point look-up; the stencil check
     is not needed: every pixel goes to the vertices of the face it sees) and non-grazing pixels cover
     ``min_coverage`` of its hat integral ``A_r`` (``mesh.vertex_areas``). The stencil arrays are emptied.
-    ``silhouette_px > 0``: pixels that near the silhouette or an occluding contour are not used
+    ``silhouette_px > 0``: the pixels within ``silhouette_px`` of the silhouette or an occluding contour are not used
     (:func:`contour_pixels`).
     """
     W, H = int(cam.width), int(cam.height)

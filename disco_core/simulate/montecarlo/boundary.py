@@ -25,6 +25,7 @@ surface take the (smaller, still guaranteed) bound of a distance transform of th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import scipy.sparse as sp
@@ -227,10 +228,9 @@ class MeshBoundary:
         if len(p) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         lists = tree.query_ball_point(p, np.asarray(r, float) + rad)
-        counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        if counts.sum() == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.repeat(np.arange(len(p)), counts), np.concatenate([np.asarray(x, np.int64) for x in lists if x])
+        counts = np.fromiter(map(len, lists), np.int64, len(lists))
+        facets = np.fromiter(chain.from_iterable(lists), np.int64, int(counts.sum()))
+        return np.repeat(np.arange(len(p)), counts), facets
 
     def neighbours(self, face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(row (m,), neighbour (m,))``: for each of ``face (n,)`` the other facets sharing a vertex."""
