@@ -85,7 +85,7 @@ def _cmd_simulate(a) -> int:
         return 0
     prog = _Progress(a.quiet)
     stats = simulate_capture(scene, Path(a.out), Path(a.truth) if a.truth else None,
-                             progress=lambda i, n: prog("simulate", i, n))
+                             progress=lambda i, n: prog("simulate", i, n), resume=a.resume)
     summary = stats.pop("realism_summary", None)  # a scene with [realism] (docs/simulation.md)
     print(json.dumps(stats, indent=2, default=str))
     if summary:
@@ -287,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--truth-images-only", action="store_true",
                    help="Monte Carlo scenes: re-render only the [[evaluate.lights]] truth images into the truth "
                         "folder of a capture simulated before (e.g. after raising [montecarlo] image_spp)")
+    s.add_argument("--resume", action="store_true",
+                   help="Monte Carlo scenes: continue an interrupted simulation from the parts it finished "
+                        "(kept in OUT.mc-partial/); OUT and its truth folder are written again")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("process", help="capture dataset -> model bundle (global term, local kernels, T_rho)")

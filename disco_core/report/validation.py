@@ -158,7 +158,7 @@ def simulate_cached(scene: dict, folder: Path, log) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     if log:
         log(f"  simulate {scene['name']} ...")
-    r = _run(["simulate", str(scene["path"]), "--out", str(cap)], log)
+    r = _run(["simulate", str(scene["path"]), "--out", str(cap), "--resume"], log)
     info = {"seconds": r["seconds"], "peak_mb": r["peak_mb"]}
     if engine is not None:
         info["engine"] = engine

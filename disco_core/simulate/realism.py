@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import io
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -280,14 +281,19 @@ def _restore(capture: Path, truth: Path) -> None:
         atomic_write_bytes(capture / m["mesh"], (truth / TRUTH_MESH).read_bytes())
 
 
-def simulate_realistic(scene, spec: RealismSpec, out, truth_out=None, progress=None, max_views=None) -> dict:
+def simulate_realistic(scene, spec: RealismSpec, out, truth_out=None, progress=None, max_views=None,
+                       resume: bool = False) -> dict:
     """:func:`disco_core.simulate.rig.simulate_capture` without the stage, then :func:`apply_realism`.
     Returns the simulator's statistics plus ``realism`` (:func:`~.realism_record.headline` of the
     record in the truth folder) and ``realism_summary`` (lines to print)."""
     from .rig import simulate_capture
 
-    stats = simulate_capture(scene, out, truth_out, progress=progress, max_views=max_views, realism=False)
+    from .montecarlo.checkpoint import partial_dir
+
+    stats = simulate_capture(scene, out, truth_out, progress=progress, max_views=max_views, realism=False,
+                             resume=resume, keep_parts=True)
     rec = apply_realism(scene, spec, out, stats["truth"])
+    shutil.rmtree(partial_dir(out), ignore_errors=True)  # the Monte Carlo parts (if any): the capture is complete
     stats["realism"] = headline(rec)
     stats["realism_summary"] = rec["summary"]
     return stats

@@ -221,7 +221,7 @@ class _Clock:
 
 def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
                      progress: Callable[[int, int], None] | None = None, max_views: int | None = None,
-                     realism: bool = True) -> dict:
+                     realism: bool = True, resume: bool = False, keep_parts: bool = False) -> dict:
     """Run the virtual rig on ``scene`` and write a capture dataset to ``out`` (a new or empty folder).
 
     ``truth_out`` (default ``OUT.truth``, a sibling) receives the ground truth: a copy of the scene file,
@@ -234,6 +234,11 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
     A scene whose ``[realism]`` table turns something on then goes through the realism stage
     (:mod:`disco_core.simulate.realism`: scan mesh, calibrated intrinsics / poses / projector, eta off);
     ``realism=False`` skips it.
+
+    A Monte Carlo scene keeps each finished part of its truth in ``OUT.mc-partial/`` until the capture is
+    complete (:mod:`.montecarlo.checkpoint`); ``resume=True`` reuses them after an interruption (``out``
+    and ``truth_out`` are written again), with the same result as an uninterrupted run; ``keep_parts``
+    leaves them for a caller with more to do (the realism stage).
     """
     if realism:  # the realism stage (docs/simulation.md); a scene without it is simulated as before
         from .realism_config import scene_realism
@@ -242,9 +247,14 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
         if spec is not None:
             from .realism import simulate_realistic
 
-            return simulate_realistic(scene, spec, out, truth_out, progress, max_views)
+            return simulate_realistic(scene, spec, out, truth_out, progress, max_views, resume)
     out = Path(out)
     truth_out = Path(str(out) + ".truth") if truth_out is None else Path(truth_out)
+    part_dir = None
+    if scene.truth == "montecarlo":
+        from .montecarlo.checkpoint import prepare
+
+        part_dir = prepare(out, truth_out, resume)
     _check_out(out, truth_out)
     clock = _Clock()
     grid = laser_grid(scene)
@@ -257,8 +267,10 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
     mc = None
     if scene.truth == "montecarlo":  # the independent truth: volumetric Monte Carlo (docs/montecarlo.md)
         from .montecarlo.capture import MonteCarloCapture
+        from .montecarlo.checkpoint import PartStore, fingerprint
 
-        mc = MonteCarloCapture(scene, poses, hits)
+        parts = PartStore(part_dir, fingerprint(scene, max_views))
+        mc = MonteCarloCapture(scene, poses, hits, parts=parts)
     ir = None
     if scene.has("interreflection") and mc is None:  # Monte Carlo light re-enters by itself
         ir = fx.Interreflection.build(scene)
@@ -327,11 +339,14 @@ def simulate_capture(scene: Scene, out: Path, truth_out: Path | None = None,
         info = mc.info()
         if scene.montecarlo.eval_images and scene.eval_lights:
             t1 = time.perf_counter()
-            index = write_eval_truth(scene, truth_out)
+            index = write_eval_truth(scene, truth_out, parts=parts)
             info["eval_images"] = {k: {"truth_noise": v["truth_noise"], "seconds": v["seconds"]}
                                    for k, v in index["lights"].items()}
             info["seconds_eval_images"] = round(time.perf_counter() - t1, 3)
+        info["parts_resumed"] = parts.loaded
         atomic_write_json(truth_out / "montecarlo.json", info)
+        if not keep_parts:
+            parts.remove()
         extra = {"montecarlo": {k: info[k] for k in ("photons", "seconds_frames", "seconds_lit", "frame_noise")
                                 if k in info}}
         extra["montecarlo"]["frame_noise"] = {"pixel_rel_se_rms_median": info["frame_noise"]["pixel_rel_se_rms_median"]}

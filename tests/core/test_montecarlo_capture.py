@@ -1,7 +1,8 @@
 """disco simulate with truth = "montecarlo" (simulate/montecarlo/capture.py, truth_folder.py): one walk
 per turntable angle and colour serves every camera of the angle, a seed gives identical frames, the
-truth folder records the engine, its settings and noise, and the evaluation truth images are cached
-with their standard errors for `disco evaluate`."""
+truth folder records the engine, its settings and noise, the evaluation truth images are cached
+with their standard errors for `disco evaluate`, and an interrupted simulation resumes from its finished
+parts to the uninterrupted run's files."""
 from __future__ import annotations
 
 import json
@@ -11,7 +12,8 @@ import pytest
 import trimesh
 
 from disco_core.capture.dataset import CaptureDataset
-from disco_core.errors import SchemaError
+from disco_core.errors import InputError, SchemaError
+from disco_core.simulate.montecarlo.checkpoint import partial_dir
 from disco_core.simulate.montecarlo.truth_folder import camera_of, read_eval_truth
 from disco_core.simulate.rig import simulate_capture
 from disco_core.simulate.scene import load_scene
@@ -122,3 +124,37 @@ def test_evaluate_finds_the_captures_truth_folder(tmp_path):
     assert capture_truth_dir(bundle, {"provenance": {"capture": "cap"}}) == tmp_path / "cap.truth"  # as blender_compare
     assert capture_truth_dir(bundle, {"provenance": {"capture": str(tmp_path / "other")}}) is None
     assert capture_truth_dir(tmp_path / "missing") is None
+
+
+def test_interrupted_simulation_resumes_to_the_same_capture(runs):
+    """Stopped after the first view's frames: the first angle's walks and the first lit image are kept
+    in OUT.mc-partial/; a plain rerun refuses to discard them, --resume reuses them and writes the same
+    frames, lit images and truth images as the uninterrupted run, then removes the folder."""
+    d, scene, a, _ = runs
+    out = d / "c"
+
+    def stop(done, total):
+        if done > 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate_capture(scene, out, progress=stop)
+    kept = sorted(p.name for p in partial_dir(out).glob("*.npz"))
+    assert kept == ["frames_a000.npz", "lit_v000.npz"]
+    with pytest.raises(InputError, match="--resume"):
+        simulate_capture(scene, out)
+    c = simulate_capture(scene, out, resume=True)
+    assert not partial_dir(out).exists()
+    info = json.loads((d / "c.truth" / "montecarlo.json").read_text())
+    assert info["parts_resumed"] == 2
+    assert info["photons"] == json.loads((d / "a.truth" / "montecarlo.json").read_text())["photons"]
+    assert c["frames"] == a["frames"]
+    ca, cc = CaptureDataset(d / "a"), CaptureDataset(out)
+    for vi in range(len(a["lasers_per_view"])):
+        fa = [f for ch in "rgb" for _, f in ca.iter_frames(vi, ch)]
+        fc = [f for ch in "rgb" for _, f in cc.iter_frames(vi, ch)]
+        assert len(fa) == len(fc) and all(np.array_equal(x, y) for x, y in zip(fa, fc))
+        assert np.array_equal(ca.lit_image(vi), cc.lit_image(vi))
+    cam = camera_of(scene.camera_for("key"))
+    ta, tc = read_eval_truth(d / "a.truth", "key", cam), read_eval_truth(d / "c.truth", "key", cam)
+    assert np.array_equal(ta[0], tc[0]) and np.array_equal(ta[1], tc[1])

@@ -37,6 +37,7 @@ from ...constants import CHANNELS
 from ...geometry.frames import Camera
 from .boundary import MeshBoundary
 from .camera import CameraHooks, coverage
+from .checkpoint import PartStore
 from .medium import Medium
 from .settings import MonteCarloSettings
 from .sources import RaySource
@@ -82,11 +83,37 @@ def beam_sampler(origin: np.ndarray, dirs: np.ndarray, dist: np.ndarray, radius_
     return sample
 
 
+def _merge(part: dict, st) -> None:
+    """A walk's counters, kernel and fallback into a part's statistics."""
+    for key, v in st.to_dict().items():
+        part["walk"][key] = part["walk"].get(key, 0) + v
+    part["kernels"][st.kernel] = part["kernels"].get(st.kernel, 0) + 1
+    if st.fallback and st.fallback not in part["fallbacks"]:
+        part["fallbacks"].append(st.fallback)
+
+
+def _noise(part: dict, vi: int, c: int, both: np.ndarray) -> None:
+    """Per view and colour: RMS over the frames' pixels above 1e-3 of each frame's peak of the standard
+    error (``|a - b| / 2``) relative to the value, and the same for the frame sums."""
+    tot = both.sum(axis=1)
+    se = 0.5 * np.abs(both[:, 0] - both[:, 1])
+    peak = tot.max(axis=1, keepdims=True)
+    sel = tot > 1e-3 * np.maximum(peak, 1e-300)
+    if not sel.any():
+        return
+    rel = np.sqrt(np.mean((se[sel] / tot[sel]) ** 2))
+    s_sum = 0.5 * np.abs(both[:, 0].sum(1) - both[:, 1].sum(1))
+    rel_sum = float(np.sqrt(np.mean((s_sum / np.maximum(tot.sum(1), 1e-300)) ** 2)))
+    part["noise"].append({"view": int(vi), "channel": CHANNELS[c], "pixel_rel_se_rms": float(rel),
+                          "frame_sum_rel_se_rms": rel_sum, "pixels": int(sel.sum())})
+
+
 class MonteCarloCapture:
     """The Monte Carlo laser responses and lit images of one scene (see the module docstring)."""
 
-    def __init__(self, scene, poses, hits, settings: MonteCarloSettings | None = None):
+    def __init__(self, scene, poses, hits, settings: MonteCarloSettings | None = None, parts=None):
         self.scene = scene
+        self.parts = parts if parts is not None else PartStore(None)
         self.s = settings if settings is not None else scene.montecarlo
         self.boundary = MeshBoundary(scene.mesh)
         eta = scene.material.eta if scene.has("fresnel") else 1.0
@@ -96,6 +123,28 @@ class MonteCarloCapture:
         self._cache: dict = {}
         self.stats: dict = {"seconds_frames": 0.0, "seconds_lit": 0.0, "photons": 0, "walk": {}, "noise": []}
 
+    def _part(self, name: str, compute) -> dict:
+        """``compute(stats) -> {name: array}`` for one part of the capture, or its kept result
+        (:mod:`.checkpoint`); the part's statistics are added to the capture's either way."""
+        got = self.parts.load(name)
+        if got is None:
+            part = {"seconds_frames": 0.0, "seconds_lit": 0.0, "photons": 0, "walk": {}, "noise": [],
+                    "kernels": {}, "fallbacks": []}
+            arrays = compute(part)
+            self.parts.save(name, arrays, part)
+        else:
+            arrays, part = got
+        for key in ("seconds_frames", "seconds_lit", "photons"):
+            self.stats[key] += part[key]
+        for key in ("walk", "kernels"):
+            acc = self.stats.setdefault(key, {})
+            for k, v in part[key].items():
+                acc[k] = acc.get(k, 0) + v
+        self.stats["noise"].extend(part["noise"])
+        if part["fallbacks"]:
+            self.stats.setdefault("fallbacks", set()).update(part["fallbacks"])
+        return arrays
+
     def _rng(self, *key) -> np.random.Generator:
         return np.random.default_rng([self.seed & 0xFFFFFFFF, 0x3C4F, *[int(k) for k in key]])
 
@@ -104,9 +153,16 @@ class MonteCarloCapture:
         once by one walk per colour for all cameras of the angle and held until each view is served."""
         if ai in self._cache:
             return self._cache[ai]
+        views = [vi for vi, p in enumerate(self.poses) if p[1] == ai]
+        got = self._part(f"frames_a{ai:03d}", lambda part: self._walk_angle(ai, views, part))
+        out = {vi: got[f"v{vi:03d}"] for vi in views}
+        self._cache[ai] = out  # kept until each of its views has been served (the views come camera by camera)
+        return out
+
+    def _walk_angle(self, ai: int, views: list[int], part: dict) -> dict:
+        """:meth:`_angle`'s walks: ``{"vNNN": (k, 3, H*W) float32}``; statistics into ``part``."""
         t0 = time.perf_counter()
         h = self.hits[ai]
-        views = [vi for vi, p in enumerate(self.poses) if p[1] == ai]
         cams: list[Camera] = [self.poses[vi][3] for vi in views]
         proj = self.poses[views[0]][4]
         k = len(h.lasers)
@@ -129,39 +185,15 @@ class MonteCarloCapture:
                     st = walk(RaySource(smp, (s1 - s0) * n_per, self.boundary, med, stochastic=ir), med,
                               self.boundary, self._rng(ai, c, s0), hooks, 2 * (s1 - s0), interreflection=ir,
                               kernel=self.s.kernel)
-                    self._merge(st)
+                    _merge(part, st)
                     img = hooks.images.reshape(s1 - s0, 2, len(cams), -1)
                     for j, vi in enumerate(views):
                         both = img[:, :, j]
                         out[vi][s0:s1, c] = both.sum(axis=1)
-                        self._noise(vi, c, both)
-            self.stats["photons"] += 3 * k * n_per
-        self._cache[ai] = out  # kept until each of its views has been served (the views come camera by camera)
-        self.stats["seconds_frames"] += time.perf_counter() - t0
-        return out
-
-    def _merge(self, st) -> None:
-        for key, v in st.to_dict().items():
-            self.stats["walk"][key] = self.stats["walk"].get(key, 0) + v
-        ran = self.stats.setdefault("kernels", {})
-        ran[st.kernel] = ran.get(st.kernel, 0) + 1
-        if st.fallback:
-            self.stats.setdefault("fallbacks", set()).add(st.fallback)
-
-    def _noise(self, vi: int, c: int, both: np.ndarray) -> None:
-        """Per view and colour: RMS over the frames' pixels above 1e-3 of each frame's peak of the standard
-        error (``|a - b| / 2``) relative to the value, and the same for the frame sums."""
-        tot = both.sum(axis=1)
-        se = 0.5 * np.abs(both[:, 0] - both[:, 1])
-        peak = tot.max(axis=1, keepdims=True)
-        sel = tot > 1e-3 * np.maximum(peak, 1e-300)
-        if not sel.any():
-            return
-        rel = np.sqrt(np.mean((se[sel] / tot[sel]) ** 2))
-        s_sum = 0.5 * np.abs(both[:, 0].sum(1) - both[:, 1].sum(1))
-        rel_sum = float(np.sqrt(np.mean((s_sum / np.maximum(tot.sum(1), 1e-300)) ** 2)))
-        self.stats["noise"].append({"view": int(vi), "channel": CHANNELS[c], "pixel_rel_se_rms": float(rel),
-                                    "frame_sum_rel_se_rms": rel_sum, "pixels": int(sel.sum())})
+                        _noise(part, vi, c, both)
+            part["photons"] += 3 * k * n_per
+        part["seconds_frames"] += time.perf_counter() - t0
+        return {f"v{vi:03d}": a for vi, a in out.items()}
 
     def response(self, vi: int) -> np.ndarray:
         """``(k, 3, H*W) float32`` radiance per mW of laser power of view ``vi``'s frames."""
@@ -174,8 +206,21 @@ class MonteCarloCapture:
 
     def lit_image(self, vi: int, cam: Camera, hit: np.ndarray, value_at_full_scale: float) -> np.ndarray:
         """The fully lit image ``(H, W, 3) float32`` (frame values) of view ``vi``; see the module docstring."""
+        from ..lit_image import LIT_AMBIENT, LIT_EXPOSURE
+
+        img = self._part(f"lit_v{vi:03d}", lambda part: {"img": self._light_lit(vi, cam, part)})["img"]
+        H, W = cam.height, cam.width
+        peak = float(img.max()) if img.size else 0.0
+        val = img * (LIT_EXPOSURE * value_at_full_scale / peak) if peak > 0 else img
+        floor = 2.0 * LIT_AMBIENT * LIT_EXPOSURE * value_at_full_scale * 0.5
+        val[hit] = np.maximum(val[hit], floor)
+        val[~hit] = 0.0
+        return val.reshape(H, W, 3).astype(np.float32)
+
+    def _light_lit(self, vi: int, cam: Camera, part: dict) -> np.ndarray:
+        """:meth:`lit_image`'s light tracing: ``(H*W, 3) float64`` radiance; statistics into ``part``."""
         from ...specs import LightSpec
-        from ..lit_image import LIT_AMBIENT, LIT_EXPOSURE, LIT_LIGHT_OFFSET
+        from ..lit_image import LIT_LIGHT_OFFSET
         from .images import render_forward
 
         t0 = time.perf_counter()
@@ -183,8 +228,7 @@ class MonteCarloCapture:
         dist = float(np.linalg.norm(c - self.scene.mesh.vertices.mean(0)))
         side = cam.R[0] * LIT_LIGHT_OFFSET * dist
         up = -cam.R[1] * 0.1 * dist
-        H, W = cam.height, cam.width
-        img = np.zeros((H * W, 3))
+        img = np.zeros((cam.height * cam.width, 3))
         n = max(1, int(self.s.lit_photons) // 2)
         for li, p in enumerate((c + side + up, c - side + up)):
             light = LightSpec(f"lit{li}", "point", np.full(3, dist * dist), position=p)
@@ -192,15 +236,10 @@ class MonteCarloCapture:
                 m, _, st = render_forward(self.boundary, self.media[ch], cam, light, n, self._rng(vi, 100 + li, ch),
                                           n_batches=2, depth_mfp=self.s.connect_depth_mfp, kernel=self.s.kernel,
                                           connect_probability=self.s.connect_probability)
-                self._merge(st)
+                _merge(part, st)
                 img[:, ch] += m
-        peak = float(img.max()) if img.size else 0.0
-        val = img * (LIT_EXPOSURE * value_at_full_scale / peak) if peak > 0 else img
-        floor = 2.0 * LIT_AMBIENT * LIT_EXPOSURE * value_at_full_scale * 0.5
-        val[hit] = np.maximum(val[hit], floor)
-        val[~hit] = 0.0
-        self.stats["seconds_lit"] += time.perf_counter() - t0
-        return val.reshape(H, W, 3).astype(np.float32)
+        part["seconds_lit"] += time.perf_counter() - t0
+        return img
 
     def info(self) -> dict:
         """The engine, its settings and noise estimates (for the truth folder's ``montecarlo.json``)."""
@@ -220,31 +259,42 @@ class MonteCarloCapture:
 
 
 def render_eval_truth(scene, camera: Camera, lights, settings: MonteCarloSettings, seed: int,
-                      boundary: MeshBoundary | None = None) -> dict:
+                      boundary: MeshBoundary | None = None, parts: PartStore | None = None, key: str = "") -> dict:
     """Truth images of ``lights`` from ``camera``: ``{"images": (n_lights, H, W, 3) float32, "se": same,
     "coverage": (H, W), "seconds": float, "stats": dict}`` by camera-side path tracing (``image_spp``
-    samples per pixel, ``batches`` batches)."""
+    samples per pixel, ``batches`` batches). ``parts``: each colour is kept there as part ``KEY_cC``
+    (:mod:`.checkpoint`); ``seconds`` counts the kept colours' own."""
     from .backward import render_backward
 
-    t0 = time.perf_counter()
     b = boundary if boundary is not None else MeshBoundary(scene.mesh)
+    parts = parts if parts is not None else PartStore(None)
     eta = scene.material.eta if scene.has("fresnel") else 1.0
     H, W = camera.height, camera.width
     imgs = np.zeros((len(lights), H * W, 3))
     ses = np.zeros((len(lights), H * W, 3))
     walk_stats: dict = {}
+    seconds = 0.0
     for c in range(3):
-        med = Medium.from_field(scene.material, c, settings.g, eta)
-        rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xE7A1, c])
-        m, s, st = render_backward(b, med, camera, lights, settings.image_spp, rng, n_batches=settings.batches,
-                                   interreflection=scene.has("interreflection"), depth_mfp=settings.connect_depth_mfp,
-                                   kernel=settings.kernel, connect_probability=settings.connect_probability)
-        imgs[:, :, c], ses[:, :, c] = m, s
-        for k, v in st.to_dict().items():
+        name = f"{key}_c{c}"
+        got = parts.load(name)
+        if got is None:
+            t0 = time.perf_counter()
+            med = Medium.from_field(scene.material, c, settings.g, eta)
+            rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xE7A1, c])
+            m, s, st = render_backward(b, med, camera, lights, settings.image_spp, rng, n_batches=settings.batches,
+                                       interreflection=scene.has("interreflection"),
+                                       depth_mfp=settings.connect_depth_mfp, kernel=settings.kernel,
+                                       connect_probability=settings.connect_probability)
+            got = {"mean": m, "se": s}, {"walk": st.to_dict(), "seconds": time.perf_counter() - t0}
+            parts.save(name, *got)
+        arrays, part = got
+        imgs[:, :, c], ses[:, :, c] = arrays["mean"], arrays["se"]
+        seconds += part["seconds"]
+        for k, v in part["walk"].items():
             walk_stats[k] = walk_stats.get(k, 0) + v
     return {"images": imgs.reshape(len(lights), H, W, 3).astype(np.float32),
             "se": ses.reshape(len(lights), H, W, 3).astype(np.float32), "coverage": coverage(b, camera),
-            "seconds": time.perf_counter() - t0, "stats": walk_stats}
+            "seconds": seconds, "stats": walk_stats}
 
 
 __all__ = ["MonteCarloCapture", "beam_sampler", "beam_offsets", "render_eval_truth"]

@@ -48,9 +48,10 @@ def noise_floor(img: np.ndarray, se: np.ndarray, mask: np.ndarray) -> float:
     return float(np.sqrt(np.mean(s * s)) / rms) if rms > 0 else 0.0
 
 
-def write_eval_truth(scene, truth_dir: Path, progress=None) -> dict:
+def write_eval_truth(scene, truth_dir: Path, progress=None, parts=None) -> dict:
     """Render and write the truth images of every ``[[evaluate.lights]]`` entry from its camera
-    (``scene.camera_for``); returns the index written to ``truth_images/index.json``."""
+    (``scene.camera_for``); returns the index written to ``truth_images/index.json``. ``parts``: a
+    :class:`~.checkpoint.PartStore` keeping each camera's colours (``eval_gNNN_cC``)."""
     from .boundary import MeshBoundary
     from .capture import render_eval_truth
 
@@ -68,7 +69,7 @@ def write_eval_truth(scene, truth_dir: Path, progress=None) -> dict:
     for gi, ls in enumerate(groups.values()):
         spec = scene.camera_for(ls[0].name)
         cam = camera_of(spec)
-        r = render_eval_truth(scene, cam, ls, s, seed + 7919 * gi, b)
+        r = render_eval_truth(scene, cam, ls, s, seed + 7919 * gi, b, parts, f"eval_g{gi:03d}")
         full = r["coverage"] >= 1.0 - 1e-9
         for j, l in enumerate(ls):
             name = safe_name(l.name)
