@@ -1,10 +1,11 @@
 """The refraction-path search of the Monte Carlo truth's connections (simulate/montecarlo/connect.py
 ``find_exits`` and its compiled twin in kernel.py): every refraction point a brute-force solve over all
 facets finds is found, weighted by what it contributes (Fresnel, the generalised geometry term, the
-transmittance). Inside a thin curved limb the fixed-point facet search with its one-ring missed 5 % of
-that weight on the thin-limbed validation figure (a refraction point on a plane's extension inside the
-object, a cycle between two facets, a second solution a few facets away) and with it a growing share of
-the light a camera sees a few millimetres from a laser spot."""
+transmittance). Inside a thin curved limb the fixed-point facet search with its one-ring and a verifying
+ray limited to the refraction point missed 5 % of that weight on the thin-limbed validation figure (a
+refraction point on a plane's extension inside the object, a cycle between two facets, a second solution
+a few facets away) and with it a growing share of the light a camera sees a few millimetres from a laser
+spot. Both search levels are held: the one-ring (the default) and the complete search with the ball."""
 from __future__ import annotations
 
 import numpy as np
@@ -96,7 +97,7 @@ def test_numpy_search_finds_every_refraction_point(limb, truth):
     row, face, y = find_exits(limb, Medium(1.0, 0.01, 0.0, ETA), x, np.tile(CAMERA, (len(x), 1)))
     wf = np.bincount(row, _weight(limb, x[row], face, y), minlength=len(x))
     assert wb.sum() > 0 and np.all(wf <= wb * (1 + 1e-4) + 1e-12)  # nothing the brute force rejects
-    assert wf.sum() / wb.sum() > 0.999, wf.sum() / wb.sum()
+    assert wf.sum() / wb.sum() > 0.9999, wf.sum() / wb.sum()  # measured 0.99998
 
 
 def test_compiled_search_finds_every_refraction_point(limb, truth):
@@ -110,10 +111,12 @@ def test_compiled_search_finds_every_refraction_point(limb, truth):
     wf = np.zeros(len(x))
     for i, xi in enumerate(x):
         ns = kernel.find_exits(g.gp, g.nodes, g.info, g.tris, g.prim, stk, g.fac, g.nbp, g.nbi, ETA, *xi, *CAMERA,
-                               True, sol_f, sol_y)
+                               2, sol_f, sol_y)
         wf[i] = _weight(limb, np.tile(xi, (ns, 1)), sol_f[:ns].copy(), sol_y[:ns].copy()).sum()
     assert np.all(wf <= wb * (1 + 1e-4) + 1e-12)
-    assert wf.sum() / wb.sum() > 0.999, wf.sum() / wb.sum()
+    # the kernel searches the facets within the ball, numpy those whose centroid lies within the ball plus the
+    # largest circumradius (more): measured 0.9988
+    assert wf.sum() / wb.sum() > 0.998, wf.sum() / wb.sum()
 
 
 # ------------------------------------------------------------------------------ a directional light
@@ -167,7 +170,7 @@ def test_directional_search_finds_every_refraction_point(limb, truth_dir):
                               np.random.default_rng(0))
     wf = np.bincount(con.row, _weight_dir(limb, x[con.row], con.face, con.y), minlength=len(x))
     assert wb.sum() > 0 and np.all(wf <= wb * (1 + 1e-4) + 1e-12)
-    assert wf.sum() / wb.sum() > 0.999, wf.sum() / wb.sum()
+    assert wf.sum() / wb.sum() > 0.9999, wf.sum() / wb.sum()  # measured 0.99997
     pytest.importorskip("numba")
     from disco_core.simulate.montecarlo import fast, kernel
 
@@ -180,4 +183,4 @@ def test_directional_search_finds_every_refraction_point(limb, truth_dir):
         nv = kernel.connect_directional(g.gp, g.nodes, g.info, g.tris, g.prim, stk, g.fac, g.nbp, g.nbi, m.mp, m.veins,
                                         m.patches, m.cracks, *xi, *ELL, *ELL, True, st, sol_f, sol_y, sol_v)
         wk[i] = _weight_dir(limb, np.tile(xi, (nv, 1)), sol_f[:nv].copy(), sol_y[:nv].copy()).sum()
-    assert wk.sum() / wb.sum() > 0.998, wk.sum() / wb.sum()  # the search's 4 mm cap (measured: 0.9990)
+    assert wk.sum() / wb.sum() > 0.996, wk.sum() / wb.sum()  # the ball of at most 3 mm (measured: 0.9973)

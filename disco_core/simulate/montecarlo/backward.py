@@ -29,7 +29,9 @@ from .walk import Hooks, WalkStats, enter, walk
 
 
 class _Gather(Hooks):
-    def __init__(self, boundary, medium, lights, channel, n_src, occluders, depth_mfp, connect_probability=1.0):
+    def __init__(self, boundary, medium, lights, channel, n_src, occluders, depth_mfp, connect_probability=1.0,
+                 neighbours: int = 2):
+        self.neighbours = int(neighbours)
         self.b, self.m, self.lights, self.c = boundary, medium, list(lights), int(channel)
         self.occ = [tuple(occluders.get(l.name, ())) if isinstance(occluders, dict) else tuple(occluders)
                     for l in self.lights]
@@ -50,10 +52,11 @@ class _Gather(Hooks):
             l = self.lights[i]
             if l.type == "directional":
                 con = connect_directional(self.b, self.m, x, d_in, g, np.asarray(l.direction, float), rng,
-                                          self.occ[i])
+                                          self.occ[i], self.neighbours)
                 le = np.full(len(con.row), color(l, self.c))
             else:
-                con = connect(self.b, self.m, x, d_in, g, np.asarray(l.position, float), rng, self.occ[i])
+                con = connect(self.b, self.m, x, d_in, g, np.asarray(l.position, float), rng, self.occ[i],
+                              self.neighbours)
                 le = intensity(l, -con.out, self.c)
             if con.row.size:
                 np.add.at(self.img[i], src[con.row], w[con.row] * con.value * le)
@@ -75,11 +78,12 @@ class _Gather(Hooks):
 def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.random.Generator,
                     occluders=(), n_batches: int = N_BATCHES, interreflection: bool = False,
                     depth_mfp: float = CONNECT_DEPTH_MFP, kernel: str | None = None,
-                    connect_probability: float = 1.0) -> tuple[np.ndarray, np.ndarray, WalkStats]:
+                    connect_probability: float = 1.0, neighbours: int = 2) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     """Radiance images of one channel (``medium``) under ``lights`` from ``camera``: ``(mean (n_lights,
     H*W), standard error (n_lights, H*W), stats)`` in mW mm^-2 sr^-1. ``occluders``: a list for all
     lights or a dict light name -> list. ``kernel``: :func:`~.walk.walk`'s. ``connect_probability``: every
-    real collision connects to the positioned and directional lights with this probability (weight 1/q)."""
+    real collision connects to the positioned and directional lights with this probability (weight 1/q).
+    ``neighbours``: the refraction-path search (:func:`~.connect.connect`'s)."""
     H, W = camera.height, camera.width
     npix = H * W
     spp = int(spp)
@@ -113,7 +117,7 @@ def render_backward(boundary, medium, camera: Camera, lights, spp: int, rng: np.
             return Photons.cat(out) if out else None
 
     hooks = _Gather(boundary, medium, lights, getattr(medium, "channel", 0), npix * nb, occluders, depth_mfp,
-                    connect_probability)
+                    connect_probability, neighbours)
     stats = walk(_Src(), medium, boundary, rng, hooks, npix * nb, interreflection=interreflection, kernel=kernel)
     per_batch = hooks.img.reshape(len(hooks.lights), nb, npix)
     counts = np.array([np.sum((np.arange(spp) % nb) == b) for b in range(nb)], float)  # samples per pixel and batch

@@ -142,7 +142,69 @@ def bench_montecarlo(quick: bool = False, faces: int = 20480, kernels=("numpy", 
                              s, obj.sum() * max(spp, 1) / s, "-", f"rel. SE per pixel (RMS over the object) {rel:.3f}",
                              f"3 % needs {need:.0f} spp: {s * need / max(spp, 1) / 60:.1f} min per colour, "
                              f"{3 * s * need / max(spp, 1) / 60:.1f} min for RGB"))
+    if "numba" in kernels:
+        rows += bench_connection_search(quick)
     return rows
 
 
-__all__ = ["bench_montecarlo", "TITLE"]
+def _interior_points(b: MeshBoundary, n: int, rng) -> np.ndarray:
+    """``(<= n, 3)`` points 0.05-2.4 mm under random facets that lie inside (odd crossings along a ray)."""
+    f = rng.integers(0, b.n_faces, n)
+    p = np.einsum("ij,ijk->ik", rng.dirichlet([1, 1, 1], n), b.vertices[b.faces[f]])
+    x = p - b.normals[f] * rng.uniform(0.05, 2.4, n)[:, None]
+    d = np.tile(np.array([0.31, 0.52, 0.80]) / np.linalg.norm([0.31, 0.52, 0.80]), (n, 1))
+    count = np.zeros(n, int)
+    o, alive = x.copy(), np.ones(n, bool)
+    for _ in range(16):
+        idx = np.flatnonzero(alive)
+        h = b.intersect(o[idx], d[idx])
+        count[idx[h.hit]] += 1
+        o[idx[h.hit]] += d[idx[h.hit]] * (h.t[h.hit][:, None] + 1e-4)
+        alive[idx[~h.hit]] = False
+        if not alive.any():
+            break
+    return x[count % 2 == 1]
+
+
+def bench_connection_search(quick: bool = False) -> list[dict]:
+    """The compiled camera connection's refraction-path search on the thin-limbed validation figure
+    (0.9 mm facets, eta 1.4) at each search level: the fixed point alone, with its one-ring, and the complete
+    search (also every facet near the straight exit, culled before solving: the default; docs/montecarlo.md
+    "Method"). Microseconds per connection and refraction points found per connection, at points
+    0.05-2.4 mm inside."""
+    from importlib.resources import files
+
+    from ...geometry.mesh import load_mesh
+    from ...numba_support import njit
+    from .fast import kgeom
+    from .kernel import BALL_FACETS, MAXSOL, STACK, find_exits
+
+    @njit
+    def search(x, gp, nodes, info, tris, prim, fac, nbp, nbi, cam, level):
+        """``find_exits`` at every point of ``x (n, 3)`` towards ``cam``: the solutions found."""
+        stk = np.empty(2 * STACK + BALL_FACETS, np.int64)
+        sol_f, sol_y = np.empty(MAXSOL, np.int64), np.empty((MAXSOL, 3))
+        tot = 0
+        for i in range(x.shape[0]):
+            tot += find_exits(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, 1.4, x[i, 0], x[i, 1], x[i, 2],
+                              cam[0], cam[1], cam[2], level, sol_f, sol_y)
+        return tot
+
+    b = MeshBoundary(load_mesh(files("disco_core.data") / "figure.ply", unit="mm"))
+    x = _interior_points(b, 1000 if quick else 6000, np.random.default_rng(0))
+    g = kgeom(b)
+    arrays = (g.gp, g.nodes, g.info, g.tris, g.prim, g.fac, g.nbp, g.nbi, np.array([70.0, -175.0, 75.0]))
+    rows = []
+    for level, what in ((0, "fixed point only"), (1, "fixed point + one-ring"),
+                        (2, "+ facets near the straight exit, culled (the default)")):
+        search(x[:4], *arrays, level)  # compile outside the timing
+        t0 = time.perf_counter()
+        found = search(x, *arrays, level)
+        s = time.perf_counter() - t0
+        rows.append(_row("numba", f"camera connection, {what}, figure, eta 1.4",
+                         len(x), s, len(x) / s, f"{len(x) / s:.3g}", f"{found / len(x):.3f} refraction points "
+                         f"per connection", f"{s / len(x) * 1e6:.1f} us per connection"))
+    return rows
+
+
+__all__ = ["bench_montecarlo", "bench_connection_search", "TITLE"]

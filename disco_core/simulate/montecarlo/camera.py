@@ -30,7 +30,7 @@ class CameraHooks(Hooks):
     """
 
     def __init__(self, boundary, medium, cameras: list[Camera], n_src: int, depth_mfp: float = CONNECT_DEPTH_MFP,
-                 connect_probability: float = 1.0, neighbours: bool = True):
+                 connect_probability: float = 1.0, neighbours: int = 2):
         if not cameras:
             raise ValueError("CameraHooks needs at least one camera")
         H, W = cameras[0].height, cameras[0].width
@@ -39,7 +39,7 @@ class CameraHooks(Hooks):
         self.boundary, self.medium, self.cameras = boundary, medium, list(cameras)
         self.H, self.W, self.n_src = H, W, int(n_src)
         self.images = np.zeros((self.n_src, len(cameras), H * W))
-        self.depth_mfp, self.q0, self.neighbours = float(depth_mfp), float(connect_probability), bool(neighbours)
+        self.depth_mfp, self.q0, self.neighbours = float(depth_mfp), float(connect_probability), int(neighbours)
         self.n_connections = 0
         self.n_solutions = 0
 

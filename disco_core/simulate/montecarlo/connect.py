@@ -9,15 +9,18 @@ distance of their feet, ``y`` lies on the segment of the feet where ``D = h_c ta
 monotonically (5 steps to 1e-13 typically; :func:`plane_refraction`). The facet is found as in Walter, Zhao, Novák, Bala 2009 ("Single scattering in refractive
 media with triangle mesh boundaries"), here by a fixed-point search: solve on a facet, cast the ray
 ``x -> y``, take the facet it hits, repeat; then the facet's vertex one-ring is tested too, because near
-an edge a point can have a solution on each of two facets (a convex edge's overlap wedge); and then every
-facet within ``CONNECT_BALL_FACTOR`` straight-path lengths (at least ``CONNECT_BALL_MIN_MM``, at most
-``CONNECT_BALL_MAX_MM``) of where the
-straight path ``x -> c`` leaves the object. Each solution whose ray from ``x`` reaches its facet first
-contributes. Without that last search the fixed point missed 6–9 % of the connections' weight inside the
-thin-limbed validation figure: a refraction point on the plane's extension *inside* the object (the ray
-to it hits nothing), a cycle between two facets whose solutions lie in each other's part of the plane, a
-second solution a few facets away on a curved part (``tests/core/test_montecarlo_connect.py`` solves on
-every facet to check).
+an edge a point can have a solution on each of two facets (a convex edge's overlap wedge); and then
+(``neighbours=2``, the default) every facet within
+``CONNECT_BALL_FACTOR`` straight-path lengths (at least ``CONNECT_BALL_MIN_MM``, at most
+``CONNECT_BALL_MAX_MM``) of where the straight path ``x -> c`` leaves the object. Each solution whose ray
+from ``x`` reaches its facet first contributes; the fixed point's verifying ray is unlimited, since it
+meets the facet's plane only at ``y``. With a verifying ray limited to ``|y - x|`` and without the ball,
+the search missed 6–9 % of the connections' weight inside the thin-limbed validation figure: a
+refraction point on the plane's extension *inside* the object (the ray to it hits nothing), a cycle
+between two facets whose solutions lie in each other's part of the plane, a second solution a few facets
+away on a curved part. The unlimited ray alone finds 99.93 % of it, the ball the rest (99.999 %); the
+directional connection's ball, which needs no refraction solve, is searched at ``neighbours=1`` already
+(99.5 % without it). ``tests/core/test_montecarlo_connect.py`` solves on every facet to check.
 
 The contribution of a solution, per unit power scattered at ``x``, is the irradiance it delivers at
 ``c`` (perpendicular to the ray), ``p(d_in . t) T(x, y) F_t(y) tau(y) G``, with the phase function
@@ -128,7 +131,7 @@ def _ball_radius(t_straight: np.ndarray) -> np.ndarray:
     return np.clip(CONNECT_BALL_FACTOR * t_straight, CONNECT_BALL_MIN_MM, CONNECT_BALL_MAX_MM)
 
 
-def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbours: bool = True):
+def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbours: int = 2):
     """All refraction points of the paths ``x[k] -> c[k]`` (``(n, 3)`` each; ``x`` inside, ``c`` outside):
     ``(row (m,), face (m,), y (m, 3))``, each verified (the ray from ``x`` reaches its facet first)."""
     n = len(x)
@@ -190,7 +193,7 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
                     rows_out.append(rr[v])
                     faces_out.append(nb[v])
                     y_out.append(y[v])
-    if neighbours:
+    if neighbours >= 2:
         # every facet near the straight path's exit (module docstring): the fixed point and the one-ring miss
         # refraction points a few facets away (a cycle between two facets, a second solution on a curved part)
         sr = np.flatnonzero(straight_hit)
@@ -225,9 +228,10 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
 
 
 def connect(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarray, g, c: np.ndarray, rng,
-            occluders=(), neighbours: bool = True) -> Connections:
+            occluders=(), neighbours: int = 2) -> Connections:
     """Connect vertices ``x (n, 3)`` (photons travelling along ``d_in (n, 3)``, HG ``g``) to the outside
-    points ``c (n, 3)`` or ``(3,)``; see the module docstring. No roulette here (the caller's)."""
+    points ``c (n, 3)`` or ``(3,)``; see the module docstring (``neighbours``: 0 the fixed point alone,
+    1 with the one-ring, 2 also the ball). No roulette here (the caller's)."""
     n = len(x)
     c = np.broadcast_to(np.asarray(c, float), (n, 3))
     if n == 0:
@@ -270,7 +274,7 @@ def connect(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarray, g, c: np.
 
 
 def connect_directional(boundary, medium: Medium, x: np.ndarray, d_in: np.ndarray, g, ell: np.ndarray, rng,
-                        occluders=(), neighbours: bool = True) -> Connections:
+                        occluders=(), neighbours: int = 2) -> Connections:
     """Connect vertices ``x (n, 3)`` to a directional light travelling along unit ``ell (3,)``: on a facet
     with normal ``n`` the light refracts into the fixed inner direction ``t(n)``; the facet is the one
     the ray from ``x`` against ``t`` reaches first (fixed-point search as in :func:`find_exits`, then the

@@ -40,15 +40,19 @@ CONNECT_PROBABILITY = 0.25
 #: refraction-path search: fixed-point iterations facet -> refraction point -> ray -> facet
 CONNECT_ITERATIONS = 6
 #: ... then every facet near the straight path's exit is solved too: those within this factor of the
-#: straight path's length (at least CONNECT_BALL_MIN_MM, at most CONNECT_BALL_MAX_MM) of that exit. The fixed
-#: point and the one-ring alone missed 6-9 % of the connections' weight inside the thin-limbed figure (a
-#: refraction point on the plane's extension, a cycle between two facets, a second solution a few facets
-#: away; tests/core/test_montecarlo_connect.py). The cap keeps a path through a whole body (weight below
-#: exp(-sigma_t x its length)) from testing thousands of facets; at 4 mm the figure's search finds all of
-#: a camera's weight and 99.9 % of a directional light's (whose inner path bends farther from the straight one)
-CONNECT_BALL_FACTOR = 1.0
-CONNECT_BALL_MIN_MM = 1.5
-CONNECT_BALL_MAX_MM = 4.0
+#: straight path's length (at least CONNECT_BALL_MIN_MM, at most CONNECT_BALL_MAX_MM) of that exit (the
+#: kernel: facets of the BVH leaves within it; numpy: facets whose centroid lies within it plus the largest
+#: circumradius). The fixed point and the one-ring with a verifying ray limited to the refraction point
+#: missed 6-9 % of the connections' weight inside the thin-limbed figure (a refraction point on the plane's
+#: extension, a cycle between two facets, a second solution a few facets away;
+#: tests/core/test_montecarlo_connect.py). A larger ball costs time, a refraction solve per facet the cull
+#: keeps; measured on 392 points inside the figure (share of a camera's weight found by the kernel) and
+#: 6000 (microseconds per connection, two busy cores; the fixed point alone 17-19):
+#: 1.0 x length within 1.5-4 mm: 0.99986, 118 us; 0.5 within 1-3 mm: 0.998, 64 us; 0.3 within 0.8-2 mm:
+#: 0.988, 71 us; no ball: 0.91. The middle one is the default: its 0.2 % is far below a frame's noise
+CONNECT_BALL_FACTOR = 0.5
+CONNECT_BALL_MIN_MM = 1.0
+CONNECT_BALL_MAX_MM = 3.0
 #: Newton-bisection steps of the planar refraction solve (quartic in one unknown; quadratic convergence)
 REFRACT_NEWTON_STEPS = 30
 #: a solved exit point counts as inside its facet with this barycentric slack (the neighbour test
@@ -79,5 +83,6 @@ FAST_CHUNKS = 64
 
 #: the version of the truth engine's estimators: a cached validation capture simulated by another version is
 #: simulated again (``report.validation.simulate_cached``). 2: the connections' complete refraction-path
-#: search (connect.py); version 1 captures lack part of the light a few mm from where it entered on thin parts
-ENGINE_VERSION = 2
+#: search (connect.py); version 1 captures lack part of the light a few mm from where it entered on thin parts.
+#: 3: the ball's radius 0.3 straight-path lengths within 0.8-2 mm (was 1.0 within 1.5-4 mm)
+ENGINE_VERSION = 3

@@ -24,7 +24,7 @@ import numpy as np
 from . import walk as _walk
 from .boundary import MeshBoundary, SlabBoundary
 from .bvh import BVH, build_bvh
-from .constants import FAST_CHUNKS, FAST_ROUND_PHOTONS
+from .constants import CONNECT_BALL_FACTOR, CONNECT_BALL_MAX_MM, CONNECT_BALL_MIN_MM, FAST_CHUNKS, FAST_ROUND_PHOTONS
 from ...numba_support import available, threads
 
 
@@ -80,7 +80,8 @@ def kgeom(boundary) -> KGeom:
     g = getattr(boundary, "_kgeom", None)
     if g is not None:
         return g
-    gp = np.zeros(13)
+    gp = np.zeros(16)
+    gp[13:16] = CONNECT_BALL_FACTOR, CONNECT_BALL_MIN_MM, CONNECT_BALL_MAX_MM
     if isinstance(boundary, MeshBoundary):
         b = boundary
         b.safe_distance(b.vertices[:1])  # builds the grid
@@ -90,7 +91,12 @@ def kgeom(boundary) -> KGeom:
         d00, d01, d11 = b._d
         gp[0], gp[1], gp[2:5], gp[5] = 0.0, -np.inf, b.center, b.scale_mm
         gp[6:9], gp[9], gp[10:13] = sdf.lo, sdf.cell, sdf.shape
-        fac = np.column_stack([b._a, b.normals, b._e1, b._e2, d00, d01, d11, b._inv_den, b._heights, b._dihedral])
+        tri = b.vertices[b.faces]
+        cen = tri.mean(axis=1)
+        rad = np.linalg.norm(tri - cen[:, None], axis=2).max(axis=1)
+        off = np.einsum("ij,ij->i", b.normals, b._a)
+        fac = np.column_stack([b._a, b.normals, b._e1, b._e2, d00, d01, d11, b._inv_den, b._heights, b._dihedral,
+                               np.zeros((len(off), 4)), b.normals, off, cen, rad])
         bvh = build_bvh(b.vertices, b.faces, b.center)
         g = KGeom(gp, np.ascontiguousarray(sdf.values, np.float32).ravel(), bvh.nodes, bvh.info, bvh.tris, bvh.prim,
                   np.ascontiguousarray(fac, np.float64), np.asarray(b._nbr.indptr, np.int64),
@@ -100,7 +106,7 @@ def kgeom(boundary) -> KGeom:
         gp[0], gp[1], gp[5], gp[9], gp[10:13] = 1.0, b.z_bottom, 1.0, 1.0, 1.0
         tri = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
         bvh = build_bvh(tri, np.array([[0, 1, 2]]), np.zeros(3))  # never cast (the slab is analytic)
-        fac = np.zeros((2, 20))
+        fac = np.zeros((2, 32))
         fac[:, 0:3], fac[:, 3:6] = b._p, b._n
         g = KGeom(gp, np.zeros(1, np.float32), bvh.nodes, bvh.info, bvh.tris, bvh.prim, fac, np.zeros(3, np.int64),
                   np.zeros(0, np.int64), np.ascontiguousarray(b._n, np.float64))
@@ -129,8 +135,8 @@ def _cam_row(cam) -> np.ndarray:
                            [float(cam.width), float(cam.height)]])
 
 
-def _empty_hooks(mode=0, q0=1.0, depth_mfp=0.0, neighbours=True, npix=0, **kw) -> dict:
-    d = dict(hp=np.array([mode, q0, depth_mfp, 1.0 if neighbours else 0.0, npix], float), cams=_f2(0, 26),
+def _empty_hooks(mode=0, q0=1.0, depth_mfp=0.0, neighbours=2, npix=0, **kw) -> dict:
+    d = dict(hp=np.array([mode, q0, depth_mfp, float(int(neighbours)), npix], float), cams=_f2(0, 26),
              images=np.zeros(0), lights=_f2(0, 14), envs=_f2(0, 6), light_img=_f2(0, 0), face_tally=_f2(0, 0))
     d.update(kw)
     return d
@@ -193,7 +199,7 @@ def hooks_spec(hooks, boundary) -> tuple[dict | None, str | None]:
             else:
                 return None, f"{l.type} light"
             lights.append(row)
-        return _empty_hooks(MODE_LIGHTS if lights else 0, q0=h.q0, depth_mfp=float(h.depth),
+        return _empty_hooks(MODE_LIGHTS if lights else 0, q0=h.q0, depth_mfp=float(h.depth), neighbours=h.neighbours,
                             lights=np.array(lights, float).reshape(-1, 14), envs=np.array(envs, float).reshape(-1, 6),
                             light_img=h.img), None
     return None, f"hooks {cls.__name__}"

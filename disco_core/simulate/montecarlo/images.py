@@ -21,7 +21,7 @@ from .walk import WalkStats, walk
 def render_forward(boundary, medium, camera: Camera, light, n_photons: int, rng: np.random.Generator,
                    occluders=(), n_batches: int = N_BATCHES, interreflection: bool = False,
                    depth_mfp: float = CONNECT_DEPTH_MFP, kernel: str | None = None,
-                   connect_probability: float = 1.0) -> tuple[np.ndarray, np.ndarray, WalkStats]:
+                   connect_probability: float = 1.0, neighbours: int = 2) -> tuple[np.ndarray, np.ndarray, WalkStats]:
     """``(mean (H*W,), standard error (H*W,), stats)`` of one channel (``medium.channel``) under
     ``light`` by light tracing with ``n_photons`` photons in ``n_batches`` independent batches
     (``kernel``: :func:`~.walk.walk`'s)."""
@@ -43,7 +43,7 @@ def render_forward(boundary, medium, camera: Camera, light, n_photons: int, rng:
                 state["b"] += 1
         return tuple(np.concatenate([o[i] for o in outs]) for i in range(4))
 
-    hooks = CameraHooks(boundary, medium, [camera], nb, depth_mfp, connect_probability)
+    hooks = CameraHooks(boundary, medium, [camera], nb, depth_mfp, connect_probability, neighbours)
     stats = walk(RaySource(sample, int(n_photons), boundary, medium, stochastic=interreflection), medium, boundary,
                  rng, hooks, nb, interreflection=interreflection, kernel=kernel)
     imgs = hooks.images[:, 0, :]  # (nb, npix): each batch's photons carry weight / (per_b * nb)

@@ -20,9 +20,11 @@ passes a named tuple of ~30 arrays to a non-inlined function at ~250 ns a call (
 member), a plain array at ~1 ns, so the hot functions take only the arrays they read:
 
 - ``gp`` (float64): boundary type (0 mesh, 1 slab), slab bottom, mesh centre (3), scale, safe-grid origin
-  (3), cell, shape (3); ``sdf`` the grid's lower bounds (float32, C order);
-- ``fac (nf, 20)``: facet point a (3), normal (3), edges e1, e2 (6), d00, d01, d11, 1/den (barycentrics),
-  heights over the three edges (3), largest normal angle to the one-ring; ``nbp, nbi`` the one-rings (CSR);
+  (3), cell, shape (3), the ball search's radius: factor, least and most (constants ``CONNECT_BALL_*``);
+  ``sdf`` the grid's lower bounds (float32, C order);
+- ``fac (nf, 32)``: facet point a (3), normal (3), edges e1, e2 (6), d00, d01, d11, 1/den (barycentrics),
+  heights over the three edges (3), largest normal angle to the one-ring, unused (4), then one 64-byte
+  line for the search's cull: normal (3), its offset n.a, centroid (3), bounding radius about it; ``nbp, nbi`` the one-rings (CSR);
 - the BVH ``nodes, info, tris, prim`` (:mod:`.bvh`) and ``stk``, its traversal stack;
 - ``mp`` (float64): sigma_s, sigma_a, g, eta, majorant, sigma_t,min, homogeneous; ``veins, patches, cracks``;
 - ``hp`` (float64): scatter mode, connection probability, depth (mfp), neighbours, pixels per image; the
@@ -35,7 +37,7 @@ import math
 import numpy as np
 
 from .bvh import STACK, bvh_ball, bvh_cast
-from .constants import (BARY_SLACK, CONNECT_BALL_FACTOR, CONNECT_BALL_MAX_MM, CONNECT_BALL_MIN_MM, CONNECT_ITERATIONS,
+from .constants import (BARY_SLACK, CONNECT_ITERATIONS,
                         MAX_STEPS,
                         REFRACT_NEWTON_STEPS,
                         RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
@@ -262,6 +264,29 @@ def _solve_verify(gp, nodes, info, tris, prim, stk, fac, eta, xx, xy, xz, cx, cy
 
 
 @njit(cache=True)
+def _may_hold_exit(fac, f, xx, xy, xz, cx, cy, cz, tan_c):
+    """Whether facet ``f`` can hold the refraction point of the path x -> c, from its cache line
+    ``fac[f, 24:32]`` alone (normal, offset, centroid, bounding radius). The point lies on the facet's
+    plane, x behind it and c in front, on the segment from x's foot towards c's foot, no farther than
+    ``h_x tan(theta_c)`` (the critical angle, ``tan_c``) nor than c's foot: False when the plane test fails
+    or the segment passes the facet's bounding sphere — no refraction solve needed."""
+    nx, ny, nz = fac[f, 24], fac[f, 25], fac[f, 26]
+    h_x = fac[f, 27] - (xx * nx + xy * ny + xz * nz)
+    h_c = cx * nx + cy * ny + cz * nz - fac[f, 27]
+    if not (h_x > 0.0 and h_c > 0.0):
+        return False
+    fx, fy, fz = xx + h_x * nx, xy + h_x * ny, xz + h_x * nz
+    gx, gy, gz = cx - h_c * nx - fx, cy - h_c * ny - fy, cz - h_c * nz - fz
+    D = math.sqrt(gx * gx + gy * gy + gz * gz)
+    qx, qy, qz = fac[f, 28] - fx, fac[f, 29] - fy, fac[f, 30] - fz
+    if D > 0.0:
+        t = min(max((qx * gx + qy * gy + qz * gz) / D, 0.0), min(D, h_x * tan_c)) / D
+        qx, qy, qz = qx - t * gx, qy - t * gy, qz - t * gz
+    R = fac[f, 31] * (1.0 + 1e-6) + 1e-6
+    return qx * qx + qy * qy + qz * qz <= R * R
+
+
+@njit(cache=True)
 def _add_solution(sol_f, sol_y, ns, f, yx, yy, yz):
     for i in range(ns):
         if sol_f[i] == f:
@@ -300,7 +325,7 @@ def find_exits(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, eta, xx, xy, xz,
             if f2 < 0:
                 break
             f = f2
-    if neighbours and last >= 0 and gp[0] == 0.0:
+    if neighbours >= 1 and last >= 0 and gp[0] == 0.0:
         near = False
         if done:
             yx, yy, yz = sol_y[0, 0], sol_y[0, 1], sol_y[0, 2]
@@ -316,19 +341,18 @@ def find_exits(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, eta, xx, xy, xz,
                                                         cz, nb, True)
                 if ok and same:
                     ns = _add_solution(sol_f, sol_y, ns, nb, yx, yy, yz)
-    if neighbours and f0 >= 0 and gp[0] == 0.0:
+    if neighbours >= 2 and f0 >= 0 and gp[0] == 0.0:
         # every facet near the straight path's exit (connect.find_exits): the ball's leaves, the second half of
         # ``stk`` as the traversal's stack (the casts below use the first)
-        r = min(max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0), CONNECT_BALL_MAX_MM)
+        r = min(max(gp[14], gp[13] * t0), gp[15])
         cand = stk[2 * STACK:]
         nc = bvh_ball(nodes, info, prim, stk[STACK:2 * STACK], xx + t0 * dx - gp[2], xy + t0 * dy - gp[3],
                       xz + t0 * dz - gp[4], r, cand)
+        tan_c = 1.0 / math.sqrt(eta * eta - 1.0) if eta > 1.0 else np.inf
         for j in range(nc):
             g = cand[j]
-            if (xx - fac[g, 0]) * fac[g, 3] + (xy - fac[g, 1]) * fac[g, 4] + (xz - fac[g, 2]) * fac[g, 5] >= 0.0:
-                continue  # x in front of the facet's plane
-            if (cx - fac[g, 0]) * fac[g, 3] + (cy - fac[g, 1]) * fac[g, 4] + (cz - fac[g, 2]) * fac[g, 5] <= 0.0:
-                continue  # c behind it
+            if not _may_hold_exit(fac, g, xx, xy, xz, cx, cy, cz, tan_c):
+                continue
             ok, same, _, yx, yy, yz = _solve_verify(gp, nodes, info, tris, prim, stk, fac, eta, xx, xy, xz, cx, cy, cz,
                                                     g, True)
             if ok and same:
@@ -416,7 +440,7 @@ def connect_directional(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, vei
             if f2 < 0:
                 break
             f = f2
-    if neighbours and last >= 0 and gp[0] == 0.0:
+    if neighbours >= 1 and last >= 0 and gp[0] == 0.0:
         a, b = nbp[last], nbp[last + 1]
         for j in range(a, b + (0 if done else 1)):
             nb = nbi[j] if j < b else last
@@ -432,10 +456,10 @@ def connect_directional(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, vei
             t3, f3 = cast(gp, nodes, info, tris, prim, stk, xx, xy, xz, ux, uy, uz, np.inf, False)
             if f3 == nb:
                 ns = _add_solution(sol_f, sol_y, ns, nb, xx + t3 * ux, xy + t3 * uy, xz + t3 * uz)
-    if neighbours and f0 >= 0 and gp[0] == 0.0:  # every facet near the straight exit (find_exits)
+    if neighbours >= 1 and f0 >= 0 and gp[0] == 0.0:  # every facet near the straight exit (find_exits)
         cand = stk[2 * STACK:]
         nc = bvh_ball(nodes, info, prim, stk[STACK:2 * STACK], xx - t0 * lx - gp[2], xy - t0 * ly - gp[3],
-                      xz - t0 * lz - gp[4], min(max(CONNECT_BALL_MIN_MM, CONNECT_BALL_FACTOR * t0), CONNECT_BALL_MAX_MM), cand)
+                      xz - t0 * lz - gp[4], min(max(gp[14], gp[13] * t0), gp[15]), cand)
         for j in range(nc):
             nb = cand[j]
             ux, uy, uz, cos_o = _inner(fac, eta, nb, lx, ly, lz)
@@ -494,7 +518,7 @@ def scatter(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, veins, patches,
     """The hooks at a real collision kept by the connection roulette (``ww``: the weight after the albedo,
     over the roulette's probability): connections to the cameras (``MODE_CAMERAS``,
     :class:`~.camera.CameraHooks`) or the lights (``MODE_LIGHTS``, the backward gather)."""
-    nb = hp[3] != 0.0
+    nb = int(hp[3])  # the search level (connect.connect's neighbours)
     if hp[0] == MODE_CAMERAS:
         ncam = cams.shape[0]
         npix = int(hp[4])
