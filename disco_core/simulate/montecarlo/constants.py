@@ -47,9 +47,10 @@ CONNECT_ITERATIONS = 6
 #: extension, a cycle between two facets, a second solution a few facets away;
 #: tests/core/test_montecarlo_connect.py). A larger ball costs time, a refraction solve per facet the cull
 #: keeps; measured on 392 points inside the figure (share of a camera's weight found by the kernel) and
-#: 6000 (microseconds per connection, two busy cores; the fixed point alone 17-19):
-#: 1.0 x length within 1.5-4 mm: 0.99986, 118 us; 0.5 within 1-3 mm: 0.998, 64 us; 0.3 within 0.8-2 mm:
-#: 0.988, 71 us; no ball: 0.91. The middle one is the default: its 0.2 % is far below a frame's noise
+#: 6000 (microseconds per connection, two busy cores; the fixed point alone 7-11, with its one-ring 20):
+#: 1.0 x length within 1.5-4 mm: 0.99986, 69 us; 0.5 within 1-3 mm: 0.998, 48 us; 0.3 within 0.8-2 mm:
+#: 0.988, 38 us; no ball: 0.91. The middle one is the default: its 0.2 % is far below a frame's noise
+#: (docs/montecarlo.md, "Method")
 CONNECT_BALL_FACTOR = 0.5
 CONNECT_BALL_MIN_MM = 1.0
 CONNECT_BALL_MAX_MM = 3.0
