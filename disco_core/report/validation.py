@@ -89,11 +89,15 @@ def scene_index() -> list[dict]:
 
 
 #: the child: its peak resident memory (the kernel's high-water mark, which counts the pages of memory-mapped
-#: files it touched) and its peak anonymous memory (RssAnon, polled every 0.1 s: what it holds itself)
-_CHILD = ("import resource, sys, threading, time\n"
+#: files it touched) and its peak anonymous memory (RssAnon, polled every 0.1 s: what it holds itself); it
+#: stops when the bench that started it is gone (killed), instead of running on for hours
+_CHILD = ("import os, resource, sys, threading, time\n"
           "peak = [0]\n"
+          "parent = os.getppid()\n"
           "def poll():\n"
           "    while True:\n"
+          "        if os.getppid() != parent:\n"
+          "            os._exit(143)\n"
           "        try:\n"
           "            for line in open('/proc/self/status'):\n"
           "                if line.startswith('RssAnon:'):\n"

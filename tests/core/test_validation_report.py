@@ -109,3 +109,41 @@ def test_a_capture_of_an_older_truth_engine_is_simulated_again(tmp_path, monkeyp
         if expect_run:
             assert json.loads((folder / "capture.done.json").read_text())["engine"] == ENGINE_VERSION
             assert info["engine"] == ENGINE_VERSION
+
+
+def test_a_child_run_stops_when_its_bench_is_killed():
+    """The bench runs each `disco` step in a child process; killing the bench must not leave a simulation
+    running on for hours (the child watches its parent)."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from disco_core.report import validation
+
+    child_code = validation._CHILD.replace("from disco_core.cli import main\nrc = main(sys.argv[1:])\n",
+                                           "time.sleep(60)\nrc = 0\n")
+    assert child_code != validation._CHILD
+    bench = subprocess.Popen([sys.executable, "-c", "import subprocess, sys, time\n"
+                              f"c = subprocess.Popen([sys.executable, '-c', {child_code!r}])\n"
+                              "print(c.pid, flush=True)\ntime.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    with bench.stdout:
+        child = int(bench.stdout.readline())
+    time.sleep(1.0)  # the child has started watching
+    bench.kill()
+    bench.wait()
+
+    def running() -> bool:
+        try:
+            with open(f"/proc/{child}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has stopped
+        except OSError:
+            return False
+
+    for _ in range(50):
+        if not running():
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child, 9)
+        raise AssertionError("the child ran on after its parent was killed")
