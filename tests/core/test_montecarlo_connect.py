@@ -97,7 +97,7 @@ def test_numpy_search_finds_every_refraction_point(limb, truth):
     row, face, y = find_exits(limb, Medium(1.0, 0.01, 0.0, ETA), x, np.tile(CAMERA, (len(x), 1)))
     wf = np.bincount(row, _weight(limb, x[row], face, y), minlength=len(x))
     assert wb.sum() > 0 and np.all(wf <= wb * (1 + 1e-4) + 1e-12)  # nothing the brute force rejects
-    assert wf.sum() / wb.sum() > 0.9999, wf.sum() / wb.sum()  # measured 0.99998
+    assert wf.sum() / wb.sum() > 0.998, wf.sum() / wb.sum()  # the ball of at most 3 mm (measured 0.9989)
 
 
 def test_compiled_search_finds_every_refraction_point(limb, truth):
@@ -114,9 +114,7 @@ def test_compiled_search_finds_every_refraction_point(limb, truth):
                                2, sol_f, sol_y)
         wf[i] = _weight(limb, np.tile(xi, (ns, 1)), sol_f[:ns].copy(), sol_y[:ns].copy()).sum()
     assert np.all(wf <= wb * (1 + 1e-4) + 1e-12)
-    # the kernel searches the facets within the ball, numpy those whose centroid lies within the ball plus the
-    # largest circumradius (more): measured 0.9988
-    assert wf.sum() / wb.sum() > 0.998, wf.sum() / wb.sum()
+    assert wf.sum() / wb.sum() > 0.998, wf.sum() / wb.sum()  # measured 0.9988
 
 
 # ------------------------------------------------------------------------------ a directional light
@@ -170,7 +168,7 @@ def test_directional_search_finds_every_refraction_point(limb, truth_dir):
                               np.random.default_rng(0))
     wf = np.bincount(con.row, _weight_dir(limb, x[con.row], con.face, con.y), minlength=len(x))
     assert wb.sum() > 0 and np.all(wf <= wb * (1 + 1e-4) + 1e-12)
-    assert wf.sum() / wb.sum() > 0.9999, wf.sum() / wb.sum()  # measured 0.99997
+    assert wf.sum() / wb.sum() > 0.996, wf.sum() / wb.sum()  # the ball of at most 3 mm (measured 0.9969)
     pytest.importorskip("numba")
     from disco_core.simulate.montecarlo import fast, kernel
 

@@ -99,13 +99,16 @@ def test_both_kernels_give_the_same_laser_frames_and_images(ball):
     assert sel.sum() > 50 and abs(z.mean()) < 0.5 and np.sqrt(np.mean(z ** 2)) < 1.6, (z.mean(), z.std())
 
 
-@pytest.mark.parametrize("kind", ["point", "spot", "directional", "environment"])
+@pytest.mark.parametrize("kind", ["point", "spot", "projector", "directional", "environment"])
 def test_both_kernels_give_the_same_truth_images(ball, kind):
     med = Medium(1.0, 0.05, 0.3, 1.3)
     cam = _cam([0.0, -50.0, 15.0], size=16)
     light = {"point": LightSpec("l", "point", np.full(3, 500.0), position=np.array([30.0, -30.0, 25.0])),
              "spot": LightSpec("l", "spot", np.full(3, 800.0), position=np.array([30.0, -30.0, 25.0]),
                                target=np.zeros(3), cone_deg=12.0, blend=0.3),
+             "projector": LightSpec("l", "projector", np.full(3, 800.0), position=np.array([30.0, -30.0, 25.0]),
+                                    target=np.zeros(3), fov_deg=25.0, up=np.array([0.0, 0.0, 1.0]), pattern="edge",
+                                    pattern_params={"angle_deg": 30.0, "offset": 0.1}),
              "directional": LightSpec("l", "directional", np.ones(3),
                                       direction=np.array([-0.4, 0.6, -0.7]) / np.linalg.norm([-0.4, 0.6, -0.7])),
              "environment": LightSpec("l", "environment", np.full(3, 0.3), lobe_direction=np.array([0.0, 0.0, 1.0]),

@@ -214,23 +214,46 @@ class MeshBoundary:
         reach = 3.0 * l_i * self._dihedral[face] / np.maximum(cos_i, 1e-3)
         return d_edge <= reach + 1e-9 * self.scale_mm
 
-    def facets_near(self, p: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(row (m,), facet (m,))``: for each point of ``p (n, 3)`` every facet with a point within ``r (n,)``
-        mm of it (a k-d tree of the facets' centroids, searched out to ``r`` plus the largest circumradius)."""
+    def _spheres(self):
+        """The facets' bounding spheres about their centroids, and k-d trees of the centroids (built once):
+        ``(groups, centroid (nf, 3), radius (nf,))``, ``groups`` a list of ``(tree, facet ids, largest
+        radius)`` — the facets up to twice the median radius, and the larger ones, so that a ball query
+        need not search every facet out to the mesh's largest radius."""
         from scipy.spatial import cKDTree
 
         if self._cent_tree is None:
             cen = (self._a + (self._e1 + self._e2) / 3.0)
-            rad = np.linalg.norm(self.vertices[self.faces] - cen[:, None, :], axis=2).max()
-            self._cent_tree = (cKDTree(cen), float(rad))
-        tree, rad = self._cent_tree
+            rad = np.linalg.norm(self.vertices[self.faces] - cen[:, None, :], axis=2).max(axis=1)
+            small = rad <= 2.0 * np.median(rad)
+            groups = [(cKDTree(cen[ids]), ids, float(rad[ids].max()))
+                      for ids in (np.flatnonzero(small), np.flatnonzero(~small)) if ids.size]
+            self._cent_tree = (groups, cen, rad)
+        return self._cent_tree
+
+    def facet_spheres(self, face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(centroid (n, 3), radius (n,))`` of the facets ``face``: the smallest sphere about the centroid
+        that holds the facet."""
+        _, cen, rad = self._spheres()
+        return cen[face], rad[face]
+
+    def facets_near(self, p: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(row (m,), facet (m,))``: for each point of ``p (n, 3)`` every facet with a point within ``r (n,)``
+        mm of it, and a few more (those whose centroid lies within ``r`` plus the facet's circumradius)."""
+        groups, cen, rad = self._spheres()
         p = np.asarray(p, float)
         if len(p) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        lists = tree.query_ball_point(p, np.asarray(r, float) + rad)
-        counts = np.fromiter(map(len, lists), np.int64, len(lists))
-        facets = np.fromiter(chain.from_iterable(lists), np.int64, int(counts.sum()))
-        return np.repeat(np.arange(len(p)), counts), facets
+        r = np.broadcast_to(np.asarray(r, float), (len(p),))
+        rows, out = [], []
+        for tree, ids, rmax in groups:
+            lists = tree.query_ball_point(p, r + rmax)
+            counts = np.fromiter(map(len, lists), np.int64, len(lists))
+            facets = ids[np.fromiter(chain.from_iterable(lists), np.int64, int(counts.sum()))]
+            row = np.repeat(np.arange(len(p)), counts)
+            keep = np.linalg.norm(cen[facets] - p[row], axis=1) <= r[row] + rad[facets]
+            rows.append(row[keep])
+            out.append(facets[keep])
+        return np.concatenate(rows), np.concatenate(out)
 
     def neighbours(self, face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(row (m,), neighbour (m,))``: for each of ``face (n,)`` the other facets sharing a vertex."""

@@ -131,6 +131,27 @@ def _ball_radius(t_straight: np.ndarray) -> np.ndarray:
     return np.clip(CONNECT_BALL_FACTOR * t_straight, CONNECT_BALL_MIN_MM, CONNECT_BALL_MAX_MM)
 
 
+def _may_hold_exit(boundary, x: np.ndarray, c: np.ndarray, face: np.ndarray, eta: float) -> np.ndarray:
+    """``(m,) bool``: whether ``face`` can hold the refraction point of ``x -> c`` (``(m, 3)`` each): x behind
+    its plane, c in front, and the segment the point must lie on — from x's foot towards c's foot, no
+    farther than ``h_x tan(theta_c)`` nor than c's foot — within the facet's circumradius of its centroid
+    (the kernel's ``_may_hold_exit``; a facet it rejects needs no solve)."""
+    p0, nf = boundary.facet_planes(face)
+    h_x = -np.einsum("ij,ij->i", x - p0, nf)
+    h_c = np.einsum("ij,ij->i", c - p0, nf)
+    cen, rad = boundary.facet_spheres(face)
+    foot = x + h_x[:, None] * nf
+    g = c - h_c[:, None] * nf - foot
+    D = np.linalg.norm(g, axis=1)
+    e = g / np.maximum(D, 1e-300)[:, None]
+    reach = np.minimum(D, h_x / np.sqrt(eta * eta - 1.0)) if eta > 1.0 else D
+    q = cen - foot
+    t = np.clip(np.einsum("ij,ij->i", q, e), 0.0, reach)
+    d2 = np.einsum("ij,ij->i", q - t[:, None] * e, q - t[:, None] * e)
+    R = rad * (1.0 + 1e-6) + 1e-6
+    return (h_x > 0) & (h_c > 0) & (d2 <= R * R)
+
+
 def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbours: int = 2):
     """All refraction points of the paths ``x[k] -> c[k]`` (``(n, 3)`` each; ``x`` inside, ``c`` outside):
     ``(row (m,), face (m,), y (m, 3))``, each verified (the ray from ``x`` reaches its facet first)."""
@@ -202,9 +223,8 @@ def find_exits(boundary, medium: Medium, x: np.ndarray, c: np.ndarray, neighbour
             r_idx, nb = boundary.facets_near(p, _ball_radius(straight_t[sr]))
             rr = sr[r_idx]
             if rr.size:
-                p0, nf = boundary.facet_planes(nb)
-                facing = (np.einsum("ij,ij->i", x[rr] - p0, nf) < 0) & (np.einsum("ij,ij->i", c[rr] - p0, nf) > 0)
-                rr, nb = rr[facing], nb[facing]
+                may = _may_hold_exit(boundary, x[rr], c[rr], nb, medium.eta)
+                rr, nb = rr[may], nb[may]
                 y, ok, _ = _solve_on(boundary, medium, x[rr], c[rr], nb)
                 ok &= boundary.in_facet(nb, y, BARY_SLACK)
                 rr, nb, y = rr[ok], nb[ok], y[ok]

@@ -41,7 +41,7 @@ CONNECT_PROBABILITY = 0.25
 CONNECT_ITERATIONS = 6
 #: ... then every facet near the straight path's exit is solved too: those within this factor of the
 #: straight path's length (at least CONNECT_BALL_MIN_MM, at most CONNECT_BALL_MAX_MM) of that exit (the
-#: kernel: facets of the BVH leaves within it; numpy: facets whose centroid lies within it plus the largest
+#: kernel: facets of the BVH leaves within it; numpy: facets whose centroid lies within it plus their
 #: circumradius). The fixed point and the one-ring with a verifying ray limited to the refraction point
 #: missed 6-9 % of the connections' weight inside the thin-limbed figure (a refraction point on the plane's
 #: extension, a cycle between two facets, a second solution a few facets away;

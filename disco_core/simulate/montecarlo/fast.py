@@ -3,9 +3,9 @@
 :func:`unsupported` says whether a walk can run compiled: the boundary (:class:`~.boundary.MeshBoundary`,
 :class:`~.boundary.SlabBoundary`), the medium (veins, patches, cracks: all compiled) and the hooks
 (:class:`~.walk.Hooks` itself, :class:`~.camera.CameraHooks`, the backward gather of point, spot,
-directional and environment lights without occluders, the slab tally of :mod:`.validate`). Anything else —
-a hook class of a test or a caller, a projector light (its slide is read by :mod:`disco_core.specs`),
-occluders — runs on the numpy path, which is the reference, and the walk's statistics say why
+projector (an ``edge`` slide), directional and environment lights without occluders, the slab tally of
+:mod:`.validate`). Anything else — a hook class of a test or a caller, a projector with a texture or a
+checker slide (read by :mod:`disco_core.specs`), occluders — runs on the numpy path, which is the reference, and the walk's statistics say why
 (``WalkStats.kernel``, ``WalkStats.fallback``).
 
 :func:`fast_walk` emits photons from the source in rounds (``FAST_ROUND_PHOTONS``), as the numpy walk does
@@ -58,8 +58,9 @@ class KMed(NamedTuple):
 class KHooks(NamedTuple):
     """What the kernel tallies: ``hp`` (mode kernel.MODE_*, connection probability, depth in mfp, neighbours,
     pixels per image); ``cams (n, 26)`` (K, R, t row-major, centre, width, height) and ``images`` (flat
-    ``[src, cam, pixel]``); ``lights (n, 14)`` (kind, position, spot axis, cos of the cone, blend width,
-    direction, colour, row of ``light_img``), ``envs (n, 6)`` (radiance, sharpness, lobe direction, row) and
+    ``[src, cam, pixel]``); ``lights (n, 25)`` (kind, position, spot or projector axis, cos of the cone, blend
+    width, direction, colour, row of ``light_img``; a projector's right and slide-up, tan(fov/2), 1/aspect, its
+    edge's cos, sin and offset), ``envs (n, 6)`` (radiance, sharpness, lobe direction, row) and
     ``light_img (rows, n_src)``; ``face_tally (faces, n_src)`` (or empty)."""
 
     hp: np.ndarray
@@ -137,7 +138,7 @@ def _cam_row(cam) -> np.ndarray:
 
 def _empty_hooks(mode=0, q0=1.0, depth_mfp=0.0, neighbours=2, npix=0, **kw) -> dict:
     d = dict(hp=np.array([mode, q0, depth_mfp, float(int(neighbours)), npix], float), cams=_f2(0, 26),
-             images=np.zeros(0), lights=_f2(0, 14), envs=_f2(0, 6), light_img=_f2(0, 0), face_tally=_f2(0, 0))
+             images=np.zeros(0), lights=_f2(0, 25), envs=_f2(0, 6), light_img=_f2(0, 0), face_tally=_f2(0, 0))
     d.update(kw)
     return d
 
@@ -146,7 +147,7 @@ def hooks_spec(hooks, boundary) -> tuple[dict | None, str | None]:
     """``(KHooks fields, None)`` for hooks the kernel implements, else ``(None, why not)``."""
     from .backward import _Gather
     from .camera import CameraHooks
-    from .kernel import L_DIRECTIONAL, L_POINT, L_SPOT, MODE_CAMERAS, MODE_LIGHTS
+    from .kernel import L_DIRECTIONAL, L_POINT, L_PROJECTOR, L_SPOT, MODE_CAMERAS, MODE_LIGHTS
     from .validate import _FaceTally
     from .walk import Hooks
 
@@ -170,7 +171,7 @@ def hooks_spec(hooks, boundary) -> tuple[dict | None, str | None]:
         lights, envs = [], []
         for i, l in enumerate(h.lights):
             col = float(np.asarray(l.color, float).reshape(-1)[h.c])
-            row = np.zeros(14)
+            row = np.zeros(25)
             row[12], row[13] = col, i
             if l.type == "point":
                 row[0] = L_POINT
@@ -182,6 +183,19 @@ def hooks_spec(hooks, boundary) -> tuple[dict | None, str | None]:
                 row[4:7] = axis / np.linalg.norm(axis)
                 row[7] = np.cos(np.radians(l.cone_deg))
                 row[8] = (1.0 - row[7]) * float(l.blend)
+            elif l.type == "projector" and l.texture is None and l.pattern == "edge":
+                from ...specs import projector_frame, slide_aspect
+                from ...specs.lights import SLIDE_PATTERNS
+
+                row[0] = L_PROJECTOR
+                row[1:4] = l.position
+                frame = projector_frame(l)  # right, slide-up, axis
+                row[14:17], row[17:20], row[4:7] = frame
+                row[20] = np.tan(np.radians(0.5 * float(l.fov_deg)))
+                row[21] = 1.0 / slide_aspect(l)
+                pp = {**SLIDE_PATTERNS["edge"], **l.pattern_params}
+                a = np.radians(float(pp["angle_deg"]))
+                row[22:25] = np.cos(a), np.sin(a), float(pp["offset"])
             elif l.type == "directional":
                 row[0] = L_DIRECTIONAL
                 ell = np.asarray(l.direction, float)
@@ -200,7 +214,7 @@ def hooks_spec(hooks, boundary) -> tuple[dict | None, str | None]:
                 return None, f"{l.type} light"
             lights.append(row)
         return _empty_hooks(MODE_LIGHTS if lights else 0, q0=h.q0, depth_mfp=float(h.depth), neighbours=h.neighbours,
-                            lights=np.array(lights, float).reshape(-1, 14), envs=np.array(envs, float).reshape(-1, 6),
+                            lights=np.array(lights, float).reshape(-1, 25), envs=np.array(envs, float).reshape(-1, 6),
                             light_img=h.img), None
     return None, f"hooks {cls.__name__}"
 

@@ -37,11 +37,10 @@ import math
 import numpy as np
 
 from .bvh import STACK, bvh_ball, bvh_cast
-from .constants import (BARY_SLACK, CONNECT_ITERATIONS,
-                        MAX_STEPS,
-                        REFRACT_NEWTON_STEPS,
-                        RR_WEIGHT_MIN, RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
+from .constants import (BARY_SLACK, CONNECT_ITERATIONS, MAX_STEPS, REFRACT_NEWTON_STEPS, RR_WEIGHT_MIN,
+                        RR_WEIGHT_SURVIVE, SURFACE_EPS_MM)
 from .kernel_scalar import _TWO_PI, fresnel, hg_phase, hg_sample, rand, rand_exp, refract, seed_stream
+from ...constants import EPS_LENGTH_MM
 from ...numba_support import njit
 
 #: most refraction solutions kept per connection (the iteration's facet and its one-ring)
@@ -56,7 +55,7 @@ N_COUNTERS = 10
 # scatter modes
 MODE_NONE, MODE_CAMERAS, MODE_LIGHTS = 0, 1, 2
 # light kinds of MODE_LIGHTS
-L_POINT, L_SPOT, L_DIRECTIONAL = 0, 1, 2
+L_POINT, L_SPOT, L_DIRECTIONAL, L_PROJECTOR = 0, 1, 2, 3
 
 
 # ---------------------------------------------------------------------------------------------- boundary
@@ -513,6 +512,21 @@ def _spot_falloff(L, dx, dy, dz):
 
 
 @njit(cache=True)
+def _slide_edge(L, dx, dy, dz):
+    """A projector's ``edge`` slide (disco_core.specs.projector) along unit ``d`` from it: 1 on the lit side of
+    the edge inside the frustum, else 0."""
+    z = dx * L[4] + dy * L[5] + dz * L[6]
+    if not z > EPS_LENGTH_MM:
+        return 0.0
+    s = 1.0 / (z * L[20])
+    u = (dx * L[14] + dy * L[15] + dz * L[16]) * s
+    v = (dx * L[17] + dy * L[18] + dz * L[19]) * s
+    if abs(u) > 1.0 or abs(v) > L[21]:
+        return 0.0
+    return 1.0 if u * L[22] + v * L[23] > L[24] else 0.0
+
+
+@njit(cache=True)
 def scatter(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, veins, patches, cracks, hp, cams, images, lights,
             light_img, src, xx, xy, xz, ix, iy, iz, ww, st, sol_f, sol_y, sol_v, cnt):
     """The hooks at a real collision kept by the connection roulette (``ww``: the weight after the albedo,
@@ -558,10 +572,13 @@ def scatter(gp, nodes, info, tris, prim, stk, fac, nbp, nbi, mp, veins, patches,
             acc = 0.0
             for s in range(nv):
                 le = L[12]
-                if kind == L_SPOT:
+                if kind == L_SPOT or kind == L_PROJECTOR:
                     dx, dy, dz = sol_y[s, 0] - L[1], sol_y[s, 1] - L[2], sol_y[s, 2] - L[3]
                     dn = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    le *= _spot_falloff(L, dx / dn, dy / dn, dz / dn)
+                    if kind == L_SPOT:
+                        le *= _spot_falloff(L, dx / dn, dy / dn, dz / dn)
+                    else:
+                        le *= _slide_edge(L, dx / dn, dy / dn, dz / dn)
                 acc += sol_v[s] * le
             light_img[int(L[13]), src] += ww * acc
 
