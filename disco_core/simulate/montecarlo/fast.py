@@ -5,8 +5,8 @@
 (:class:`~.walk.Hooks` itself, :class:`~.camera.CameraHooks`, the backward gather of point, spot,
 projector (an ``edge`` slide), directional and environment lights without occluders, the slab tally of
 :mod:`.validate`). Anything else — a hook class of a test or a caller, a projector with a texture or a
-checker slide (read by :mod:`disco_core.specs`), occluders — runs on the numpy path, which is the reference, and the walk's statistics say why
-(``WalkStats.kernel``, ``WalkStats.fallback``).
+checker slide (read by :mod:`disco_core.specs`), occluders — runs on the numpy path, which is the
+reference, and the walk's statistics say why (``WalkStats.kernel``, ``WalkStats.fallback``).
 
 :func:`fast_walk` emits photons from the source in rounds (``FAST_ROUND_PHOTONS``), as the numpy walk does
 (the entry, Fresnel and the coating stay :func:`~.walk.enter`'s), sorts each round by source, cuts it into

@@ -24,7 +24,8 @@ member), a plain array at ~1 ns, so the hot functions take only the arrays they 
   ``sdf`` the grid's lower bounds (float32, C order);
 - ``fac (nf, 32)``: facet point a (3), normal (3), edges e1, e2 (6), d00, d01, d11, 1/den (barycentrics),
   heights over the three edges (3), largest normal angle to the one-ring, unused (4), then one 64-byte
-  line for the search's cull: normal (3), its offset n.a, centroid (3), bounding radius about it; ``nbp, nbi`` the one-rings (CSR);
+  line for the search's cull: normal (3), its offset n.a, centroid (3), bounding radius about it;
+  ``nbp, nbi`` the one-rings (CSR);
 - the BVH ``nodes, info, tris, prim`` (:mod:`.bvh`) and ``stk``, its traversal stack;
 - ``mp`` (float64): sigma_s, sigma_a, g, eta, majorant, sigma_t,min, homogeneous; ``veins, patches, cracks``;
 - ``hp`` (float64): scatter mode, connection probability, depth (mfp), neighbours, pixels per image; the
