@@ -135,7 +135,7 @@ def _may_hold_exit(boundary, x: np.ndarray, c: np.ndarray, face: np.ndarray, eta
     """``(m,) bool``: whether ``face`` can hold the refraction point of ``x -> c`` (``(m, 3)`` each): x behind
     its plane, c in front, and the segment the point must lie on — from x's foot towards c's foot, no
     farther than ``h_x tan(theta_c)`` nor than c's foot — within the facet's circumradius of its centroid
-    (the kernel's ``_may_hold_exit``; a facet it rejects needs no solve)."""
+    (``kernel_connect._may_hold_exit``; a facet it rejects needs no solve)."""
     p0, nf = boundary.facet_planes(face)
     h_x = -np.einsum("ij,ij->i", x - p0, nf)
     h_c = np.einsum("ij,ij->i", c - p0, nf)
