@@ -1,5 +1,5 @@
 """The refraction-path search of the Monte Carlo truth's connections (simulate/montecarlo/connect.py
-``find_exits`` and its compiled twin in kernel.py): every refraction point a brute-force solve over all
+``find_exits`` and its compiled twin in kernel_connect.py): every refraction point a brute-force solve over all
 facets finds is found, weighted by what it contributes (Fresnel, the generalised geometry term, the
 transmittance). Inside a thin curved limb the fixed-point facet search with its one-ring and a verifying
 ray limited to the refraction point missed 5 % of that weight on the thin-limbed validation figure (a
@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from disco_core.geometry.mesh import make_mesh
+from disco_core.simulate.montecarlo.bench import interior_points
 from disco_core.simulate.montecarlo.boundary import MeshBoundary
 from disco_core.simulate.montecarlo.connect import find_exits, generalized_geometry, plane_refraction
 from disco_core.simulate.montecarlo.constants import BARY_SLACK, SURFACE_EPS_MM
@@ -32,27 +33,8 @@ def limb():
     return MeshBoundary(load_mesh(files("disco_core.data") / "figure.ply", unit="mm"))
 
 
-def _inside(b: MeshBoundary, pts: np.ndarray) -> np.ndarray:
-    d = np.tile(np.array([0.31, 0.52, 0.80]) / np.linalg.norm([0.31, 0.52, 0.80]), (len(pts), 1))
-    count = np.zeros(len(pts), int)
-    o, alive = pts.copy(), np.ones(len(pts), bool)
-    for _ in range(16):
-        idx = np.flatnonzero(alive)
-        h = b.intersect(o[idx], d[idx])
-        count[idx[h.hit]] += 1
-        o[idx[h.hit]] += d[idx[h.hit]] * (h.t[h.hit][:, None] + 1e-4)
-        alive[idx[~h.hit]] = False
-        if not alive.any():
-            break
-    return count % 2 == 1
-
-
 def _points(b: MeshBoundary, n: int = 200, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    f = rng.integers(0, b.n_faces, n)
-    p = np.einsum("ij,ijk->ik", rng.dirichlet([1, 1, 1], n), b.vertices[b.faces[f]])
-    x = p - b.normals[f] * rng.uniform(0.05, 2.4, n)[:, None]
-    return x[_inside(b, x)]
+    return interior_points(b, n, np.random.default_rng(seed))
 
 
 def _weight(b: MeshBoundary, x, face, y) -> np.ndarray:

@@ -147,7 +147,7 @@ def bench_montecarlo(quick: bool = False, faces: int = 20480, kernels=("numpy", 
     return rows
 
 
-def _interior_points(b: MeshBoundary, n: int, rng) -> np.ndarray:
+def interior_points(b: MeshBoundary, n: int, rng) -> np.ndarray:
     """``(<= n, 3)`` points 0.05-2.4 mm under random facets that lie inside (odd crossings along a ray)."""
     f = rng.integers(0, b.n_faces, n)
     p = np.einsum("ij,ijk->ik", rng.dirichlet([1, 1, 1], n), b.vertices[b.faces[f]])
@@ -191,7 +191,7 @@ def bench_connection_search(quick: bool = False) -> list[dict]:
         return tot
 
     b = MeshBoundary(load_mesh(files("disco_core.data") / "figure.ply", unit="mm"))
-    x = _interior_points(b, 1000 if quick else 6000, np.random.default_rng(0))
+    x = interior_points(b, 1000 if quick else 6000, np.random.default_rng(0))
     g = kgeom(b)
     arrays = (g.gp, g.nodes, g.info, g.tris, g.prim, g.fac, g.nbp, g.nbi, np.array([70.0, -175.0, 75.0]))
     rows = []
@@ -207,4 +207,4 @@ def bench_connection_search(quick: bool = False) -> list[dict]:
     return rows
 
 
-__all__ = ["bench_montecarlo", "bench_connection_search", "TITLE"]
+__all__ = ["bench_montecarlo", "bench_connection_search", "interior_points", "TITLE"]
